@@ -261,6 +261,8 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
                 params: ControllerParams::PAPER,
                 protocol: crate::emulate::RobotProtocol::Hilare,
                 geometry: None,
+                on_link_loss: crate::session::LinkLossPolicy::Stop,
+                on_shutdown: crate::session::ShutdownPolicy::Stop,
             })
             .collect(),
         rotate_bytes: u64::MAX / 2,

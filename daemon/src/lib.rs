@@ -8,6 +8,7 @@ pub mod emulate;
 pub mod link;
 pub mod plan_file;
 pub mod prm;
+pub mod reconnect;
 pub mod report;
 pub mod serve;
 pub mod session;

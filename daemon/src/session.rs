@@ -9,6 +9,29 @@ use hilare_protocol::{HostMsg, Waypoint};
 use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::link::{LinkError, LinkOptions, SerialLink, UploadReport};
+use crate::reconnect::{wait_refusing, Backoff, Waited};
+
+/// What a robot does when its link to the daemon is lost.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkLossPolicy {
+    /// Stop the motors and end the run.
+    #[default]
+    Stop,
+    /// Keep running the plan (hilare's firmware navigates on its own).
+    Continue,
+}
+
+/// What the daemon does with a robot when it shuts down.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShutdownPolicy {
+    /// Stop the robot before exiting.
+    #[default]
+    Stop,
+    /// Leave it running whatever it runs.
+    Continue,
+}
 
 /// Where and how to reach the robot.
 #[derive(Clone, Debug)]
@@ -21,6 +44,10 @@ pub struct SessionConfig {
     pub backoff_initial: Duration,
     /// Longest retry delay.
     pub backoff_max: Duration,
+    /// What the robot does when the link is lost.
+    pub on_link_loss: LinkLossPolicy,
+    /// What the daemon does with the robot when it shuts down.
+    pub on_shutdown: ShutdownPolicy,
 }
 
 impl SessionConfig {
@@ -31,6 +58,8 @@ impl SessionConfig {
             link: LinkOptions::default(),
             backoff_initial: Duration::from_millis(250),
             backoff_max: Duration::from_secs(5),
+            on_link_loss: LinkLossPolicy::Stop,
+            on_shutdown: ShutdownPolicy::Stop,
         }
     }
 }
@@ -114,6 +143,29 @@ pub enum SessionCommand {
         /// The result.
         reply: oneshot::Sender<Result<(), CommandError>>,
     },
+    /// The daemon is going away: stop the robot unless its `on_shutdown` says
+    /// `continue`, then end the session; `done` is sent once that is over.
+    Shutdown {
+        /// Told when the robot has been stopped (or left alone) and the session ended.
+        done: oneshot::Sender<()>,
+    },
+}
+
+impl SessionCommand {
+    /// Answers the command with `error` without carrying it out.
+    pub fn refuse(self, error: CommandError) {
+        match self {
+            Self::Upload { reply, .. } => {
+                let _ = reply.send(Err(error));
+            }
+            Self::Request { reply, .. } => {
+                let _ = reply.send(Err(error));
+            }
+            Self::Shutdown { done } => {
+                let _ = done.send(());
+            }
+        }
+    }
 }
 
 /// A handle to a running session.
@@ -201,13 +253,13 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long a plan upload may take.
 const UPLOAD_TIMEOUT: Duration = Duration::from_secs(600);
 
-/// Runs a session until the command channel closes.
+/// Runs a session until the command channel closes or it is told to shut down.
 pub async fn run(
     cfg: SessionConfig,
     mut commands: mpsc::Receiver<SessionCommand>,
     events: mpsc::Sender<SessionEvent>,
 ) {
-    let mut backoff = cfg.backoff_initial;
+    let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
     loop {
         let mut link = match SerialLink::open(&cfg.device, cfg.link) {
             Ok(l) => l,
@@ -215,14 +267,17 @@ pub async fn run(
                 let _ = events
                     .send(SessionEvent::DeviceUnavailable {
                         error: e.to_string(),
-                        retry_in: backoff,
+                        retry_in: backoff.peek(),
                     })
                     .await;
-                if !wait_or_closed(&mut commands, backoff).await {
-                    return;
+                match wait_refusing(&mut commands, backoff.next_delay()).await {
+                    Waited::Elapsed => continue,
+                    Waited::Shutdown(done) => {
+                        let _ = done.send(());
+                        return;
+                    }
+                    Waited::Closed => return,
                 }
-                backoff = (backoff * 2).min(cfg.backoff_max);
-                continue;
             }
         };
         let (ltx, mut lrx) = mpsc::channel(1024);
@@ -245,14 +300,18 @@ pub async fn run(
                 let _ = events
                     .send(SessionEvent::DeviceLost {
                         error: e.to_string(),
-                        retry_in: backoff,
+                        retry_in: backoff.peek(),
                     })
                     .await;
                 drop(link);
-                if !wait_or_closed(&mut commands, backoff).await {
-                    return;
+                match wait_refusing(&mut commands, backoff.next_delay()).await {
+                    Waited::Elapsed => {}
+                    Waited::Shutdown(done) => {
+                        let _ = done.send(());
+                        return;
+                    }
+                    Waited::Closed => return,
                 }
-                backoff = (backoff * 2).min(cfg.backoff_max);
             }
         }
     }
@@ -263,40 +322,12 @@ enum Served {
     DeviceError(LinkError),
 }
 
-/// Sleeps for `d`, refusing commands meanwhile; false if the command channel closed.
-pub(crate) async fn wait_or_closed(
-    commands: &mut mpsc::Receiver<SessionCommand>,
-    d: Duration,
-) -> bool {
-    let deadline = tokio::time::Instant::now() + d;
-    loop {
-        tokio::select! {
-            _ = tokio::time::sleep_until(deadline) => return true,
-            c = commands.recv() => match c {
-                None => return false,
-                Some(c) => refuse(c, "the robot is not connected; retrying"),
-            },
-        }
-    }
-}
-
-fn refuse(c: SessionCommand, why: &str) {
-    match c {
-        SessionCommand::Upload { reply, .. } => {
-            let _ = reply.send(Err(CommandError::NotConnected(why.to_string())));
-        }
-        SessionCommand::Request { reply, .. } => {
-            let _ = reply.send(Err(CommandError::NotConnected(why.to_string())));
-        }
-    }
-}
-
 async fn serve(
     link: &mut SerialLink,
     commands: &mut mpsc::Receiver<SessionCommand>,
     lrx: &mut mpsc::Receiver<LinkEvent>,
     events: &mpsc::Sender<SessionEvent>,
-    backoff: &mut Duration,
+    backoff: &mut Backoff,
     cfg: &SessionConfig,
 ) -> Served {
     loop {
@@ -307,12 +338,19 @@ async fn serve(
         link.take_events();
         while let Ok(ev) = lrx.try_recv() {
             if matches!(ev, LinkEvent::Up(_)) {
-                *backoff = cfg.backoff_initial;
+                backoff.reset();
             }
             // A full channel means nobody is reading: drop rather than stall the link.
             let _ = events.try_send(SessionEvent::Link(ev));
         }
         match commands.try_recv() {
+            Ok(SessionCommand::Shutdown { done }) => {
+                if cfg.on_shutdown == ShutdownPolicy::Stop && link.link().is_up() {
+                    let _ = link.request(HostMsg::Stop, Duration::from_secs(1)).await;
+                }
+                let _ = done.send(());
+                return Served::CommandsClosed;
+            }
             Ok(cmd) => {
                 if let Err(e) = run_command(link, cmd, lrx, events).await {
                     return Served::DeviceError(e);
@@ -332,7 +370,9 @@ async fn run_command(
     events: &mpsc::Sender<SessionEvent>,
 ) -> Result<(), LinkError> {
     if !link.link().is_up() {
-        refuse(cmd, "the robot is not connected yet");
+        cmd.refuse(CommandError::NotConnected(
+            "the robot is not connected yet".into(),
+        ));
         return Ok(());
     }
     // Events keep flowing to the consumer while the command runs: the link's
@@ -370,6 +410,10 @@ async fn run_command(
             device_error_or(r, |r| {
                 let _ = reply.send(r.map_err(CommandError::from));
             })
+        }
+        SessionCommand::Shutdown { done } => {
+            let _ = done.send(());
+            Ok(())
         }
     }
 }

@@ -27,7 +27,10 @@ use tokio::sync::mpsc;
 use tokio_serial::SerialPortBuilderExt;
 
 use crate::link::UploadReport;
-use crate::session::{CommandError, Session, SessionCommand, SessionConfig, SessionEvent};
+use crate::reconnect::{wait_refusing, Backoff, Waited};
+use crate::session::{
+    CommandError, Session, SessionCommand, SessionConfig, SessionEvent, ShutdownPolicy,
+};
 
 /// Control cycle of the host-side loop: one exchange per cycle.
 pub const CYCLE: Duration = Duration::from_millis(20);
@@ -257,7 +260,7 @@ async fn run(
 ) {
     // The plan and pose live here, so they survive a reconnect as they would on a robot.
     let mut robot = Robot::new(geometry);
-    let mut backoff = cfg.backoff_initial;
+    let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
     loop {
         let port = tokio_serial::new(&cfg.device, cfg.link.baud).open_native_async();
         let mut port = match port {
@@ -266,14 +269,17 @@ async fn run(
                 let _ = events
                     .send(SessionEvent::DeviceUnavailable {
                         error: format!("cannot open {}: {e}", cfg.device),
-                        retry_in: backoff,
+                        retry_in: backoff.peek(),
                     })
                     .await;
-                if !crate::session::wait_or_closed(&mut commands, backoff).await {
-                    return;
+                match wait_refusing(&mut commands, backoff.next_delay()).await {
+                    Waited::Elapsed => continue,
+                    Waited::Shutdown(done) => {
+                        let _ = done.send(());
+                        return;
+                    }
+                    Waited::Closed => return,
                 }
-                backoff = (backoff * 2).min(cfg.backoff_max);
-                continue;
             }
         };
         let mut up = false;
@@ -286,6 +292,13 @@ async fn run(
                 _ = tick.tick() => {}
                 c = commands.recv() => match c {
                     None => return,
+                    Some(SessionCommand::Shutdown { done }) => {
+                        if cfg.on_shutdown == ShutdownPolicy::Stop {
+                            let _ = port.write_all(&control_packet(0, 0)).await;
+                        }
+                        let _ = done.send(());
+                        return;
+                    }
                     Some(c) => { handle(&mut robot, c); continue; }
                 },
             }
@@ -307,7 +320,7 @@ async fn run(
             }
             if !up {
                 up = true;
-                backoff = cfg.backoff_initial;
+                backoff.reset();
                 let info = RobotInfo {
                     firmware_id: heapless::String::try_from("stock Advanced Sercom")
                         .unwrap_or_default(),
@@ -342,14 +355,18 @@ async fn run(
         let _ = events
             .send(SessionEvent::DeviceLost {
                 error: reason,
-                retry_in: backoff,
+                retry_in: backoff.peek(),
             })
             .await;
         drop(port);
-        if !crate::session::wait_or_closed(&mut commands, backoff).await {
-            return;
+        match wait_refusing(&mut commands, backoff.next_delay()).await {
+            Waited::Elapsed => {}
+            Waited::Shutdown(done) => {
+                let _ = done.send(());
+                return;
+            }
+            Waited::Closed => return,
         }
-        backoff = (backoff * 2).min(cfg.backoff_max);
     }
 }
 
@@ -371,6 +388,9 @@ fn handle(robot: &mut Robot, c: SessionCommand) {
         }
         SessionCommand::Request { msg, reply } => {
             let _ = reply.send(robot.request(msg));
+        }
+        SessionCommand::Shutdown { done } => {
+            let _ = done.send(());
         }
     }
 }

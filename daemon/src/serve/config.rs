@@ -12,6 +12,8 @@
 //! baud = 115200
 //! start = { x_mm = 200, y_mm = 200, theta_rad = 0 }
 //! params = { k1 = 0.0247, final_approach = "paper" }
+//! on_link_loss = "stop"       # or "continue"
+//! on_shutdown = "stop"        # or "continue"
 //! ```
 
 use std::net::SocketAddr;
@@ -23,6 +25,7 @@ use hilare_protocol::{ControllerParams, Pose};
 use serde::Deserialize;
 
 use crate::plan_file::ParamsJson;
+use crate::session::{LinkLossPolicy, ShutdownPolicy};
 
 /// The TOML file.
 #[derive(Debug, Default, Deserialize)]
@@ -94,6 +97,12 @@ pub struct RobotSection {
     pub wheel_diameter_mm: Option<f32>,
     /// Measured distance between the wheels (likewise; 53 mm for stock robots).
     pub axle_mm: Option<f32>,
+    /// What the robot does when its link to the daemon is lost: `stop` (default) or `continue`.
+    #[serde(default)]
+    pub on_link_loss: LinkLossPolicy,
+    /// What the daemon does with the robot when it shuts down: `stop` (default) or `continue`.
+    #[serde(default)]
+    pub on_shutdown: ShutdownPolicy,
 }
 
 impl RobotSection {
@@ -154,6 +163,10 @@ pub struct RobotConfig {
     pub protocol: crate::emulate::RobotProtocol,
     /// Drive geometry measured for this robot, if given.
     pub geometry: Option<Geometry>,
+    /// What the robot does when its link to the daemon is lost.
+    pub on_link_loss: LinkLossPolicy,
+    /// What the daemon does with the robot when it shuts down.
+    pub on_shutdown: ShutdownPolicy,
 }
 
 /// Everything `serve` needs, resolved.
@@ -302,6 +315,8 @@ impl ServeConfig {
                 params,
                 protocol: r.protocol,
                 geometry: r.geometry()?,
+                on_link_loss: r.on_link_loss,
+                on_shutdown: r.on_shutdown,
             });
         }
         for (id, device, baud) in &flags.robots {
@@ -318,6 +333,8 @@ impl ServeConfig {
                     params: ControllerParams::PAPER,
                     protocol: crate::emulate::RobotProtocol::Hilare,
                     geometry: None,
+                    on_link_loss: LinkLossPolicy::Stop,
+                    on_shutdown: ShutdownPolicy::Stop,
                 }),
             }
         }
@@ -333,6 +350,8 @@ impl ServeConfig {
                 params: ControllerParams::PAPER,
                 protocol: crate::emulate::RobotProtocol::Hilare,
                 geometry: None,
+                on_link_loss: LinkLossPolicy::Stop,
+                on_shutdown: ShutdownPolicy::Stop,
             });
         }
         let mut ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();

@@ -344,6 +344,8 @@ impl Robot {
         };
         let mut scfg = SessionConfig::new(device);
         scfg.link.baud = baud;
+        scfg.on_link_loss = config.on_link_loss;
+        scfg.on_shutdown = config.on_shutdown;
         let session = match config.protocol {
             crate::emulate::RobotProtocol::Hilare => Session::spawn(scfg),
             crate::emulate::RobotProtocol::Asercom => crate::stock::spawn(
@@ -996,6 +998,29 @@ impl Fleet {
     /// A robot by id.
     pub fn get(&self, id: &str) -> Option<&Arc<Robot>> {
         self.robots.get(id)
+    }
+
+    /// Ends every robot's session, each stopping its robot first unless its
+    /// `on_shutdown` says `continue`; waits at most `timeout` for them all.
+    pub async fn shutdown(&self, timeout: Duration) {
+        let mut waits = Vec::new();
+        for r in self.robots.values() {
+            let (done, wait) = oneshot::channel();
+            // A session that already ended has nothing left to stop.
+            if r.commands
+                .send(SessionCommand::Shutdown { done })
+                .await
+                .is_ok()
+            {
+                waits.push((r.config.id.clone(), wait));
+            }
+        }
+        let deadline = tokio::time::Instant::now() + timeout;
+        for (id, wait) in waits {
+            if tokio::time::timeout_at(deadline, wait).await.is_err() {
+                tracing::warn!(robot = %id, "the robot's session did not end in time; it may still be moving");
+            }
+        }
     }
 }
 

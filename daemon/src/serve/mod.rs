@@ -85,6 +85,11 @@ pub async fn run_until(
         .with_graceful_shutdown(stop)
         .await
         .context("the HTTP server failed")?;
+    tracing::info!("shutting down: stopping the robots");
+    state
+        .fleet
+        .shutdown(std::time::Duration::from_secs(3))
+        .await;
     tracing::info!("shutting down: finishing the MCAP file");
     drop(state);
     let dropped = logger.dropped();
