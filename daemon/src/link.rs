@@ -101,27 +101,86 @@ pub struct UploadReport {
     pub wire_time_s: f64,
 }
 
-impl SerialLink {
-    /// Opens `device` and starts the handshake.
-    pub fn open(device: &str, opts: LinkOptions) -> Result<Self, LinkError> {
-        let port = tokio_serial::new(device, opts.baud)
-            .open_native_async()
-            .map_err(|source| LinkError::Open {
-                device: device.to_string(),
-                source,
-            })?;
-        let cfg = HostLinkConfig {
-            baud: opts.baud,
-            window_limit: opts
+/// Opens a serial device for a robot link.
+pub fn open_port(device: &str, baud: u32) -> Result<SerialStream, LinkError> {
+    tokio_serial::new(device, baud)
+        .open_native_async()
+        .map_err(|source| LinkError::Open {
+            device: device.to_string(),
+            source,
+        })
+}
+
+/// What a failed read from a robot's device means.
+pub fn read_error(e: std::io::Error) -> LinkError {
+    // EIO, ENODEV, ENXIO: a pty whose other side closed, or a USB/rfcomm device that vanished.
+    if matches!(e.raw_os_error(), Some(5) | Some(19) | Some(6)) {
+        LinkError::DeviceClosed
+    } else {
+        LinkError::Io(e)
+    }
+}
+
+impl LinkOptions {
+    /// The host link's settings for these options.
+    pub fn host_config(&self) -> HostLinkConfig {
+        HostLinkConfig {
+            baud: self.baud,
+            window_limit: self
                 .window
                 .unwrap_or(hilare_protocol::link::MAX_WINDOW as u8)
                 .max(1),
             ..HostLinkConfig::default()
+        }
+    }
+}
+
+/// A nonce for a new link, different for each process and each call.
+pub fn fresh_nonce() -> u32 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    std::process::id().rotate_left(16) ^ t
+}
+
+impl UploadReport {
+    /// The report of an upload that ended with `outcome`, from the link's
+    /// counters before and after it.
+    pub fn new(
+        outcome: UploadOutcome,
+        waypoints: usize,
+        before: LinkStats,
+        after: LinkStats,
+        elapsed_s: f64,
+        baud: u32,
+    ) -> Self {
+        let (name, info) = match outcome {
+            UploadOutcome::Committed(i) => ("committed", i),
+            UploadOutcome::AlreadyHeld(i) => ("already_held", i),
         };
-        let nonce = std::process::id() ^ (Instant::now().elapsed().subsec_nanos());
+        let bytes_sent = after.bytes_sent - before.bytes_sent;
+        Self {
+            waypoints,
+            outcome: name,
+            plan_id: info.plan_id,
+            crc32: info.crc32,
+            frames_sent: after.frames_sent - before.frames_sent,
+            bytes_sent,
+            retransmissions: after.retransmissions - before.retransmissions,
+            elapsed_s,
+            wire_time_s: bytes_sent as f64 * 10.0 / baud.max(1) as f64,
+        }
+    }
+}
+
+impl SerialLink {
+    /// Opens `device` and starts the handshake.
+    pub fn open(device: &str, opts: LinkOptions) -> Result<Self, LinkError> {
+        let port = open_port(device, opts.baud)?;
         Ok(Self {
             port,
-            link: HostLink::new(cfg, nonce, 0),
+            link: HostLink::new(opts.host_config(), fresh_nonce(), 0),
             epoch: Instant::now(),
             rx: vec![0; 1024],
             baud: opts.baud.max(1),
@@ -160,9 +219,7 @@ impl SerialLink {
                     let now = self.now_ms();
                     self.link.push_bytes(now, &self.rx[..n]);
                 }
-                // A pty whose other side closed, or a USB/rfcomm device that vanished.
-                Err(e) if matches!(e.raw_os_error(), Some(5) | Some(19) | Some(6)) => return Err(LinkError::DeviceClosed),
-                Err(e) => return Err(LinkError::Io(e)),
+                Err(e) => return Err(read_error(e)),
             },
             _ = tokio::time::sleep_until(wake.into()) => {}
         }
@@ -230,24 +287,14 @@ impl SerialLink {
         };
         let outcome = result.map_err(LinkError::Upload)?;
         progress(up.waypoints_total(), up.waypoints_total());
-        let after = self.link.stats();
-        let bytes_sent = after.bytes_sent - before.bytes_sent;
-        let baud = self.baud;
-        let info = up.info();
-        Ok(UploadReport {
-            waypoints: waypoints.len(),
-            outcome: match outcome {
-                UploadOutcome::Committed(_) => "committed",
-                UploadOutcome::AlreadyHeld(_) => "already_held",
-            },
-            plan_id: info.plan_id,
-            crc32: info.crc32,
-            frames_sent: after.frames_sent - before.frames_sent,
-            bytes_sent,
-            retransmissions: after.retransmissions - before.retransmissions,
-            elapsed_s: started.elapsed().as_secs_f64(),
-            wire_time_s: bytes_sent as f64 * 10.0 / baud as f64,
-        })
+        Ok(UploadReport::new(
+            outcome,
+            waypoints.len(),
+            before,
+            self.link.stats(),
+            started.elapsed().as_secs_f64(),
+            self.baud,
+        ))
     }
 
     /// Sends one request and waits for its result.

@@ -2,13 +2,18 @@
 //! and when the device disappears or the robot stops answering, reports it,
 //! retries with backoff, and on reconnecting learns which plan the robot holds.
 
+use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
-use hilare_protocol::link::host::{LinkEvent, RobotInfo};
-use hilare_protocol::{HostMsg, Waypoint};
+use hilare_protocol::link::host::{HostLink, HostLinkConfig, LinkEvent, RobotInfo};
+use hilare_protocol::link::upload::Uploader;
+use hilare_protocol::link::LinkStats;
+use hilare_protocol::{HostMsg, Waypoint, MAX_FRAME_LEN};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::{mpsc, oneshot, watch};
+use tokio_serial::SerialStream;
 
-use crate::link::{LinkError, LinkOptions, SerialLink, UploadReport};
+use crate::link::{fresh_nonce, open_port, read_error, LinkError, LinkOptions, UploadReport};
 use crate::reconnect::{wait_refusing, Backoff, Waited};
 
 /// What a robot does when its link to the daemon is lost.
@@ -253,6 +258,450 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long a plan upload may take.
 const UPLOAD_TIMEOUT: Duration = Duration::from_secs(600);
 
+/// Requests that must never wait behind an upload: they go out on the next frame.
+fn is_urgent(msg: &HostMsg) -> bool {
+    matches!(msg, HostMsg::Stop | HostMsg::Pause)
+}
+
+type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
+
+struct Pending {
+    reply: Reply<()>,
+    deadline_ms: u32,
+}
+
+struct ActiveUpload {
+    up: Uploader<Vec<Waypoint>>,
+    progress: watch::Sender<(usize, usize)>,
+    reply: Reply<UploadReport>,
+    started_ms: u32,
+    deadline_ms: u32,
+    before: LinkStats,
+    last_progress: usize,
+}
+
+struct Closing {
+    done: oneshot::Sender<()>,
+    stop: Option<oneshot::Receiver<Result<(), CommandError>>>,
+    deadline_ms: u32,
+}
+
+/// Whether `a` comes before `b` on the wrapping millisecond clock.
+fn before(a: u32, b: u32) -> bool {
+    (a.wrapping_sub(b) as i32) < 0
+}
+
+/// The session with one connected device, without I/O: fed bytes, commands
+/// and the time, it gives the frames to write and the events to report.
+///
+/// Requests, the upload and a shutdown are all plain state here, so nothing
+/// waits behind anything: a Stop is queued ahead of every request not yet
+/// written, the upload only ever has one frame ready at a time and leaves a
+/// slot of the window free, so the Stop is the next frame on the wire.
+pub struct SessionCore {
+    link: HostLink,
+    config: HostLinkConfig,
+    waiting: VecDeque<(HostMsg, Reply<()>)>,
+    pending: HashMap<u16, Pending>,
+    upload: Option<ActiveUpload>,
+    closing: Option<Closing>,
+    finished: bool,
+    events: VecDeque<SessionEvent>,
+}
+
+impl SessionCore {
+    /// A session that starts its handshake at `now_ms`.
+    pub fn new(config: HostLinkConfig, nonce: u32, now_ms: u32) -> Self {
+        Self {
+            link: HostLink::new(config, nonce, now_ms),
+            config,
+            waiting: VecDeque::new(),
+            pending: HashMap::new(),
+            upload: None,
+            closing: None,
+            finished: false,
+            events: VecDeque::new(),
+        }
+    }
+
+    /// The link's state machine.
+    pub fn link(&self) -> &HostLink {
+        &self.link
+    }
+
+    /// Whether the session has ended (after a shutdown).
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+
+    /// Whether an upload is in progress.
+    pub fn is_uploading(&self) -> bool {
+        self.upload.is_some()
+    }
+
+    /// Takes one command.
+    pub fn command(&mut self, now_ms: u32, cmd: SessionCommand) {
+        match cmd {
+            SessionCommand::Shutdown { done } => self.shutdown(now_ms, true, done),
+            _ if self.closing.is_some() => cmd.refuse(CommandError::NotConnected(
+                "the daemon is shutting down".into(),
+            )),
+            _ if !self.link.is_up() => cmd.refuse(CommandError::NotConnected(
+                "the robot is not connected yet".into(),
+            )),
+            SessionCommand::Request { msg, reply } => {
+                if is_urgent(&msg) {
+                    self.abandon_upload(&msg);
+                    // Behind other urgent requests only: a stop then a pause keep their order.
+                    let at = self
+                        .waiting
+                        .iter()
+                        .position(|(m, _)| !is_urgent(m))
+                        .unwrap_or(self.waiting.len());
+                    self.waiting.insert(at, (msg, reply));
+                } else {
+                    self.waiting.push_back((msg, reply));
+                }
+            }
+            SessionCommand::Upload {
+                waypoints,
+                plan_id,
+                start,
+                progress,
+                reply,
+            } => {
+                if self.upload.is_some() {
+                    let _ = reply.send(Err(CommandError::Refused(
+                        "a plan is already being uploaded to this robot; wait for it to finish"
+                            .into(),
+                    )));
+                    return;
+                }
+                self.upload = Some(ActiveUpload {
+                    up: Uploader::new(waypoints, plan_id, start),
+                    progress,
+                    reply,
+                    started_ms: now_ms,
+                    deadline_ms: now_ms.wrapping_add(UPLOAD_TIMEOUT.as_millis() as u32),
+                    before: self.link.stats(),
+                    last_progress: usize::MAX,
+                });
+                self.poll_upload(now_ms, 0);
+            }
+        }
+    }
+
+    /// Ends the session: stops the robot first if `stop` and the link is up,
+    /// and tells `done` once that is over (or has failed, at most a second later).
+    pub fn shutdown(&mut self, now_ms: u32, stop: bool, done: oneshot::Sender<()>) {
+        if self.closing.is_some() {
+            let _ = done.send(());
+            return;
+        }
+        self.abandon_upload(&HostMsg::Stop);
+        for (_, reply) in self.waiting.drain(..) {
+            let _ = reply.send(Err(CommandError::NotConnected(
+                "the daemon is shutting down".into(),
+            )));
+        }
+        let stop = if stop && self.link.is_up() {
+            let (tx, rx) = oneshot::channel();
+            self.waiting.push_back((HostMsg::Stop, tx));
+            Some(rx)
+        } else {
+            None
+        };
+        self.closing = Some(Closing {
+            done,
+            stop,
+            deadline_ms: now_ms.wrapping_add(SHUTDOWN_STOP_TIMEOUT.as_millis() as u32),
+        });
+        self.check_closing(now_ms);
+    }
+
+    fn check_closing(&mut self, now_ms: u32) {
+        let Some(c) = self.closing.as_mut() else {
+            return;
+        };
+        let over = match c.stop.as_mut() {
+            None => true,
+            Some(rx) => !matches!(rx.try_recv(), Err(oneshot::error::TryRecvError::Empty)),
+        };
+        if over || !before(now_ms, c.deadline_ms) {
+            if let Some(c) = self.closing.take() {
+                let _ = c.done.send(());
+            }
+            self.finished = true;
+        }
+    }
+
+    /// A stop or pause ends an upload that has not yet handed over its commit,
+    /// so a plan with `start` cannot begin driving after the stop.
+    fn abandon_upload(&mut self, why: &HostMsg) {
+        if self.upload.as_ref().is_some_and(|u| !u.up.commit_queued()) {
+            if let Some(u) = self.upload.take() {
+                let _ = u.reply.send(Err(CommandError::Refused(format!(
+                    "upload abandoned: {} was requested; the robot keeps its previous plan",
+                    if *why == HostMsg::Pause {
+                        "a pause"
+                    } else {
+                        "a stop"
+                    }
+                ))));
+            }
+        }
+    }
+
+    /// Feeds bytes read from the device.
+    pub fn push_bytes(&mut self, now_ms: u32, bytes: &[u8]) {
+        self.link.push_bytes(now_ms, bytes);
+        self.process_events(now_ms);
+    }
+
+    fn window(&self) -> u16 {
+        let robot = self.link.robot().map(|r| r.window).unwrap_or(1);
+        robot.min(self.config.window_limit).max(1) as u16
+    }
+
+    /// The next frame to write, if one is due now.
+    pub fn poll_transmit(&mut self, now_ms: u32, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
+        self.expire(now_ms);
+        while self.link.can_send() {
+            let Some((msg, reply)) = self.waiting.pop_front() else {
+                break;
+            };
+            match self.link.send(msg) {
+                Ok(seq) => {
+                    let deadline_ms = now_ms.wrapping_add(REQUEST_TIMEOUT.as_millis() as u32);
+                    self.pending.insert(seq, Pending { reply, deadline_ms });
+                }
+                Err(e) => {
+                    let _ = reply.send(Err(CommandError::NotConnected(format!(
+                        "the request could not be sent: {e:?}"
+                    ))));
+                }
+            }
+        }
+        // One upload frame at a time, only when it can be written at once,
+        // and never the window's last slot: whatever comes next is not stuck behind it.
+        let window = self.window();
+        let reserve = u16::from(window > 1);
+        let feed = self.waiting.is_empty()
+            && !self.link.has_unsent()
+            && !self.link.paced_out(now_ms)
+            && self.link.in_flight() + reserve < window;
+        self.poll_upload(now_ms, usize::from(feed));
+        let n = self.link.poll_transmit(now_ms, out);
+        self.process_events(now_ms);
+        n
+    }
+
+    fn poll_upload(&mut self, now_ms: u32, limit: usize) {
+        if let Some(u) = self.upload.as_mut() {
+            u.up.poll_at_most(&mut self.link, limit);
+        }
+        self.check_upload(now_ms);
+    }
+
+    fn check_upload(&mut self, now_ms: u32) {
+        let Some(u) = self.upload.as_mut() else {
+            return;
+        };
+        if u.up.waypoints_acked() != u.last_progress {
+            u.last_progress = u.up.waypoints_acked();
+            let _ = u.progress.send((u.last_progress, u.up.waypoints_total()));
+        }
+        let result = match u.up.result() {
+            Some(r) => r,
+            None if !before(now_ms, u.deadline_ms) => {
+                if let Some(u) = self.upload.take() {
+                    let _ = u
+                        .reply
+                        .send(Err(CommandError::from(LinkError::Timeout(UPLOAD_TIMEOUT))));
+                }
+                return;
+            }
+            None => return,
+        };
+        let Some(u) = self.upload.take() else {
+            return;
+        };
+        let r = match result {
+            Ok(outcome) => {
+                let total = u.up.waypoints_total();
+                let _ = u.progress.send((total, total));
+                Ok(UploadReport::new(
+                    outcome,
+                    total,
+                    u.before,
+                    self.link.stats(),
+                    now_ms.wrapping_sub(u.started_ms) as f64 / 1000.0,
+                    self.config.baud,
+                ))
+            }
+            Err(e) => Err(CommandError::from(LinkError::Upload(e))),
+        };
+        let _ = u.reply.send(r);
+    }
+
+    fn expire(&mut self, now_ms: u32) {
+        let late: Vec<u16> = self
+            .pending
+            .iter()
+            .filter(|(_, p)| !before(now_ms, p.deadline_ms))
+            .map(|(&seq, _)| seq)
+            .collect();
+        for seq in late {
+            if let Some(p) = self.pending.remove(&seq) {
+                let _ = p
+                    .reply
+                    .send(Err(CommandError::from(LinkError::Timeout(REQUEST_TIMEOUT))));
+            }
+        }
+        self.check_upload(now_ms);
+        self.check_closing(now_ms);
+    }
+
+    fn process_events(&mut self, now_ms: u32) {
+        while let Some(ev) = self.link.poll_event() {
+            if let Some(u) = self.upload.as_mut() {
+                u.up.on_event(&ev, &mut self.link);
+            }
+            match ev {
+                LinkEvent::Done { seq } => {
+                    if let Some(p) = self.pending.remove(&seq) {
+                        let _ = p.reply.send(Ok(()));
+                    }
+                }
+                LinkEvent::Refused { seq, error } => {
+                    if let Some(p) = self.pending.remove(&seq) {
+                        let _ = p
+                            .reply
+                            .send(Err(CommandError::from(LinkError::Refused(error))));
+                    }
+                }
+                LinkEvent::Down(reason) => {
+                    self.fail_requests(CommandError::from(LinkError::Down(reason)));
+                }
+                _ => {}
+            }
+            self.events.push_back(SessionEvent::Link(ev));
+        }
+        self.check_upload(now_ms);
+        self.check_closing(now_ms);
+    }
+
+    fn fail_requests(&mut self, error: CommandError) {
+        for (_, p) in self.pending.drain() {
+            let _ = p.reply.send(Err(error.clone()));
+        }
+        for (_, reply) in self.waiting.drain(..) {
+            let _ = reply.send(Err(error.clone()));
+        }
+    }
+
+    /// The device is gone: every request and the upload fail with `error`.
+    pub fn close(&mut self, error: CommandError) {
+        self.fail_requests(error.clone());
+        if let Some(u) = self.upload.take() {
+            let _ = u.reply.send(Err(error));
+        }
+        if let Some(c) = self.closing.take() {
+            let _ = c.done.send(());
+            self.finished = true;
+        }
+    }
+
+    /// The latest time to call [`Self::poll_transmit`] again, absent new bytes or commands.
+    pub fn poll_timeout(&self, now_ms: u32) -> u32 {
+        let mut at = self.link.poll_timeout(now_ms);
+        let mut consider = |t: u32| {
+            if before(t, at) {
+                at = t;
+            }
+        };
+        for p in self.pending.values() {
+            consider(p.deadline_ms);
+        }
+        if let Some(u) = &self.upload {
+            consider(u.deadline_ms);
+            if u.up.result().is_none() {
+                consider(self.link.unpaced_at_ms());
+            }
+        }
+        if !self.waiting.is_empty() {
+            consider(self.link.unpaced_at_ms());
+        }
+        if let Some(c) = &self.closing {
+            consider(c.deadline_ms);
+        }
+        if before(now_ms, at) {
+            at
+        } else {
+            now_ms.wrapping_add(1)
+        }
+    }
+
+    /// The next event to report.
+    pub fn poll_event(&mut self) -> Option<SessionEvent> {
+        self.events.pop_front()
+    }
+}
+
+/// Events on their way to the session's consumer. Only telemetry is ever
+/// shed; anything else waits here when the channel is full.
+struct Outbox {
+    tx: mpsc::Sender<SessionEvent>,
+    backlog: VecDeque<SessionEvent>,
+}
+
+impl Outbox {
+    fn push(&mut self, ev: SessionEvent) {
+        let shed = matches!(ev, SessionEvent::Link(LinkEvent::Telemetry(_)));
+        if !self.backlog.is_empty() {
+            if !shed {
+                self.backlog.push_back(ev);
+            }
+            return;
+        }
+        if let Err(mpsc::error::TrySendError::Full(ev)) = self.tx.try_send(ev) {
+            if !shed {
+                self.backlog.push_back(ev);
+            }
+        }
+    }
+
+    /// Hands on what waited, in order, as far as there is room.
+    fn flush(&mut self) {
+        while let Some(ev) = self.backlog.pop_front() {
+            if let Err(mpsc::error::TrySendError::Full(ev)) = self.tx.try_send(ev) {
+                self.backlog.push_front(ev);
+                return;
+            }
+        }
+    }
+
+    /// Waits until the consumer has room, when something waits for it.
+    async fn room(&self) {
+        if self.backlog.is_empty() {
+            std::future::pending::<()>().await;
+        }
+        let _ = self.tx.reserve().await;
+    }
+
+    async fn send(&mut self, ev: SessionEvent) {
+        self.flush();
+        if self.backlog.is_empty() {
+            let _ = self.tx.send(ev).await;
+        } else {
+            self.backlog.push_back(ev);
+        }
+    }
+}
+
+/// How long a shutdown waits for the robot to confirm its stop.
+const SHUTDOWN_STOP_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// Runs a session until the command channel closes or it is told to shut down.
 pub async fn run(
     cfg: SessionConfig,
@@ -260,198 +709,114 @@ pub async fn run(
     events: mpsc::Sender<SessionEvent>,
 ) {
     let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
+    let mut out = Outbox {
+        tx: events,
+        backlog: VecDeque::new(),
+    };
     loop {
-        let mut link = match SerialLink::open(&cfg.device, cfg.link) {
-            Ok(l) => l,
+        let error = match open_port(&cfg.device, cfg.link.baud) {
+            Ok(port) => match drive(port, &cfg, &mut commands, &mut out, &mut backoff).await {
+                None => return,
+                Some(e) => {
+                    let _ = out
+                        .send(SessionEvent::DeviceLost {
+                            error: e.to_string(),
+                            retry_in: backoff.peek(),
+                        })
+                        .await;
+                    e
+                }
+            },
             Err(e) => {
-                let _ = events
+                let _ = out
                     .send(SessionEvent::DeviceUnavailable {
                         error: e.to_string(),
                         retry_in: backoff.peek(),
                     })
                     .await;
-                match wait_refusing(&mut commands, backoff.next_delay()).await {
-                    Waited::Elapsed => continue,
-                    Waited::Shutdown(done) => {
-                        let _ = done.send(());
-                        return;
-                    }
-                    Waited::Closed => return,
-                }
+                e
             }
         };
-        let (ltx, mut lrx) = mpsc::channel(1024);
-        link.set_event_sink(ltx);
-        let outcome = serve(
-            &mut link,
-            &mut commands,
-            &mut lrx,
-            &events,
-            &mut backoff,
-            &cfg,
-        )
-        .await;
-        match outcome {
-            Served::CommandsClosed => return,
-            Served::DeviceError(e) => {
-                while let Ok(ev) = lrx.try_recv() {
-                    let _ = events.send(SessionEvent::Link(ev)).await;
-                }
-                let _ = events
-                    .send(SessionEvent::DeviceLost {
-                        error: e.to_string(),
-                        retry_in: backoff.peek(),
-                    })
-                    .await;
-                drop(link);
-                match wait_refusing(&mut commands, backoff.next_delay()).await {
-                    Waited::Elapsed => {}
-                    Waited::Shutdown(done) => {
-                        let _ = done.send(());
-                        return;
-                    }
-                    Waited::Closed => return,
-                }
+        tracing::debug!(device = %cfg.device, "{error}");
+        match wait_refusing(&mut commands, backoff.next_delay()).await {
+            Waited::Elapsed => {}
+            Waited::Shutdown(done) => {
+                let _ = done.send(());
+                return;
             }
+            Waited::Closed => return,
         }
     }
 }
 
-enum Served {
-    CommandsClosed,
-    DeviceError(LinkError),
-}
-
-async fn serve(
-    link: &mut SerialLink,
-    commands: &mut mpsc::Receiver<SessionCommand>,
-    lrx: &mut mpsc::Receiver<LinkEvent>,
-    events: &mpsc::Sender<SessionEvent>,
-    backoff: &mut Backoff,
+/// Serves one open device; `None` when the session is over, else why the device failed.
+async fn drive(
+    mut port: SerialStream,
     cfg: &SessionConfig,
-) -> Served {
-    loop {
-        let deadline = Instant::now() + Duration::from_millis(50);
-        if let Err(e) = link.pump(deadline).await {
-            return Served::DeviceError(e);
+    commands: &mut mpsc::Receiver<SessionCommand>,
+    out: &mut Outbox,
+    backoff: &mut Backoff,
+) -> Option<LinkError> {
+    let epoch = Instant::now();
+    let now = || epoch.elapsed().as_millis() as u32;
+    let mut core = SessionCore::new(cfg.link.host_config(), fresh_nonce(), now());
+    let mut frame = [0u8; MAX_FRAME_LEN];
+    let mut buf = vec![0u8; 1024];
+    let mut commands_open = true;
+    let stop_on_shutdown = cfg.on_shutdown == ShutdownPolicy::Stop;
+    let failed = loop {
+        let t = now();
+        let mut write_error = None;
+        while let Some(n) = core.poll_transmit(t, &mut frame) {
+            if let Err(e) = port.write_all(&frame[..n]).await {
+                write_error = Some(e);
+                break;
+            }
         }
-        link.take_events();
-        while let Ok(ev) = lrx.try_recv() {
-            if matches!(ev, LinkEvent::Up(_)) {
+        if let Some(e) = write_error {
+            break read_error(e);
+        }
+        while let Some(ev) = core.poll_event() {
+            if matches!(ev, SessionEvent::Link(LinkEvent::Up(_))) {
                 backoff.reset();
             }
-            // A full channel means nobody is reading: drop rather than stall the link.
-            let _ = events.try_send(SessionEvent::Link(ev));
+            out.push(ev);
         }
-        match commands.try_recv() {
-            Ok(SessionCommand::Shutdown { done }) => {
-                if cfg.on_shutdown == ShutdownPolicy::Stop && link.link().is_up() {
-                    let _ = link.request(HostMsg::Stop, Duration::from_secs(1)).await;
-                }
-                let _ = done.send(());
-                return Served::CommandsClosed;
-            }
-            Ok(cmd) => {
-                if let Err(e) = run_command(link, cmd, lrx, events).await {
-                    return Served::DeviceError(e);
-                }
-            }
-            Err(mpsc::error::TryRecvError::Empty) => {}
-            Err(mpsc::error::TryRecvError::Disconnected) => return Served::CommandsClosed,
+        if core.is_finished() {
+            return None;
         }
-    }
-}
-
-/// Runs one command; an error is returned only when the device itself failed.
-async fn run_command(
-    link: &mut SerialLink,
-    cmd: SessionCommand,
-    lrx: &mut mpsc::Receiver<LinkEvent>,
-    events: &mpsc::Sender<SessionEvent>,
-) -> Result<(), LinkError> {
-    if !link.link().is_up() {
-        cmd.refuse(CommandError::NotConnected(
-            "the robot is not connected yet".into(),
-        ));
-        return Ok(());
-    }
-    // Events keep flowing to the consumer while the command runs: the link's
-    // sink fills `lrx`, drained here between pumps by a forwarding task.
-    let forward = async {
-        loop {
-            match lrx.recv().await {
-                Some(ev) => {
-                    let _ = events.try_send(SessionEvent::Link(ev));
+        let wake =
+            Instant::now() + Duration::from_millis(core.poll_timeout(t).wrapping_sub(t) as u64);
+        tokio::select! {
+            // Commands first: a stop must not wait behind bytes or timers.
+            biased;
+            c = commands.recv(), if commands_open => match c {
+                Some(SessionCommand::Shutdown { done }) => core.shutdown(now(), stop_on_shutdown, done),
+                Some(c) => core.command(now(), c),
+                None => {
+                    // Nobody can command the robot any more: as a shutdown.
+                    commands_open = false;
+                    let (done, _) = oneshot::channel();
+                    core.shutdown(now(), stop_on_shutdown, done);
                 }
-                None => std::future::pending::<()>().await,
-            }
+            },
+            r = port.read(&mut buf) => match r {
+                Ok(0) => break LinkError::DeviceClosed,
+                Ok(n) => core.push_bytes(now(), &buf[..n]),
+                Err(e) => break read_error(e),
+            },
+            _ = out.room() => out.flush(),
+            _ = tokio::time::sleep_until(wake.into()) => {}
         }
     };
-    match cmd {
-        SessionCommand::Upload {
-            waypoints,
-            plan_id,
-            start,
-            progress,
-            reply,
-        } => {
-            let work = link.upload(&waypoints, plan_id, start, UPLOAD_TIMEOUT, |a, t| {
-                let _ = progress.send((a, t));
-            });
-            let r = while_forwarding(work, forward).await;
-            link.take_events();
-            device_error_or(r, |r| {
-                let _ = reply.send(r.map_err(CommandError::from));
-            })
-        }
-        SessionCommand::Request { msg, reply } => {
-            let r = while_forwarding(link.request(msg, REQUEST_TIMEOUT), forward).await;
-            link.take_events();
-            device_error_or(r, |r| {
-                let _ = reply.send(r.map_err(CommandError::from));
-            })
-        }
-        SessionCommand::Shutdown { done } => {
-            let _ = done.send(());
-            Ok(())
-        }
+    core.close(CommandError::from(LinkError::DeviceClosed));
+    while let Some(ev) = core.poll_event() {
+        out.push(ev);
     }
-}
-
-/// Runs `work` while `forward` (which never ends) passes events on.
-async fn while_forwarding<T>(
-    work: impl std::future::Future<Output = T>,
-    forward: impl std::future::Future<Output = ()>,
-) -> T {
-    tokio::pin!(work, forward);
-    loop {
-        tokio::select! {
-            r = &mut work => return r,
-            _ = &mut forward => {}
-        }
+    if core.is_finished() {
+        return None;
     }
-}
-
-/// Hands a command's result to its caller; passes device failures up as well.
-fn device_error_or<T>(
-    r: Result<T, LinkError>,
-    reply: impl FnOnce(Result<T, LinkError>),
-) -> Result<(), LinkError> {
-    match r {
-        Err(LinkError::DeviceClosed) => {
-            reply(Err(LinkError::DeviceClosed));
-            Err(LinkError::DeviceClosed)
-        }
-        Err(LinkError::Io(e)) => {
-            let msg = e.to_string();
-            reply(Err(LinkError::Io(std::io::Error::other(msg))));
-            Err(LinkError::Io(e))
-        }
-        other => {
-            reply(other);
-            Ok(())
-        }
-    }
+    Some(failed)
 }
 
 /// The plan the robot reported in an `Up` event.

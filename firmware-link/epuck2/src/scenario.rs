@@ -201,7 +201,7 @@ pub fn run(
 ) -> ScenarioReport {
     let mut wire = Wire::new(queues, drop_every);
     let mut report = ScenarioReport::default();
-    let mut up: Option<Uploader<'_>> = None;
+    let mut up: Option<Uploader<&[Waypoint]>> = None;
     let mut upload_start_ms = 0;
     let mut run_left_ms = run_ms;
     // Bounded: the script never runs more than a few minutes of board time.

@@ -117,7 +117,7 @@ impl LinkHarness {
         plan_id: u32,
         start: bool,
         max_ms: u32,
-        mut during: impl FnMut(&mut Self, &Uploader<'_>),
+        mut during: impl FnMut(&mut Self, &Uploader<&[Waypoint]>),
     ) -> UploadRun {
         let before = self.host.stats();
         let t0 = self.now_ms;

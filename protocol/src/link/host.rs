@@ -294,6 +294,11 @@ impl HostLink {
         self.state == LinkState::Up && self.tx.can_queue()
     }
 
+    /// Whether some queued request has not been written even once yet.
+    pub fn has_unsent(&self) -> bool {
+        self.tx.has_unsent()
+    }
+
     /// Whether request `seq` has been acknowledged by the link.
     pub fn is_acked(&self, seq: u16) -> bool {
         self.tx.is_acked(seq)
@@ -411,11 +416,23 @@ impl HostLink {
         }
     }
 
-    fn paced_out(&self, now_ms: u32) -> bool {
-        // Keep at most about two frames queued in the OS ahead of the wire, so
-        // round-trip samples measure the link, not our own backlog.
-        self.cfg.baud > 0
-            && self.wire_free_us > now_ms as u64 * 1000 + self.frame_time_us(MAX_FRAME_LEN)
+    /// Whether the wire is busy enough that nothing more should be written now.
+    pub fn paced_out(&self, now_ms: u32) -> bool {
+        // Keep at most half a frame's time queued in the OS ahead of the frame
+        // on the wire: round-trip samples then measure the link, not our own
+        // backlog, and a stop written now is on the wire within one frame time.
+        self.cfg.baud > 0 && self.wire_free_us > now_ms as u64 * 1000 + self.pacing_lead_us()
+    }
+
+    /// When [`Self::paced_out`] stops holding writes back, absent new frames.
+    pub fn unpaced_at_ms(&self) -> u32 {
+        self.wire_free_us
+            .saturating_sub(self.pacing_lead_us())
+            .div_ceil(1000) as u32
+    }
+
+    fn pacing_lead_us(&self) -> u64 {
+        self.frame_time_us(MAX_FRAME_LEN) / 2
     }
 
     fn frame_time_us(&self, bytes: usize) -> u64 {
@@ -482,7 +499,7 @@ impl HostLink {
                 consider(self.last_rx_ms.wrapping_add(self.cfg.link_timeout_ms));
                 consider(self.last_tx_ms.wrapping_add(self.cfg.heartbeat_ms));
                 if self.ack_due || self.tx.has_unsent() {
-                    let lead = self.frame_time_us(MAX_FRAME_LEN);
+                    let lead = self.pacing_lead_us();
                     consider(self.wire_free_us.saturating_sub(lead).div_ceil(1000) as u32);
                 }
             }

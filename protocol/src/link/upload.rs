@@ -66,9 +66,9 @@ enum Phase {
     Finished,
 }
 
-/// One plan upload in progress.
-pub struct Uploader<'a> {
-    waypoints: &'a [Waypoint],
+/// One plan upload in progress, over waypoints it borrows or owns.
+pub struct Uploader<W: AsRef<[Waypoint]>> {
+    waypoints: W,
     info: PlanInfo,
     start: bool,
     phase: Phase,
@@ -84,17 +84,20 @@ pub struct Uploader<'a> {
     result: Option<Result<UploadOutcome, UploadError>>,
 }
 
-impl<'a> Uploader<'a> {
+impl<W: AsRef<[Waypoint]>> Uploader<W> {
     /// Prepares an upload of `waypoints` as plan `plan_id`; `start` runs it once committed.
-    pub fn new(waypoints: &'a [Waypoint], plan_id: u32, start: bool) -> Self {
-        let count = waypoints.len().min(u16::MAX as usize) as u16;
-        let chunks = waypoints.len().div_ceil(MAX_CHUNK_WAYPOINTS);
+    pub fn new(waypoints: W, plan_id: u32, start: bool) -> Self {
+        let all = waypoints.as_ref();
+        let count = all.len().min(u16::MAX as usize) as u16;
+        let chunks = all.len().div_ceil(MAX_CHUNK_WAYPOINTS);
+        let crc32 = plan_crc32(all);
+        let empty = all.is_empty();
         let mut up = Self {
             waypoints,
             info: PlanInfo {
                 plan_id,
                 count,
-                crc32: plan_crc32(waypoints),
+                crc32,
             },
             start,
             phase: Phase::Waiting,
@@ -108,7 +111,7 @@ impl<'a> Uploader<'a> {
             waypoints_acked: 0,
             result: None,
         };
-        if waypoints.is_empty() {
+        if empty {
             up.finish(Err(UploadError::Empty));
         }
         up
@@ -126,7 +129,13 @@ impl<'a> Uploader<'a> {
 
     /// Waypoints in the plan.
     pub fn waypoints_total(&self) -> usize {
-        self.waypoints.len()
+        self.waypoints.as_ref().len()
+    }
+
+    /// Whether the commit has been handed to the link, so the plan may still
+    /// become the robot's even if the upload is abandoned now.
+    pub fn commit_queued(&self) -> bool {
+        self.commit_seq.is_some() || self.start_seq.is_some()
     }
 
     /// The result, once finished.
@@ -143,20 +152,27 @@ impl<'a> Uploader<'a> {
 
     /// Queues what the window allows. Call after every batch of link events.
     pub fn poll(&mut self, link: &mut HostLink) {
+        self.poll_at_most(link, usize::MAX);
+    }
+
+    /// Queues at most `limit` more requests, so a caller can keep the link's
+    /// queue short and let an urgent request (a stop) go out next.
+    pub fn poll_at_most(&mut self, link: &mut HostLink, limit: usize) {
+        let mut queued = 0usize;
         if self.phase == Phase::Waiting {
             let Some(robot) = link.robot().filter(|_| link.is_up()) else {
                 return;
             };
-            if self.waypoints.len() > robot.plan_capacity as usize {
+            if self.waypoints.as_ref().len() > robot.plan_capacity as usize {
                 let capacity = robot.plan_capacity;
                 self.finish(Err(UploadError::TooLarge {
-                    count: self.waypoints.len(),
+                    count: self.waypoints.as_ref().len(),
                     capacity,
                 }));
                 return;
             }
             if robot.plan == Some(self.info) {
-                self.waypoints_acked = self.waypoints.len();
+                self.waypoints_acked = self.waypoints.as_ref().len();
                 if self.start {
                     self.phase = Phase::Starting;
                 } else {
@@ -179,7 +195,7 @@ impl<'a> Uploader<'a> {
             }
             return;
         }
-        while self.phase == Phase::Sending && link.can_send() {
+        while self.phase == Phase::Sending && link.can_send() && queued < limit {
             let item = self.next_item;
             let msg = if item == 0 {
                 HostMsg::PlanBegin {
@@ -188,8 +204,9 @@ impl<'a> Uploader<'a> {
                 }
             } else if item <= self.chunks {
                 let first = (item - 1) * MAX_CHUNK_WAYPOINTS;
-                let end = (first + MAX_CHUNK_WAYPOINTS).min(self.waypoints.len());
-                let Ok(waypoints) = heapless::Vec::from_slice(&self.waypoints[first..end]) else {
+                let end = (first + MAX_CHUNK_WAYPOINTS).min(self.waypoints.as_ref().len());
+                let Ok(waypoints) = heapless::Vec::from_slice(&self.waypoints.as_ref()[first..end])
+                else {
                     return;
                 };
                 HostMsg::PlanChunk {
@@ -208,11 +225,12 @@ impl<'a> Uploader<'a> {
             let Ok(seq) = link.send(msg) else {
                 return;
             };
+            queued += 1;
             self.last_seq = Some(seq);
             if item == 0 {
                 self.first_seq = Some(seq);
             } else if item <= self.chunks {
-                let n = ((item - 1) * MAX_CHUNK_WAYPOINTS..self.waypoints.len())
+                let n = ((item - 1) * MAX_CHUNK_WAYPOINTS..self.waypoints.as_ref().len())
                     .take(MAX_CHUNK_WAYPOINTS)
                     .count();
                 let _ = self.in_flight.push_back((seq, n as u16));
@@ -251,7 +269,7 @@ impl<'a> Uploader<'a> {
                 self.finish(Err(UploadError::Refused(error)));
             }
             LinkEvent::Done { seq } if Some(seq) == self.commit_seq => {
-                self.waypoints_acked = self.waypoints.len();
+                self.waypoints_acked = self.waypoints.as_ref().len();
                 link.note_plan(Some(self.info));
                 self.finish(Ok(UploadOutcome::Committed(self.info)));
             }
