@@ -164,3 +164,48 @@ async fn the_measured_geometry_is_sent_to_the_robot() {
     );
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_that_stops_stops_its_robot_unless_told_to_leave_it_running() {
+    let c = reqwest::Client::new();
+    for (on_shutdown, expected) in [("stop", "stopped"), ("continue", "running")] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let dev = dir.path().join("epuck");
+        let cfg = dir.path().join("h.toml");
+        // Link loss would stop the robot too; here only the shutdown may.
+        std::fs::write(
+            &cfg,
+            format!(
+                "[[robots]]\nid = \"r\"\ndevice = {:?}\non_shutdown = {on_shutdown:?}\non_link_loss = \"continue\"\n",
+                dev.display().to_string()
+            ),
+        )
+        .expect("config");
+        let args = ["--config".into(), cfg.display().to_string()];
+        let logs = dir.path().join("logs");
+        let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+        let (daemon, base) = serve_with(&args, &logs).await;
+        robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+        let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+        let r = c
+            .put(format!("{base}/api/v1/robots/r/plan"))
+            .json(&plan)
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(r.status(), 202);
+        robot_until(&c, &base, "the run", |v| {
+            v["telemetry"]["state"] == "running"
+        })
+        .await;
+        assert!(stop(daemon, Signal::SIGINT).await.success());
+        // Another daemon looks at the robot: what did the first leave behind?
+        let (daemon, base) = serve_with(&args, &logs).await;
+        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+        assert_eq!(
+            v["telemetry"]["state"], expected,
+            "on_shutdown = {on_shutdown}: {v}"
+        );
+        stop(daemon, Signal::SIGKILL).await;
+    }
+}

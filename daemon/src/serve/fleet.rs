@@ -9,7 +9,7 @@ use std::time::Duration;
 use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
 use hilare_protocol::link::host::{LinkEvent, RobotInfo};
 use hilare_protocol::{
-    ControllerParams, Event, HostMsg, PlanInfo, Pose, RunState, Telemetry, Waypoint,
+    ControllerParams, Event, Fault, HostMsg, PlanInfo, Pose, RunState, Telemetry, Waypoint,
 };
 use serde::Serialize;
 use tokio::sync::{broadcast, oneshot, watch};
@@ -19,7 +19,9 @@ use super::config::{RobotConfig, RobotKind};
 use super::mcap_log::{now_ns, Level, LogItem, LogSender};
 use super::plan_cache::PlanCache;
 use crate::emulate::{Emulator, EmulatorConfig, Pty};
-use crate::session::{CommandError, Session, SessionCommand, SessionConfig, SessionEvent};
+use crate::session::{
+    CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
+};
 
 /// State of the link as the API reports it.
 #[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
@@ -161,7 +163,7 @@ pub struct RunView {
     pub duration_s: f64,
     /// Whether it ended at the final waypoint.
     pub reached_final_waypoint: bool,
-    /// How it ended (`completed`, `stopped`, `faulted`), if it has.
+    /// How it ended (`completed`, `stopped`, `faulted`, `link_lost`), if it has.
     pub end_state: Option<String>,
     /// MCAP file its telemetry is in.
     pub log_file: String,
@@ -249,6 +251,8 @@ pub struct RobotState {
     next_run: u32,
     params: ControllerParams,
     pose_set: bool,
+    /// The active run was ended by a link loss: the next running sample starts a new one.
+    run_ended_by_link_loss: bool,
 }
 
 /// A stream event with its place in the robot's stream, the SSE `id`.
@@ -370,6 +374,7 @@ impl Robot {
                 next_run: 1,
                 params: config.params,
                 pose_set: false,
+                run_ended_by_link_loss: false,
             }),
             config,
             stream,
@@ -450,6 +455,7 @@ impl Robot {
                         s.link_error = Some(format!("{error}; retrying in {retry_in:?}"));
                         changed
                     };
+                    self.on_link_loss();
                     if changed {
                         tracing::warn!(robot = %self.config.id, "{error}");
                         self.event_line(Level::Warning, format!("link down: {error}"));
@@ -468,6 +474,7 @@ impl Robot {
                     }
                     tracing::warn!(robot = %self.config.id, "link down: {reason}");
                     self.event_line(Level::Warning, format!("link down: {reason}"));
+                    self.on_link_loss();
                     self.publish(StreamEvent::Link {
                         state: LinkStateView::Connecting,
                         error: Some(reason.to_string()),
@@ -491,6 +498,9 @@ impl Robot {
                     let msg = match e {
                         Event::WaypointReached { index } => format!("waypoint {index} reached"),
                         Event::PlanCompleted { plan_id } => format!("plan {plan_id} completed"),
+                        Event::Fault(Fault::LinkLost) => {
+                            "the robot stopped its run: it lost its link to the daemon".into()
+                        }
                         Event::Fault(f) => format!("fault: {f:?}"),
                     };
                     let level = if matches!(e, Event::Fault(_)) {
@@ -502,6 +512,35 @@ impl Robot {
                 }
                 SessionEvent::Link(_) => {}
             }
+        }
+    }
+
+    /// With `on_link_loss = "stop"` the robot ends its run when the link goes
+    /// (hilare's firmware by itself, a stock robot's driver for it), so the
+    /// run is recorded as ended by the link loss, at its last sample.
+    fn on_link_loss(&self) {
+        if self.config.on_link_loss != LinkLossPolicy::Stop {
+            return;
+        }
+        let ended = {
+            let mut s = self.lock();
+            s.active.take().map(|mut run| {
+                run.view.active = false;
+                run.view.end_state = Some("link_lost".into());
+                s.runs.push(run.view.clone());
+                s.run_ended_by_link_loss = true;
+                run.view
+            })
+        };
+        if let Some(run) = ended {
+            self.event_line(
+                Level::Warning,
+                format!(
+                    "run {} ended by the link loss after {:.1} s",
+                    run.run_id, run.duration_s
+                ),
+            );
+            self.publish(StreamEvent::Run(run));
         }
     }
 
@@ -662,7 +701,8 @@ impl Robot {
                 }
             }
             let running = t.state == RunState::Running;
-            let was_active = matches!(prev, Some(RunState::Running) | Some(RunState::Paused));
+            let was_active = matches!(prev, Some(RunState::Running) | Some(RunState::Paused))
+                && !std::mem::take(&mut s.run_ended_by_link_loss);
             if running && !was_active && s.active.is_none() {
                 if let Some((plan_id, plan_waypoints)) = s
                     .plan
