@@ -401,3 +401,79 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
     std::fs::create_dir_all(&d)?;
     Ok(d)
 }
+
+/// Stop latency while a large plan uploads.
+#[derive(Debug, Clone, Serialize)]
+pub struct StopBench {
+    /// One-way latency.
+    pub latency_ms: u32,
+    /// Frame loss each way.
+    pub loss: f64,
+    /// Stops measured.
+    pub runs: u32,
+    /// Time a 128-byte frame takes on the wire.
+    pub frame_time_ms: f64,
+    /// Median time from the call to the Stop's last byte reaching the robot.
+    pub p50_ms: f64,
+    /// Worst such time.
+    pub max_ms: f64,
+    /// Worst time from the call until the robot's run state read stopped.
+    pub max_stopped_ms: f64,
+}
+
+/// Starts the rectangle, then a 4096-waypoint upload, and sends Stop at a
+/// different point of the upload in each run, through the daemon's own session
+/// logic and the emulated robot in virtual time (115200 baud radios).
+pub fn stop_under_upload(latency_ms: u32, loss: f64, runs: u32) -> anyhow::Result<StopBench> {
+    use crate::session_sim::SessionHarness;
+    use hilare_firmware_link::sim::radio::RadioConfig;
+    use hilare_protocol::{HostMsg, RunState};
+
+    let radio = RadioConfig {
+        latency_ms,
+        loss,
+        ..RadioConfig::default()
+    };
+    let (_, rectangle) = paper_rectangle();
+    let big: Vec<Waypoint> = (0..4096)
+        .map(|i| Waypoint::new(200.0 + (i % 64) as f32 * 5.0, 200.0 + (i / 64) as f32 * 5.0))
+        .collect();
+    let mut arrived = Vec::new();
+    let mut stopped_ms = 0f64;
+    for seed in 1..=runs.max(1) as u64 {
+        let mut h = SessionHarness::new(radio, seed);
+        anyhow::ensure!(
+            h.run_until(5_000, |h| h.core.link().is_up()),
+            "no handshake"
+        );
+        h.upload_and_run(rectangle.clone());
+        let (_reply, progress) = h.upload(big.clone(), true);
+        // Spread the stops over the upload's first 90 %.
+        let at = (seed as usize * 3677) % 3686;
+        anyhow::ensure!(
+            h.run_until(60_000, |_| progress.borrow().0 >= at),
+            "the upload did not get to waypoint {at}"
+        );
+        let asked = h.now_ms;
+        let _stop = h.request(HostMsg::Stop);
+        anyhow::ensure!(
+            h.run_until(10_000, |h| h.robot.robot().state() == RunState::Stopped),
+            "the robot did not stop"
+        );
+        stopped_ms = stopped_ms.max((h.now_ms - asked) as f64);
+        if let Some(t) = h.arrived_after(asked, &HostMsg::Stop) {
+            arrived.push(t as f64);
+        }
+    }
+    anyhow::ensure!(!arrived.is_empty(), "no stop arrived");
+    arrived.sort_by(f64::total_cmp);
+    Ok(StopBench {
+        latency_ms,
+        loss,
+        runs: runs.max(1),
+        frame_time_ms: hilare_protocol::MAX_FRAME_LEN as f64 * 10.0 * 1000.0 / radio.baud as f64,
+        p50_ms: arrived[arrived.len() / 2],
+        max_ms: arrived[arrived.len() - 1],
+        max_stopped_ms: stopped_ms,
+    })
+}

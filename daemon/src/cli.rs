@@ -259,6 +259,21 @@ pub enum BenchCmd {
     },
     /// Plan upload time over wire time for the same bytes, in virtual time.
     Upload(BenchUploadCmd),
+    /// How long a Stop takes to reach the robot while a large plan uploads, in virtual time.
+    Stop {
+        /// One-way latency.
+        #[arg(long, default_value_t = 30)]
+        latency_ms: u32,
+        /// Probability that a frame is lost, each way.
+        #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
+        loss: f64,
+        /// Stops measured, each at another point of the upload (seeds 1 to N).
+        #[arg(long, default_value_t = 20)]
+        runs: u32,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// CPU of many emulated robots streaming into MCAP, and HTTP latency under load.
     Serve {
         /// Emulated robots.

@@ -12,6 +12,7 @@ pub mod reconnect;
 pub mod report;
 pub mod serve;
 pub mod session;
+pub mod session_sim;
 pub mod simulate;
 pub mod stock;
 pub mod svg;

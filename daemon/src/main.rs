@@ -186,6 +186,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 );
             }
         }
+        Command::Bench(BenchCmd::Stop {
+            latency_ms,
+            loss,
+            runs,
+            json,
+        }) => {
+            let b = bench::stop_under_upload(latency_ms, loss, runs)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "stop: 4096-waypoint upload at 115200 baud, {} ms latency, {:.1} % loss: Stop on the robot's wire {:.1} ms after the call at the median, {:.1} ms at worst (bound: one frame {:.1} ms + 10 ms + latency), robot stopped {:.1} ms after at worst; {} runs",
+                    b.latency_ms,
+                    b.loss * 100.0,
+                    b.p50_ms,
+                    b.max_ms,
+                    b.frame_time_ms,
+                    b.max_stopped_ms,
+                    b.runs
+                );
+            }
+        }
         Command::Bench(BenchCmd::Upload(cmd)) => {
             let windows: Vec<u8> = match cmd.window {
                 Some(w) => vec![w],

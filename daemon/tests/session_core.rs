@@ -1,137 +1,12 @@
 //! The session's sans-IO core against the emulated robot, in virtual time:
 //! a Stop never waits behind an upload, and a shutdown stops the robot.
 
-use hilare_daemon::link::LinkOptions;
-use hilare_daemon::session::{CommandError, SessionCommand, SessionCore, SessionEvent};
-use hilare_firmware_link::sim::radio::{Radio, RadioConfig};
-use hilare_firmware_link::sim::{SimConfig, SimRobot};
+use hilare_daemon::session::{CommandError, SessionEvent};
+use hilare_daemon::session_sim::SessionHarness;
+use hilare_firmware_link::sim::radio::RadioConfig;
 use hilare_protocol::link::host::LinkEvent;
-use hilare_protocol::{FrameDecoder, HostMsg, HostPacket, Pose, RunState, Waypoint, MAX_FRAME_LEN};
-use tokio::sync::{oneshot, watch};
-
-/// Where an upload's result arrives.
-type UploadReply = oneshot::Receiver<Result<hilare_daemon::link::UploadReport, CommandError>>;
-
-/// The session core, an emulated robot and a radio each way, stepped 1 ms at a time.
-struct Bench {
-    core: SessionCore,
-    robot: SimRobot,
-    uplink: Radio,
-    downlink: Radio,
-    now_ms: u32,
-    /// Decodes what reaches the robot, to see when each request arrives.
-    sniffer: FrameDecoder,
-    /// (arrival ms, message) of every host frame the robot received.
-    arrivals: Vec<(u32, HostMsg)>,
-    events: Vec<SessionEvent>,
-}
-
-impl Bench {
-    fn new(radio: RadioConfig, seed: u64) -> Self {
-        let sim = SimConfig {
-            start: Pose::new(200.0, 200.0, 0.0),
-            ..SimConfig::default()
-        };
-        let opts = LinkOptions {
-            baud: radio.baud,
-            window: None,
-        };
-        Self {
-            core: SessionCore::new(opts.host_config(), 7, 0),
-            robot: SimRobot::new(&sim),
-            uplink: Radio::new(radio, seed * 2 + 1),
-            downlink: Radio::new(radio, seed * 2 + 2),
-            now_ms: 0,
-            sniffer: FrameDecoder::new(),
-            arrivals: Vec::new(),
-            events: Vec::new(),
-        }
-    }
-
-    fn step_ms(&mut self) {
-        self.now_ms += 1;
-        let now_ns = self.now_ms as u64 * 1_000_000;
-        let mut frame = [0u8; MAX_FRAME_LEN];
-        while let Some(n) = self.core.poll_transmit(self.now_ms, &mut frame) {
-            self.uplink.send(now_ns, &frame[..n]);
-        }
-        let mut bytes = Vec::new();
-        self.uplink.recv(now_ns, &mut bytes);
-        for &b in &bytes {
-            if let Some(Ok(p)) = self.sniffer.push::<HostPacket>(b) {
-                self.arrivals.push((self.now_ms, p.msg));
-            }
-        }
-        self.robot.host_send(&bytes);
-        self.robot.step_ms();
-        let out = self.robot.host_take();
-        self.downlink.send(now_ns, &out);
-        bytes.clear();
-        self.downlink.recv(now_ns, &mut bytes);
-        self.core.push_bytes(self.now_ms, &bytes);
-        while let Some(ev) = self.core.poll_event() {
-            self.events.push(ev);
-        }
-    }
-
-    fn run_until(&mut self, max_ms: u32, mut done: impl FnMut(&Self) -> bool) -> bool {
-        for _ in 0..max_ms {
-            if done(self) {
-                return true;
-            }
-            self.step_ms();
-        }
-        done(self)
-    }
-
-    fn request(&mut self, msg: HostMsg) -> oneshot::Receiver<Result<(), CommandError>> {
-        let (reply, rx) = oneshot::channel();
-        self.core
-            .command(self.now_ms, SessionCommand::Request { msg, reply });
-        rx
-    }
-
-    fn upload(
-        &mut self,
-        waypoints: Vec<Waypoint>,
-        start: bool,
-    ) -> (UploadReply, watch::Receiver<(usize, usize)>) {
-        let plan_id = hilare_protocol::plan_crc32(&waypoints);
-        let (progress, prx) = watch::channel((0, waypoints.len()));
-        let (reply, rx) = oneshot::channel();
-        self.core.command(
-            self.now_ms,
-            SessionCommand::Upload {
-                waypoints,
-                plan_id,
-                start,
-                progress,
-                reply,
-            },
-        );
-        (rx, prx)
-    }
-
-    /// Uploads and starts `waypoints`, and waits until the upload is confirmed.
-    fn upload_and_run(&mut self, waypoints: Vec<Waypoint>) {
-        let (mut rx, _) = self.upload(waypoints, true);
-        let mut result = None;
-        assert!(self.run_until(5_000, |_| {
-            result = rx.try_recv().ok();
-            result.is_some()
-        }));
-        assert!(matches!(result, Some(Ok(_))), "{result:?}");
-        assert_eq!(self.robot.robot().state(), RunState::Running);
-    }
-
-    /// Virtual ms from `since` until `msg` reached the robot, if it did.
-    fn arrived_after(&self, since: u32, msg: &HostMsg) -> Option<u32> {
-        self.arrivals
-            .iter()
-            .find(|(t, m)| *t >= since && m == msg)
-            .map(|(t, _)| t - since)
-    }
-}
+use hilare_protocol::{HostMsg, Pose, RunState, Waypoint, MAX_FRAME_LEN};
+use tokio::sync::oneshot;
 
 fn rectangle() -> Vec<Waypoint> {
     [
@@ -171,7 +46,7 @@ fn stop_reaches_the_robot_within_a_frame_time_whatever_the_upload() {
             loss,
             ..RadioConfig::default()
         };
-        let mut b = Bench::new(radio, seed);
+        let mut b = SessionHarness::new(radio, seed);
         assert!(b.run_until(3_000, |b| b.core.link().is_up()), "handshake");
         // A plan runs, then a large one is being uploaded when the user presses Stop.
         b.upload_and_run(rectangle());
@@ -223,7 +98,7 @@ fn stop_reaches_the_robot_within_a_frame_time_whatever_the_upload() {
 
 #[test]
 fn a_pause_during_an_upload_also_goes_out_at_once() {
-    let mut b = Bench::new(RadioConfig::default(), 4);
+    let mut b = SessionHarness::new(RadioConfig::default(), 4);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     b.upload_and_run(rectangle());
     let (_big, progress) = b.upload(large_plan(), false);
@@ -239,7 +114,7 @@ fn a_pause_during_an_upload_also_goes_out_at_once() {
 
 #[test]
 fn requests_during_an_upload_are_answered_and_the_upload_completes() {
-    let mut b = Bench::new(
+    let mut b = SessionHarness::new(
         RadioConfig {
             latency_ms: 20,
             ..RadioConfig::default()
@@ -274,7 +149,7 @@ fn requests_during_an_upload_are_answered_and_the_upload_completes() {
 
 #[test]
 fn shutdown_stops_a_running_robot_and_then_ends_the_session() {
-    let mut b = Bench::new(RadioConfig::default(), 6);
+    let mut b = SessionHarness::new(RadioConfig::default(), 6);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     b.upload_and_run(rectangle());
     let (done, mut done_rx) = oneshot::channel();
@@ -291,7 +166,7 @@ fn shutdown_stops_a_running_robot_and_then_ends_the_session() {
 
 #[test]
 fn shutdown_with_continue_leaves_the_robot_running() {
-    let mut b = Bench::new(RadioConfig::default(), 7);
+    let mut b = SessionHarness::new(RadioConfig::default(), 7);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     b.upload_and_run(rectangle());
     let (done, _rx) = oneshot::channel();
@@ -303,7 +178,7 @@ fn shutdown_with_continue_leaves_the_robot_running() {
 
 #[test]
 fn control_events_reach_the_consumer_even_amid_telemetry() {
-    let mut b = Bench::new(RadioConfig::default(), 8);
+    let mut b = SessionHarness::new(RadioConfig::default(), 8);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     let (_up, _) = b.upload(rectangle(), true);
     assert!(b.run_until(40_000, |b| b.robot.robot().state() == RunState::Completed));
