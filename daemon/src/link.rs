@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use hilare_protocol::link::host::{HostLink, HostLinkConfig, LinkEvent, LinkState, RobotInfo};
 use hilare_protocol::link::upload::{UploadError, UploadOutcome, Uploader};
 use hilare_protocol::link::LinkStats;
-use hilare_protocol::{Waypoint, MAX_FRAME_LEN};
+use hilare_protocol::{Millis, Waypoint, MAX_FRAME_LEN};
 use serde::Serialize;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_serial::{SerialPortBuilderExt, SerialStream};
@@ -55,6 +55,9 @@ pub struct LinkOptions {
     pub baud: u32,
     /// Most requests in flight (1 = stop-and-wait); the robot's window if `None`.
     pub window: Option<u8>,
+    /// Whether the robot stops a running plan on its own when it stops hearing
+    /// from this daemon (after `HostLinkConfig::robot_link_loss_timeout_ms`).
+    pub stop_on_link_loss: bool,
 }
 
 impl Default for LinkOptions {
@@ -62,6 +65,7 @@ impl Default for LinkOptions {
         Self {
             baud: 115_200,
             window: None,
+            stop_on_link_loss: true,
         }
     }
 }
@@ -116,12 +120,13 @@ impl SerialLink {
                 .window
                 .unwrap_or(hilare_protocol::link::MAX_WINDOW as u8)
                 .max(1),
+            robot_stops_on_link_loss: opts.stop_on_link_loss,
             ..HostLinkConfig::default()
         };
         let nonce = std::process::id() ^ (Instant::now().elapsed().subsec_nanos());
         Ok(Self {
             port,
-            link: HostLink::new(cfg, nonce, 0),
+            link: HostLink::new(cfg, nonce, Millis::ZERO),
             epoch: Instant::now(),
             rx: vec![0; 1024],
             baud: opts.baud.max(1),
@@ -130,8 +135,9 @@ impl SerialLink {
         })
     }
 
-    fn now_ms(&self) -> u32 {
-        self.epoch.elapsed().as_millis() as u32
+    fn now(&self) -> Millis {
+        // The link's clock wraps after 49.7 days; `Millis` is made for that.
+        Millis::from_ms(self.epoch.elapsed().as_millis() as u32)
     }
 
     /// The link state machine.
@@ -147,17 +153,17 @@ impl SerialLink {
     /// Writes what is due, then waits for bytes or the link's next deadline, at most until `deadline`.
     pub async fn pump(&mut self, deadline: Instant) -> Result<(), LinkError> {
         let mut frame = [0u8; MAX_FRAME_LEN];
-        let now = self.now_ms();
+        let now = self.now();
         while let Some(n) = self.link.poll_transmit(now, &mut frame) {
             self.port.write_all(&frame[..n]).await?;
         }
-        let wake_ms = self.link.poll_timeout(now);
-        let wake = (self.epoch + Duration::from_millis(wake_ms as u64)).min(deadline);
+        let wake_in_ms = self.link.poll_timeout(now).saturating_since(now);
+        let wake = (Instant::now() + Duration::from_millis(wake_in_ms as u64)).min(deadline);
         tokio::select! {
             r = self.port.read(&mut self.rx) => match r {
                 Ok(0) => return Err(LinkError::DeviceClosed),
                 Ok(n) => {
-                    let now = self.now_ms();
+                    let now = self.now();
                     self.link.push_bytes(now, &self.rx[..n]);
                 }
                 // A pty whose other side closed, or a USB/rfcomm device that vanished.

@@ -340,6 +340,7 @@ async fn upload(cmd: UploadCmd) -> anyhow::Result<()> {
         LinkOptions {
             baud: cmd.baud,
             window: cmd.window,
+            ..LinkOptions::default()
         },
     )?;
     let info = link.connect(Duration::from_secs(10)).await?;

@@ -1,5 +1,7 @@
 //! The hardware the core needs, as small traits.
 
+use hilare_protocol::Millis;
+
 /// One of the two driven wheels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Wheel {
@@ -15,10 +17,11 @@ pub trait Steppers {
     fn step(&mut self, wheel: Wheel, forward: bool);
 }
 
-/// A millisecond clock, free-running from boot; it may wrap.
+/// A millisecond clock, free-running from boot; it wraps after 49.7 days,
+/// which [`Millis`] is made for.
 pub trait Clock {
-    /// Milliseconds since boot.
-    fn now_ms(&self) -> u32;
+    /// The time now.
+    fn now(&self) -> Millis;
 }
 
 /// A byte stream to the host (UART, Bluetooth SPP, a pty in the emulator).

@@ -3,8 +3,8 @@
 use heapless::Deque;
 use hilare_protocol::link::robot::RobotLink;
 use hilare_protocol::{
-    coordinate_ok, geometry_length_ok, ControllerParams, ErrorCode, Event, HostMsg, PlanInfo, Pose,
-    RobotMsg, RunState, Telemetry, Waypoint, MAX_FRAME_LEN,
+    coordinate_ok, geometry_length_ok, ControllerParams, ErrorCode, Event, Fault, HostMsg,
+    LinkLoss, Millis, PlanInfo, Pose, RobotMsg, RunState, Telemetry, Waypoint, MAX_FRAME_LEN,
 };
 
 use crate::control::wheel_speeds;
@@ -28,7 +28,7 @@ pub const ROBOT_WINDOW: usize = 8;
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct CycleInfo {
     /// Robot clock at the cycle.
-    pub time_ms: u32,
+    pub time: Millis,
     /// Odometry pose the cycle used.
     pub pose: Pose,
     /// Linear velocity the wheels executed over the cycle before (Eq 30, averaged).
@@ -54,7 +54,7 @@ pub struct CycleInfo {
 impl CycleInfo {
     /// Before the first cycle: at the origin, nothing commanded.
     pub const AT_REST: Self = Self {
-        time_ms: 0,
+        time: Millis::ZERO,
         pose: Pose::new(0.0, 0.0, 0.0),
         v_executed_mm_s: 0.0,
         omega_executed_rad_s: 0.0,
@@ -79,19 +79,86 @@ pub struct Robot<const CAP: usize> {
     link: RobotLink<HOST_WINDOW, ROBOT_WINDOW>,
     firmware_id: &'static str,
     boot_id: u32,
-    now_ms: u32,
-    next_control_ms: u32,
-    next_telemetry_ms: u32,
+    now: Millis,
+    /// Whether `poll` has read the clock yet: the deadlines start from its first reading.
+    clock_read: bool,
+    next_control: Millis,
+    next_telemetry: Millis,
     telemetry_period_ms: u16,
+    link_loss: LinkLoss,
     measured: (f32, f32),
-    events: Deque<Event, 16>,
+    events: EventQueue,
     cycles: u32,
     last_cycle: CycleInfo,
 }
 
-fn due(now_ms: u32, at_ms: u32) -> bool {
-    // Wrapping comparison: the millisecond clock wraps after 49 days.
-    (now_ms.wrapping_sub(at_ms) as i32) >= 0
+/// Events waiting for a host to take them.
+///
+/// Bounded; when full, the oldest `WaypointReached` goes first (telemetry
+/// tells the progress anyway); a `PlanCompleted` or `Fault` is only ever
+/// merged with an identical one already waiting.
+struct EventQueue(Deque<Event, EVENT_QUEUE_LEN>);
+
+/// Events the robot keeps for a host that is not taking them.
+pub const EVENT_QUEUE_LEN: usize = 16;
+
+impl EventQueue {
+    const fn new() -> Self {
+        Self(Deque::new())
+    }
+
+    fn push(&mut self, ev: Event) {
+        if self.0.is_full() && !self.shed_for(&ev) {
+            return;
+        }
+        let _ = self.0.push_back(ev);
+    }
+
+    /// Makes room for `ev`; false if `ev` is already waiting and need not be added.
+    fn shed_for(&mut self, ev: &Event) -> bool {
+        let shed = |e: &Event| matches!(e, Event::WaypointReached { .. });
+        let Some(pos) = self.0.iter().position(shed) else {
+            if self.0.iter().any(|e| e == ev) {
+                return false;
+            }
+            // Full of distinct completions and faults, which cannot happen
+            // with two fault kinds and a host taking any of them; the oldest
+            // completion is the least news.
+            let pos = self
+                .0
+                .iter()
+                .position(|e| matches!(e, Event::PlanCompleted { .. }))
+                .unwrap_or(0);
+            self.remove(pos);
+            return true;
+        };
+        self.remove(pos);
+        true
+    }
+
+    fn remove(&mut self, pos: usize) {
+        let mut kept = Deque::new();
+        let mut i = 0;
+        while let Some(e) = self.0.pop_front() {
+            if i != pos {
+                let _ = kept.push_back(e);
+            }
+            i += 1;
+        }
+        self.0 = kept;
+    }
+
+    /// Puts `older` (oldest first) ahead of what waits.
+    fn prepend(&mut self, older: impl Iterator<Item = Event>) {
+        let mut newer = core::mem::replace(&mut self.0, Deque::new());
+        for ev in older.chain(core::iter::from_fn(|| newer.pop_front())) {
+            self.push(ev);
+        }
+    }
+
+    fn pop(&mut self) -> Option<Event> {
+        self.0.pop_front()
+    }
 }
 
 impl<const CAP: usize> Robot<CAP> {
@@ -113,12 +180,14 @@ impl<const CAP: usize> Robot<CAP> {
             link: RobotLink::new(),
             firmware_id,
             boot_id,
-            now_ms: 0,
-            next_control_ms: 0,
-            next_telemetry_ms: 0,
+            now: Millis::ZERO,
+            clock_read: false,
+            next_control: Millis::ZERO,
+            next_telemetry: Millis::ZERO,
             telemetry_period_ms: DEFAULT_TELEMETRY_PERIOD_MS,
+            link_loss: LinkLoss::DEFAULT,
             measured: (0.0, 0.0),
-            events: Deque::new(),
+            events: EventQueue::new(),
             cycles: 0,
             last_cycle: CycleInfo::AT_REST,
         }
@@ -197,10 +266,22 @@ impl<const CAP: usize> Robot<CAP> {
         steps
     }
 
+    /// The link-loss policy of the latest session (stop after 1.5 s before any).
+    pub fn link_loss(&self) -> LinkLoss {
+        self.link_loss
+    }
+
     /// The main loop: reads the link, runs the control cycle when due, sends telemetry.
     pub fn poll<C: Clock, L: ByteLink>(&mut self, clock: &C, io: &mut L) {
-        let now_ms = clock.now_ms();
-        self.now_ms = now_ms;
+        let now = clock.now();
+        self.now = now;
+        if !self.clock_read {
+            // A clock need not start at zero; a deadline of zero could lie
+            // 24 days ahead of it.
+            self.clock_read = true;
+            self.next_control = now;
+            self.next_telemetry = now;
+        }
         let mut buf = [0u8; 64];
         loop {
             let n = io.read(&mut buf).min(buf.len());
@@ -208,36 +289,66 @@ impl<const CAP: usize> Robot<CAP> {
                 break;
             }
             for &b in &buf[..n] {
-                self.link.push_byte(now_ms, b);
+                self.link.push_byte(now, b);
             }
         }
         while let Some(incoming) = self.link.poll_message() {
             if let Some(reply) = self.handle(incoming.seq, incoming.msg) {
-                // A reply that finds the window full is dropped; the host's
-                // request then times out and the link reports it.
+                // The link hands a request over only when its answer has
+                // room, and unreliable answers always do.
                 let _ = self.link.send(reply);
             }
         }
-        if due(now_ms, self.next_control_ms) {
+        self.check_link_loss(now);
+        if now.reached(self.next_control) {
             self.control_cycle();
-            self.next_control_ms = now_ms.wrapping_add(self.params.control_period_ms as u32);
+            self.next_control = now + self.params.control_period_ms as u32;
         }
-        while let Some(ev) = self.events.pop_front() {
-            // No host or a full window: the event is dropped; telemetry still tells the state.
+        if let Some(first) = self.link.take_handed_back() {
+            let link = &mut self.link;
+            let older =
+                core::iter::once(first).chain(core::iter::from_fn(|| link.take_handed_back()));
+            self.events.prepend(older);
+        }
+        while self.link.can_send() {
+            let Some(ev) = self.events.pop() else {
+                break;
+            };
             let _ = self.link.send(RobotMsg::Event(ev));
         }
         if self.link.has_session()
             && self.telemetry_period_ms > 0
-            && due(now_ms, self.next_telemetry_ms)
+            && now.reached(self.next_telemetry)
         {
             let _ = self.link.send(RobotMsg::Telemetry(self.telemetry()));
-            self.next_telemetry_ms = now_ms.wrapping_add(self.telemetry_period_ms as u32);
+            self.next_telemetry = now + self.telemetry_period_ms as u32;
         }
         let mut out = [0u8; MAX_FRAME_LEN];
-        while let Some(n) = self.link.poll_transmit(now_ms, &mut out) {
+        while let Some(n) = self.link.poll_transmit(now, &mut out) {
             if !io.write(&out[..n]) {
                 break;
             }
+        }
+    }
+
+    /// Stops a run whose host has been silent for the policy's timeout.
+    ///
+    /// The timer runs from the last valid frame of any host, not from the
+    /// session, so it also fires after the link dropped the session. A robot
+    /// that never heard a frame was driven locally (the simulator) and has
+    /// no host to lose.
+    fn check_link_loss(&mut self, now: Millis) {
+        if !self.link_loss.stop {
+            return;
+        }
+        let Some(heard) = self.link.last_heard() else {
+            return;
+        };
+        if now.saturating_since(heard) >= self.link_loss.effective_timeout_ms()
+            && self.tracker.fault()
+        {
+            self.stepgen.halt();
+            self.events.push(Event::Fault(Fault::LinkLost));
         }
     }
 
@@ -255,7 +366,7 @@ impl<const CAP: usize> Robot<CAP> {
     pub fn telemetry(&self) -> Telemetry {
         let (steps_left, steps_right) = self.odom.steps();
         Telemetry {
-            time_ms: self.now_ms,
+            time_ms: self.now.as_ms(),
             pose: self.odom.pose(),
             steps_left,
             steps_right,
@@ -264,14 +375,6 @@ impl<const CAP: usize> Robot<CAP> {
             waypoint_index: self.tracker.index(),
             state: self.state(),
         }
-    }
-
-    fn push_event(events: &mut Deque<Event, 16>, ev: Event) {
-        if events.is_full() {
-            // Oldest events go first: telemetry carries the state anyway.
-            events.pop_front();
-        }
-        let _ = events.push_back(ev);
     }
 
     /// One control cycle (Fig 4): choose the reference, compute and apply wheel speeds.
@@ -287,16 +390,13 @@ impl<const CAP: usize> Robot<CAP> {
             self.plans.waypoints(),
             &self.params,
             &self.geometry,
-            |ev| Self::push_event(events, ev),
+            |ev| events.push(ev),
         );
         if decision.completed {
             if let Some(info) = self.plans.info() {
-                Self::push_event(
-                    &mut self.events,
-                    Event::PlanCompleted {
-                        plan_id: info.plan_id,
-                    },
-                );
+                self.events.push(Event::PlanCompleted {
+                    plan_id: info.plan_id,
+                });
             }
         }
         if self.tracker.state() == RunState::Running {
@@ -308,7 +408,7 @@ impl<const CAP: usize> Robot<CAP> {
         }
         self.cycles = self.cycles.wrapping_add(1);
         self.last_cycle = CycleInfo {
-            time_ms: self.now_ms,
+            time: self.now,
             pose,
             v_executed_mm_s: self.measured.0,
             omega_executed_rad_s: self.measured.1,
@@ -330,8 +430,9 @@ impl<const CAP: usize> Robot<CAP> {
         let is_chunk = matches!(msg, HostMsg::PlanChunk { .. });
         let result: Result<(), ErrorCode> = match msg {
             HostMsg::AckOnly => return None,
-            HostMsg::Hello { nonce } => {
+            HostMsg::Hello { nonce, link_loss } => {
                 self.link.start_session();
+                self.link_loss = link_loss;
                 let mut firmware_id = heapless::String::new();
                 for c in self.firmware_id.chars() {
                     if firmware_id.push(c).is_err() {
@@ -430,7 +531,7 @@ impl<const CAP: usize> Robot<CAP> {
             HostMsg::SetTelemetry { period_ms } => {
                 if period_ms == 0 || (10..=10_000).contains(&period_ms) {
                     self.telemetry_period_ms = period_ms;
-                    self.next_telemetry_ms = self.now_ms;
+                    self.next_telemetry = self.now;
                     Ok(())
                 } else {
                     Err(ErrorCode::BadTelemetryPeriod)
@@ -454,10 +555,10 @@ impl<const CAP: usize> Robot<CAP> {
 }
 
 /// A clock that reads a stored value, for the fuzzer.
-struct Millis(u32);
+struct FuzzClock(Millis);
 
-impl Clock for Millis {
-    fn now_ms(&self) -> u32 {
+impl Clock for FuzzClock {
+    fn now(&self) -> Millis {
         self.0
     }
 }
@@ -489,7 +590,8 @@ impl ByteLink for SliceLink<'_> {
 pub fn fuzz_robot(mut data: &[u8]) {
     let mut robot = Robot::<64>::new(Geometry::EPUCK, "fuzz", 1);
     let mut steppers = crate::hal::NoSteppers;
-    let mut now = Millis(0);
+    // A few seconds before the clock wraps, so long inputs cross it.
+    let mut now = FuzzClock(Millis::from_ms(u32::MAX - 5_000));
     while let [len, wait, rest @ ..] = data {
         let n = (*len as usize).min(rest.len());
         let mut link = SliceLink {
@@ -498,7 +600,7 @@ pub fn fuzz_robot(mut data: &[u8]) {
         };
         robot.poll(&now, &mut link);
         for _ in 0..*wait as u32 * 4 {
-            now.0 = now.0.wrapping_add(1);
+            now.0 += 1;
             robot.tick(&mut steppers);
             robot.poll(&now, &mut link);
         }

@@ -119,6 +119,19 @@ impl Tracker {
         }
     }
 
+    /// Ends a running or paused run on a fault the caller detected (the
+    /// tracker's own are in [`Tracker::control`]); returns false if nothing
+    /// was running or paused. The plan stays; `start` runs it again.
+    pub fn fault(&mut self) -> bool {
+        match self.state {
+            RunState::Running | RunState::Paused => {
+                self.state = RunState::Faulted;
+                true
+            }
+            _ => false,
+        }
+    }
+
     /// Pauses a running plan; returns false if it was not running.
     pub fn pause(&mut self) -> bool {
         let ok = self.state == RunState::Running;

@@ -121,7 +121,16 @@ fn a_two_second_stall_is_ridden_out() {
 
 #[test]
 fn cut_link_fails_the_upload_and_the_old_plan_keeps_running() {
-    let mut h = harness(radio(30, 0.0, 0.0), 3);
+    // A robot told to carry on without its host, so that only the failed
+    // upload could stop the plan (link_safety.rs has the stop policy).
+    let radio = radio(30, 0.0, 0.0);
+    let host = HostLinkConfig {
+        baud: radio.baud,
+        robot_stops_on_link_loss: false,
+        ..HostLinkConfig::default()
+    };
+    let mut h = LinkHarness::new(&SimConfig::default(), host, radio, 3);
+    assert!(h.connect(5_000), "handshake");
     let first = vec![Waypoint::new(0.0, 0.0), Waypoint::new(2000.0, 0.0)];
     let run = h.upload(&first, 1, true, 10_000);
     assert!(

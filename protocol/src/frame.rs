@@ -227,6 +227,7 @@ mod tests {
     use super::*;
     use crate::messages::*;
     use crate::MAX_CHUNK_WAYPOINTS;
+    use std::format;
     use std::string::ToString;
 
     const MAX_ACK: Ack = Ack {
@@ -364,7 +365,8 @@ mod tests {
         );
         let text = err.to_string();
         assert!(
-            text.contains("version 2") && text.contains("version 1"),
+            text.contains(&format!("version {}", PROTOCOL_VERSION + 1))
+                && text.contains(&format!("version {PROTOCOL_VERSION}")),
             "{text}"
         );
     }

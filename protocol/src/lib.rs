@@ -17,13 +17,17 @@ pub mod crc;
 pub mod frame;
 pub mod link;
 pub mod messages;
+pub mod time;
 
 pub use crate::crc::{crc32, plan_crc32, PlanCrc, CRC32};
 pub use frame::{decode_body, encode_frame, DecodeError, EncodeError, FrameDecoder};
 pub use messages::*;
+pub use time::Millis;
 
 /// Version of the wire protocol; both ends refuse frames of any other version.
-pub const PROTOCOL_VERSION: u8 = 1;
+///
+/// Version 2 added the link-loss policy to the host's hello.
+pub const PROTOCOL_VERSION: u8 = 2;
 
 /// Longest frame on the wire in bytes, including the trailing 0x00 delimiter.
 pub const MAX_FRAME_LEN: usize = 128;

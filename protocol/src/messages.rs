@@ -263,6 +263,8 @@ pub enum HostMsg {
     Hello {
         /// Echoed in the answer so a stale hello is told apart.
         nonce: u32,
+        /// What the robot does if this host goes silent while a plan runs.
+        link_loss: LinkLoss,
     },
     /// Starts receiving a plan of `count` waypoints into the spare buffer.
     PlanBegin {
@@ -324,6 +326,42 @@ pub enum HostMsg {
         /// Distance between the wheels `W_T`, 10 to 500 mm.
         axle_mm: f32,
     },
+}
+
+/// What a robot does on its own when it hears nothing from its host.
+///
+/// Sent in every hello; the robot keeps the policy of its latest session,
+/// also after it dropped that session.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LinkLoss {
+    /// Silence from the host, in ms, after which a running or paused plan is
+    /// stopped (if `stop`); the robot takes at least [`LinkLoss::MIN_TIMEOUT_MS`].
+    pub timeout_ms: u16,
+    /// Stop the motors and fault the run (`true`), or keep running the plan.
+    pub stop: bool,
+}
+
+impl LinkLoss {
+    /// Shortest timeout a robot applies: a shorter one would stop a robot
+    /// between two heartbeats of a healthy link.
+    pub const MIN_TIMEOUT_MS: u16 = 100;
+
+    /// Stop after 1.5 s, three of the host's idle heartbeats.
+    pub const DEFAULT: Self = Self {
+        timeout_ms: 1_500,
+        stop: true,
+    };
+
+    /// The timeout the robot applies, in ms.
+    pub fn effective_timeout_ms(&self) -> u32 {
+        self.timeout_ms.max(Self::MIN_TIMEOUT_MS) as u32
+    }
+}
+
+impl Default for LinkLoss {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
 }
 
 /// Whether `mm` is a plausible wheel diameter or axle length for [`HostMsg::SetGeometry`].

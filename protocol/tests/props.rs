@@ -13,7 +13,12 @@ fn pose() -> impl Strategy<Value = Pose> {
 
 fn host_msg() -> impl Strategy<Value = HostMsg> {
     prop_oneof![
-        any::<u32>().prop_map(|nonce| HostMsg::Hello { nonce }),
+        (any::<u32>(), any::<u16>(), any::<bool>()).prop_map(|(nonce, timeout_ms, stop)| {
+            HostMsg::Hello {
+                nonce,
+                link_loss: LinkLoss { timeout_ms, stop },
+            }
+        }),
         (any::<u32>(), any::<u16>())
             .prop_map(|(plan_id, count)| HostMsg::PlanBegin { plan_id, count }),
         (

@@ -18,6 +18,22 @@ fn host(seq: u16, msg: HostMsg) -> Vec<u8> {
     })
 }
 
+/// A hello, ping or ack-only: no sequence number.
+fn host_unreliable(msg: HostMsg) -> Vec<u8> {
+    frame(&HostPacket {
+        ack: Ack::default(),
+        seq: None,
+        msg,
+    })
+}
+
+fn hello() -> Vec<u8> {
+    host_unreliable(HostMsg::Hello {
+        nonce: 1,
+        link_loss: LinkLoss::DEFAULT,
+    })
+}
+
 /// Pieces for the robot handler: each is [len, wait, bytes…].
 fn pieces(parts: &[(Vec<u8>, u8)]) -> Vec<u8> {
     let mut out = Vec::new();
@@ -39,7 +55,7 @@ fn main() -> std::io::Result<()> {
         Waypoint::new(600.0, 500.0),
         Waypoint::new(200.0, 500.0),
     ];
-    let mut upload = Vec::new();
+    let mut upload = hello();
     upload.extend(host(1, HostMsg::SetPose(Pose::new(200.0, 200.0, 0.0))));
     upload.extend(host(
         2,
@@ -71,7 +87,7 @@ fn main() -> std::io::Result<()> {
         msg: RobotMsg::Telemetry(Telemetry::default()),
     });
     let seeds_frames: Vec<(&str, Vec<u8>)> = vec![
-        ("hello", host(1, HostMsg::Hello { nonce: 1 })),
+        ("hello", hello()),
         ("upload", upload.clone()),
         (
             "params",
@@ -89,10 +105,7 @@ fn main() -> std::io::Result<()> {
     let dir = root.join("robot_handler");
     std::fs::create_dir_all(&dir)?;
     let seeds_robot: Vec<(&str, Vec<u8>)> = vec![
-        (
-            "hello",
-            pieces(&[(host(1, HostMsg::Hello { nonce: 1 }), 10)]),
-        ),
+        ("hello", pieces(&[(hello(), 10)])),
         (
             "upload_and_run",
             pieces(&[(upload.clone(), 255), (vec![], 255), (vec![], 255)]),
@@ -100,7 +113,7 @@ fn main() -> std::io::Result<()> {
         (
             "pause_resume_stop",
             pieces(&[
-                (upload, 100),
+                (upload.clone(), 100),
                 (host(5, HostMsg::Pause), 50),
                 (host(6, HostMsg::Resume), 50),
                 (host(7, HostMsg::Stop), 10),
@@ -110,8 +123,24 @@ fn main() -> std::io::Result<()> {
         (
             "start_without_plan",
             pieces(&[
-                (host(1, HostMsg::Start), 5),
-                (host(2, HostMsg::Ping { nonce: 3 }), 5),
+                (hello(), 5),
+                (host(0, HostMsg::Start), 5),
+                (host_unreliable(HostMsg::Ping { nonce: 3 }), 5),
+            ]),
+        ),
+        (
+            // Refused: a request must carry a sequence number.
+            "start_without_seq",
+            pieces(&[(hello(), 5), (host_unreliable(HostMsg::Start), 5)]),
+        ),
+        (
+            // The host goes silent while the plan runs: the robot stops.
+            "link_lost_while_running",
+            pieces(&[
+                (upload.clone(), 255),
+                (vec![], 255),
+                (vec![], 255),
+                (vec![], 255),
             ]),
         ),
     ];

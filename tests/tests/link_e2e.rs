@@ -35,7 +35,7 @@ fn hello_reports_capacity_window_boot_and_stored_plan() {
     let run = h.upload(&rectangle(), 5, false, 5_000);
     assert!(matches!(run.result, Some(Ok(UploadOutcome::Committed(_)))));
     // A new session (as after a daemon restart) learns the plan from the hello.
-    h.host.reset(h.now_ms());
+    h.host.reset(h.now());
     assert!(h.connect(5_000));
     let plan = h.host.robot().and_then(|r| r.plan).expect("plan reported");
     assert_eq!(
@@ -300,7 +300,7 @@ fn pause_holds_still_and_resume_continues() {
 #[test]
 fn a_robot_of_another_protocol_version_is_refused_clearly() {
     let mut h = connected_harness();
-    // Forge a frame as a robot speaking version 2 would send it.
+    // Forge a frame as a robot speaking the next version would send it.
     let mut body = vec![PROTOCOL_VERSION + 1, 0x00, 0x00];
     let crc = crc32(&body);
     body.extend_from_slice(&crc.to_le_bytes());
@@ -310,13 +310,20 @@ fn a_robot_of_another_protocol_version_is_refused_clearly() {
     frame.push(0);
     // A leading delimiter ends whatever partial frame the host was reading.
     frame.insert(0, 0);
-    h.host.push_bytes(h.now_ms(), &frame);
+    h.host.push_bytes(h.now(), &frame);
     let events: Vec<LinkEvent> = std::iter::from_fn(|| h.host.poll_event()).collect();
     assert!(
-        events.contains(&LinkEvent::Incompatible { robot_version: 2 }),
+        events.contains(&LinkEvent::Incompatible {
+            robot_version: PROTOCOL_VERSION + 1
+        }),
         "{events:?}"
     );
-    assert_eq!(h.host.state(), LinkState::Incompatible { robot_version: 2 });
+    assert_eq!(
+        h.host.state(),
+        LinkState::Incompatible {
+            robot_version: PROTOCOL_VERSION + 1
+        }
+    );
     assert!(
         h.host.send(HostMsg::Start).is_err(),
         "no requests to an incompatible robot"
@@ -326,7 +333,8 @@ fn a_robot_of_another_protocol_version_is_refused_clearly() {
     }
     .to_string();
     assert!(
-        text.contains("version 2") && text.contains("version 1"),
+        text.contains(&format!("version {}", PROTOCOL_VERSION + 1))
+            && text.contains(&format!("version {PROTOCOL_VERSION}")),
         "{text}"
     );
 }

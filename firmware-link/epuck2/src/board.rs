@@ -1,7 +1,7 @@
 //! The firmware's whole per-millisecond work, independent of registers.
 
 use hilare_firmware_link::hal::{ByteLink, Clock};
-use hilare_firmware_link::protocol::RunState;
+use hilare_firmware_link::protocol::{Millis, RunState};
 use hilare_firmware_link::{Geometry, Robot};
 
 use crate::coils::{CoilPort, Motors};
@@ -29,13 +29,14 @@ pub struct StatusLeds {
 pub struct Board {
     robot: Robot<PLAN_CAPACITY>,
     motors: Motors,
-    now_ms: u32,
+    now: Millis,
 }
 
-struct Millis(u32);
+/// The tick count as the core's clock.
+struct TickClock(Millis);
 
-impl Clock for Millis {
-    fn now_ms(&self) -> u32 {
+impl Clock for TickClock {
+    fn now(&self) -> Millis {
         self.0
     }
 }
@@ -49,7 +50,7 @@ impl Board {
         Self {
             robot: Robot::new(Geometry::EPUCK_AS_BUILT, FIRMWARE_ID, 0),
             motors: Motors::new(),
-            now_ms: 0,
+            now: Millis::ZERO,
         }
     }
 
@@ -63,13 +64,13 @@ impl Board {
     pub fn tick<P: CoilPort, L: ByteLink>(&mut self, port: &mut P, link: &mut L) {
         self.robot.tick(&mut self.motors.driver(port));
         self.motors.end_tick(port);
-        self.now_ms = self.now_ms.wrapping_add(1);
-        self.robot.poll(&Millis(self.now_ms), link);
+        self.now += 1;
+        self.robot.poll(&TickClock(self.now), link);
     }
 
     /// What the two status LEDs should show now.
     pub fn status_leds(&self) -> StatusLeds {
-        let blink = self.now_ms % 500 < 250;
+        let blink = self.now.as_ms() % 500 < 250;
         StatusLeds {
             body: self.robot.has_session(),
             front: match self.robot.state() {
@@ -90,9 +91,9 @@ impl Board {
         &self.motors
     }
 
-    /// Milliseconds since boot.
-    pub fn now_ms(&self) -> u32 {
-        self.now_ms
+    /// The board's clock: milliseconds since boot, wrapping.
+    pub fn now(&self) -> Millis {
+        self.now
     }
 }
 
@@ -313,6 +314,6 @@ mod tests {
         // The firmware keeps the board in a static; this is the same construction.
         static BOARD: Board = Board::new();
         assert_eq!(BOARD.robot().plan_info(), None);
-        assert_eq!(BOARD.now_ms(), 0);
+        assert_eq!(BOARD.now(), Millis::ZERO);
     }
 }

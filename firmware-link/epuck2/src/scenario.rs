@@ -9,7 +9,7 @@
 use heapless::spsc::{Consumer, Producer, Queue};
 use hilare_firmware_link::protocol::link::host::{HostLink, HostLinkConfig};
 use hilare_firmware_link::protocol::link::upload::{UploadOutcome, Uploader};
-use hilare_firmware_link::protocol::{RunState, Waypoint, MAX_FRAME_LEN};
+use hilare_firmware_link::protocol::{Millis, RunState, Waypoint, MAX_FRAME_LEN};
 
 use crate::board::Board;
 use crate::coils::CoilPort;
@@ -122,7 +122,7 @@ impl<'q> Wire<'q> {
         let (rx_in, rx_out) = queues.rx.split();
         let (tx_in, tx_out) = queues.tx.split();
         Self {
-            host: HostLink::new(HostLinkConfig::default(), 0x7e57, 0),
+            host: HostLink::new(HostLinkConfig::default(), 0x7e57, Millis::ZERO),
             uplink: heapless::Deque::new(),
             link: QueueLink::new(rx_out, tx_in),
             rx_in,
@@ -142,7 +142,7 @@ impl<'q> Wire<'q> {
         port: &mut P,
         time: &mut dyn FnMut(&mut dyn FnMut()) -> u32,
     ) -> u32 {
-        let now = board.now_ms() + 1;
+        let now = board.now() + 1;
         let mut frame = [0u8; MAX_FRAME_LEN];
         while self.uplink.capacity() - self.uplink.len() >= MAX_FRAME_LEN {
             let Some(n) = self.host.poll_transmit(now, &mut frame) else {
@@ -210,7 +210,7 @@ pub fn run(
             u.poll(&mut wire.host);
         }
         let d = wire.step(board, &mut NoCoils, &mut time);
-        let at = board.now_ms();
+        let at = board.now().as_ms();
         while let Some(ev) = wire.host.poll_event() {
             if let Some(u) = up.as_mut() {
                 u.on_event(&ev, &mut wire.host);
@@ -229,7 +229,7 @@ pub fn run(
                 match u.result() {
                     Some(Ok(UploadOutcome::Committed(_))) => {
                         report.uploaded = true;
-                        report.upload_ms = at - upload_start_ms;
+                        report.upload_ms = at.wrapping_sub(upload_start_ms);
                     }
                     Some(_) => break,
                     None => {}

@@ -3,7 +3,7 @@
 
 use hilare_protocol::link::host::{HostLink, HostLinkConfig, LinkEvent};
 use hilare_protocol::link::upload::{UploadError, UploadOutcome, Uploader};
-use hilare_protocol::{Waypoint, MAX_FRAME_LEN};
+use hilare_protocol::{Millis, Waypoint, MAX_FRAME_LEN};
 
 use super::radio::{Radio, RadioConfig};
 use super::{SimConfig, SimRobot};
@@ -18,8 +18,12 @@ pub struct LinkHarness {
     pub uplink: Radio,
     /// Robot → host.
     pub downlink: Radio,
-    /// Every event the host end reported, in order.
+    /// Every event the host end reported, in order, with [`LinkHarness::now_ms`] at the time.
     pub events: Vec<(u32, LinkEvent)>,
+    /// Whether each step hands the host's events to `events` (a test of a
+    /// caller that reads late turns it off).
+    pub poll_events: bool,
+    start: Millis,
     now_ms: u32,
     robot_connected: bool,
 }
@@ -41,21 +45,30 @@ pub struct UploadRun {
 
 impl LinkHarness {
     /// A robot and a host joined by radios with `radio` settings each way.
+    ///
+    /// Host and robot clocks both start at `sim.clock_start`.
     pub fn new(sim: &SimConfig, host: HostLinkConfig, radio: RadioConfig, seed: u64) -> Self {
         Self {
-            host: HostLink::new(host, seed as u32 ^ 0x6869_6c61, 0),
+            host: HostLink::new(host, seed as u32 ^ 0x6869_6c61, sim.clock_start),
             robot: SimRobot::new(sim),
             uplink: Radio::new(radio, seed.wrapping_mul(2).wrapping_add(1)),
             downlink: Radio::new(radio, seed.wrapping_mul(2).wrapping_add(2)),
             events: Vec::new(),
+            poll_events: true,
+            start: sim.clock_start,
             now_ms: 0,
             robot_connected: true,
         }
     }
 
-    /// Virtual time in milliseconds.
+    /// Virtual milliseconds since the harness was made.
     pub fn now_ms(&self) -> u32 {
         self.now_ms
+    }
+
+    /// The host's clock now: the start plus [`LinkHarness::now_ms`], wrapping.
+    pub fn now(&self) -> Millis {
+        self.start + self.now_ms
     }
 
     /// Replaces the robot with a freshly booted one (its plan is gone).
@@ -72,8 +85,9 @@ impl LinkHarness {
     pub fn step_ms(&mut self) {
         self.now_ms += 1;
         let now_ns = self.now_ms as u64 * 1_000_000;
+        let now = self.now();
         let mut frame = [0u8; MAX_FRAME_LEN];
-        while let Some(n) = self.host.poll_transmit(self.now_ms, &mut frame) {
+        while let Some(n) = self.host.poll_transmit(now, &mut frame) {
             if self.robot_connected {
                 self.uplink.send(now_ns, &frame[..n]);
             }
@@ -88,8 +102,11 @@ impl LinkHarness {
         }
         bytes.clear();
         self.downlink.recv(now_ns, &mut bytes);
-        self.host.push_bytes(self.now_ms, &bytes);
-        while let Some(ev) = self.host.poll_event() {
+        self.host.push_bytes(now, &bytes);
+        while self.poll_events {
+            let Some(ev) = self.host.poll_event() else {
+                break;
+            };
             self.events.push((self.now_ms, ev));
         }
     }

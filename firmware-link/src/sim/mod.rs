@@ -9,7 +9,8 @@ use std::collections::VecDeque;
 use std::time::Instant;
 
 use hilare_protocol::{
-    plan_crc32, ControllerParams, HostMsg, Pose, RobotMsg, RunState, Waypoint, MAX_CHUNK_WAYPOINTS,
+    plan_crc32, ControllerParams, HostMsg, Millis, Pose, RobotMsg, RunState, Waypoint,
+    MAX_CHUNK_WAYPOINTS,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -46,6 +47,8 @@ pub struct SimConfig {
     pub seed: u64,
     /// Boot identity reported in the hello; a restarted emulator must use another.
     pub boot_id: u32,
+    /// The robot's clock at boot; a test sets it just before the wrap.
+    pub clock_start: Millis,
 }
 
 impl Default for SimConfig {
@@ -57,6 +60,7 @@ impl Default for SimConfig {
             noise: 0.0,
             seed: 0,
             boot_id: 1,
+            clock_start: Millis::ZERO,
         }
     }
 }
@@ -133,10 +137,10 @@ impl Steppers for World {
 
 /// The emulator's clock: virtual milliseconds, advanced by [`SimRobot::step_ms`].
 #[derive(Clone, Copy, Debug)]
-pub struct VirtualClock(pub u32);
+pub struct VirtualClock(pub Millis);
 
 impl Clock for VirtualClock {
-    fn now_ms(&self) -> u32 {
+    fn now(&self) -> Millis {
         self.0
     }
 }
@@ -242,7 +246,7 @@ pub struct SimRobot {
     robot: Box<Robot<SIM_CAPACITY>>,
     world: World,
     link: LinkBuffers,
-    now_ms: u32,
+    now: Millis,
     host_seq: u16,
 }
 
@@ -256,7 +260,7 @@ impl SimRobot {
             robot,
             world,
             link: LinkBuffers::default(),
-            now_ms: 0,
+            now: config.clock_start,
             host_seq: 1,
         }
     }
@@ -276,17 +280,17 @@ impl SimRobot {
         self.world.pose()
     }
 
-    /// Virtual time, milliseconds since the emulator started.
-    pub fn now_ms(&self) -> u32 {
-        self.now_ms
+    /// The robot's virtual clock.
+    pub fn now(&self) -> Millis {
+        self.now
     }
 
     /// Advances virtual time by one timer tick: steps, then the main loop.
     pub fn step_ms(&mut self) {
-        self.now_ms = self.now_ms.wrapping_add(TICK_MS);
+        self.now += TICK_MS;
         self.robot.tick(&mut self.world);
         self.world.integrate();
-        self.robot.poll(&VirtualClock(self.now_ms), &mut self.link);
+        self.robot.poll(&VirtualClock(self.now), &mut self.link);
     }
 
     /// Bytes from the host to the robot.
@@ -347,15 +351,15 @@ impl SimRobot {
         self.request(HostMsg::Start)?;
         let params = *self.robot.params();
         let started = Instant::now();
-        let t0 = self.now_ms;
+        let t0 = self.now;
         let max_ms = (max_s * 1000.0).min(u32::MAX as f64 / 2.0) as u32;
         let mut metrics = RunMetrics::new();
         let mut rows = Vec::new();
         let mut seen = self.robot.control_cycles();
-        let mut end_ms = t0;
+        let mut end = t0;
         loop {
             self.step_ms();
-            let elapsed = self.now_ms.wrapping_sub(t0);
+            let elapsed = self.now.since(t0);
             if self.robot.control_cycles() != seen {
                 seen = self.robot.control_cycles();
                 let c = *self.robot.last_cycle();
@@ -363,7 +367,7 @@ impl SimRobot {
                     let truth = self.world.pose();
                     let xte = cross_track_error_mm(&truth, &c.segment.0, &c.segment.1);
                     metrics.record(xte, c.v_executed_mm_s, params.v_r_mm_s);
-                    end_ms = self.now_ms;
+                    end = self.now;
                     if trace {
                         rows.push(TraceRow {
                             time_s: elapsed as f64 * 1e-3,
@@ -392,7 +396,7 @@ impl SimRobot {
             avg_cross_track_error_mm: metrics.avg_cross_track_error_mm(),
             avg_linear_velocity_error_mm_s: metrics.avg_linear_velocity_error_mm_s(),
             max_cross_track_error_mm: metrics.max_cross_track_error_mm(),
-            duration_s: end_ms.wrapping_sub(t0) as f64 * 1e-3,
+            duration_s: end.since(t0) as f64 * 1e-3,
             reached_final_waypoint: state == RunState::Completed,
             final_distance_mm: (final_pose.x_mm - last.x_mm).hypot(final_pose.y_mm - last.y_mm),
             final_pose,

@@ -7,8 +7,8 @@ use super::reliable::{Receiver, Sender};
 use super::rtt::RtoConfig;
 use super::{encode_counted, LinkStats, MAX_WINDOW};
 use crate::{
-    DecodeError, ErrorCode, Event, FrameDecoder, FrameErrorKind, HostMsg, HostPacket, PlanInfo,
-    RobotMsg, RobotPacket, Telemetry, MAX_FRAME_LEN,
+    DecodeError, ErrorCode, Event, FrameDecoder, FrameErrorKind, HostMsg, HostPacket, LinkLoss,
+    Millis, PlanInfo, RobotMsg, RobotPacket, Telemetry, MAX_FRAME_LEN,
 };
 
 /// Settings of the host end.
@@ -28,6 +28,22 @@ pub struct HostLinkConfig {
     pub max_transmissions: u8,
     /// Most packets in flight from this end, whatever the robot allows (1 = stop-and-wait).
     pub window_limit: u8,
+    /// Told to the robot in the hello: silence from the host, in ms, after
+    /// which the robot acts on its own (see `robot_stops_on_link_loss`).
+    pub robot_link_loss_timeout_ms: u16,
+    /// Told to the robot in the hello: whether it stops a running plan after
+    /// that silence (`true`) or drives it to its end.
+    pub robot_stops_on_link_loss: bool,
+}
+
+impl HostLinkConfig {
+    /// The link-loss policy this host announces in its hello.
+    pub fn link_loss(&self) -> LinkLoss {
+        LinkLoss {
+            timeout_ms: self.robot_link_loss_timeout_ms,
+            stop: self.robot_stops_on_link_loss,
+        }
+    }
 }
 
 impl Default for HostLinkConfig {
@@ -40,6 +56,8 @@ impl Default for HostLinkConfig {
             rto: RtoConfig::default(),
             max_transmissions: 12,
             window_limit: MAX_WINDOW as u8,
+            robot_link_loss_timeout_ms: LinkLoss::DEFAULT.timeout_ms,
+            robot_stops_on_link_loss: LinkLoss::DEFAULT.stop,
         }
     }
 }
@@ -142,9 +160,24 @@ pub enum SendError {
     NotARequest,
 }
 
-const EVENTS: usize = 64;
+/// Control events (everything but telemetry) the caller may leave unread
+/// before the link stops taking the robot's reliable packets.
+pub const CONTROL_EVENTS: usize = 64;
+
+/// Room for the control events, plus what a link going down must still
+/// deliver: the robot's packets already acknowledged (up to a window) and
+/// the `Down` itself.
+const CONTROL_CAPACITY: usize = CONTROL_EVENTS + MAX_WINDOW + 1;
+
+/// Telemetry samples kept for a caller that reads late; the oldest goes first.
+pub const TELEMETRY_EVENTS: usize = 8;
 
 /// The host end of one robot link.
+///
+/// Events come out in the order they happened. Only telemetry is ever shed
+/// (a newest-wins ring of [`TELEMETRY_EVENTS`]); every other event is kept:
+/// when [`CONTROL_EVENTS`] wait unread, the link stops acknowledging the
+/// robot's reliable packets, so the robot holds and retransmits them.
 pub struct HostLink {
     cfg: HostLinkConfig,
     state: LinkState,
@@ -153,22 +186,26 @@ pub struct HostLink {
     decoder: FrameDecoder,
     nonce: u32,
     robot: Option<RobotInfo>,
-    last_rx_ms: u32,
-    last_tx_ms: u32,
-    next_hello_ms: u32,
+    last_rx: Millis,
+    last_tx: Millis,
+    next_hello: Millis,
     ack_due: bool,
-    wire_free_us: u64,
-    events: Deque<LinkEvent, EVENTS>,
+    /// Time our frames still need on the wire, as of `wire_at`, in µs.
+    wire_backlog_us: u32,
+    wire_at: Millis,
+    control: Deque<LinkEvent, CONTROL_CAPACITY>,
+    /// Each sample with the count of control events pushed before it, so it
+    /// comes out between the same control events it arrived between.
+    telemetry: Deque<(u32, Telemetry), TELEMETRY_EVENTS>,
+    control_pushed: u32,
+    control_popped: u32,
     stats: LinkStats,
-}
-
-fn elapsed(now: u32, since: u32) -> u32 {
-    now.wrapping_sub(since)
+    telemetry_shed: u64,
 }
 
 impl HostLink {
-    /// A link that starts connecting at `now_ms`; `nonce` tells its hellos apart.
-    pub fn new(cfg: HostLinkConfig, nonce: u32, now_ms: u32) -> Self {
+    /// A link that starts connecting at `now`; `nonce` tells its hellos apart.
+    pub fn new(cfg: HostLinkConfig, nonce: u32, now: Millis) -> Self {
         Self {
             cfg,
             state: LinkState::Connecting,
@@ -177,13 +214,18 @@ impl HostLink {
             decoder: FrameDecoder::new(),
             nonce,
             robot: None,
-            last_rx_ms: now_ms,
-            last_tx_ms: now_ms,
-            next_hello_ms: now_ms,
+            last_rx: now,
+            last_tx: now,
+            next_hello: now,
             ack_due: false,
-            wire_free_us: 0,
-            events: Deque::new(),
+            wire_backlog_us: 0,
+            wire_at: now,
+            control: Deque::new(),
+            telemetry: Deque::new(),
+            control_pushed: 0,
+            control_popped: 0,
             stats: LinkStats::default(),
+            telemetry_shed: 0,
         }
     }
 
@@ -210,6 +252,11 @@ impl HostLink {
         }
     }
 
+    /// Telemetry samples (and robot bad-frame reports) dropped because the caller read too late.
+    pub fn telemetry_shed(&self) -> u64 {
+        self.telemetry_shed
+    }
+
     /// Current retransmission timeout.
     pub fn rto_ms(&self) -> u32 {
         self.tx.rtt().rto_ms()
@@ -226,56 +273,78 @@ impl HostLink {
     }
 
     /// Starts over (the device was closed and opened again).
-    pub fn reset(&mut self, now_ms: u32) {
-        self.go_down(DownReason::Reset, now_ms);
+    pub fn reset(&mut self, now: Millis) {
+        self.go_down(DownReason::Reset, now);
         self.decoder.reset();
-        self.wire_free_us = 0;
+        self.wire_backlog_us = 0;
+        self.wire_at = now;
     }
 
-    fn go_down(&mut self, reason: DownReason, now_ms: u32) {
+    fn go_down(&mut self, reason: DownReason, now: Millis) {
         if self.state == LinkState::Up {
-            self.push_event(LinkEvent::Down(reason));
+            // What the robot was told had arrived must not vanish with the
+            // session: CONTROL_CAPACITY keeps room for a window of it.
+            while let Some(msg) = self.rx.pop() {
+                self.deliver(msg);
+            }
+            self.push_control(LinkEvent::Down(reason));
         }
         self.state = LinkState::Connecting;
         self.tx.reset();
         self.rx.reset();
         self.ack_due = false;
         self.nonce = self.nonce.wrapping_add(1);
-        self.next_hello_ms = now_ms;
-        self.last_rx_ms = now_ms;
+        self.next_hello = now;
+        self.last_rx = now;
     }
 
-    fn push_event(&mut self, ev: LinkEvent) {
-        if self.events.is_full() {
-            // The caller is not keeping up: shed the oldest telemetry first.
-            let pos = self
-                .events
-                .iter()
-                .position(|e| matches!(e, LinkEvent::Telemetry(_)));
-            match pos {
-                Some(0) | None => {
-                    self.events.pop_front();
-                }
-                Some(_) => {
-                    let mut kept: Deque<LinkEvent, EVENTS> = Deque::new();
-                    let mut dropped = false;
-                    while let Some(e) = self.events.pop_front() {
-                        if !dropped && matches!(e, LinkEvent::Telemetry(_)) {
-                            dropped = true;
-                            continue;
-                        }
-                        let _ = kept.push_back(e);
-                    }
-                    self.events = kept;
-                }
+    /// Whether a control event may be accepted now (`Up`, a result, an event).
+    fn control_room(&self) -> bool {
+        self.control.len() < CONTROL_EVENTS
+    }
+
+    fn push_control(&mut self, ev: LinkEvent) {
+        // Callers check room first, and CONTROL_CAPACITY covers what a
+        // link going down adds on top, so this never finds the queue full.
+        if self.control.push_back(ev).is_ok() {
+            self.control_pushed = self.control_pushed.wrapping_add(1);
+        }
+    }
+
+    fn push_telemetry(&mut self, t: Telemetry) {
+        if self.telemetry.is_full() {
+            self.telemetry.pop_front();
+            self.telemetry_shed += 1;
+        }
+        let _ = self.telemetry.push_back((self.control_pushed, t));
+    }
+
+    /// The next event, if any, in the order they happened.
+    pub fn poll_event(&mut self) -> Option<LinkEvent> {
+        if let Some(&(after, t)) = self.telemetry.front() {
+            // Sent once every control event that came before it was taken.
+            if self.control_popped.wrapping_sub(after) as i32 >= 0 {
+                self.telemetry.pop_front();
+                return Some(LinkEvent::Telemetry(t));
             }
         }
-        let _ = self.events.push_back(ev);
+        let ev = self.control.pop_front()?;
+        self.control_popped = self.control_popped.wrapping_add(1);
+        self.deliver_held();
+        Some(ev)
     }
 
-    /// The next event, if any.
-    pub fn poll_event(&mut self) -> Option<LinkEvent> {
-        self.events.pop_front()
+    /// Moves packets the robot was told had arrived into the events, as room allows.
+    fn deliver_held(&mut self) {
+        if self.state != LinkState::Up {
+            return;
+        }
+        while self.control_room() {
+            let Some(msg) = self.rx.pop() else {
+                break;
+            };
+            self.deliver(msg);
+        }
     }
 
     /// Queues a request on the reliable channel; returns its sequence number.
@@ -304,24 +373,28 @@ impl HostLink {
         self.tx.is_idle()
     }
 
-    /// Feeds bytes read from the device.
-    pub fn push_bytes(&mut self, now_ms: u32, bytes: &[u8]) {
+    /// Feeds bytes read from the device at `now`.
+    pub fn push_bytes(&mut self, now: Millis, bytes: &[u8]) {
         for &b in bytes {
             match self.decoder.push::<RobotPacket>(b) {
                 None => {}
                 Some(Ok(pkt)) => {
                     self.stats.frames_received += 1;
-                    self.last_rx_ms = now_ms;
-                    self.on_packet(pkt, now_ms);
+                    self.last_rx = now;
+                    self.on_packet(pkt, now);
                 }
                 Some(Err(DecodeError::Version { got })) => {
                     self.stats.bad_frames += 1;
                     if self.state != (LinkState::Incompatible { robot_version: got }) {
                         if self.state == LinkState::Up {
-                            self.go_down(DownReason::Reset, now_ms);
+                            self.go_down(DownReason::Reset, now);
                         }
-                        self.state = LinkState::Incompatible { robot_version: got };
-                        self.push_event(LinkEvent::Incompatible { robot_version: got });
+                        // Without room the state stays, and the robot's next
+                        // frame of that version tries again.
+                        if self.control_room() {
+                            self.state = LinkState::Incompatible { robot_version: got };
+                            self.push_control(LinkEvent::Incompatible { robot_version: got });
+                        }
                     }
                 }
                 Some(Err(_)) => self.stats.bad_frames += 1,
@@ -329,7 +402,7 @@ impl HostLink {
         }
     }
 
-    fn on_packet(&mut self, pkt: RobotPacket, now_ms: u32) {
+    fn on_packet(&mut self, pkt: RobotPacket, now: Millis) {
         if let RobotMsg::Hello {
             nonce,
             firmware_id,
@@ -340,7 +413,9 @@ impl HostLink {
             plan,
         } = pkt.msg
         {
-            if nonce == self.nonce && self.state != LinkState::Up {
+            // Without room for `Up` the answer is ignored; the next hello
+            // gets another one.
+            if nonce == self.nonce && self.state != LinkState::Up && self.control_room() {
                 self.tx.reset();
                 self.rx.reset();
                 self.tx
@@ -355,7 +430,7 @@ impl HostLink {
                 };
                 self.robot = Some(info.clone());
                 self.state = LinkState::Up;
-                self.push_event(LinkEvent::Up(info));
+                self.push_control(LinkEvent::Up(info));
             }
             return;
         }
@@ -363,35 +438,48 @@ impl HostLink {
             return;
         }
         if pkt.msg == RobotMsg::NeedHello {
-            self.go_down(DownReason::RobotRestarted, now_ms);
+            self.go_down(DownReason::RobotRestarted, now);
             return;
         }
-        self.tx.on_ack(pkt.ack, now_ms);
         match pkt.seq {
             Some(seq) => {
+                self.tx.on_ack(pkt.ack, now);
                 self.rx.on_packet(seq, pkt.msg);
                 self.ack_due = true;
-                while let Some(msg) = self.rx.pop() {
-                    self.deliver(msg);
-                }
+                self.deliver_held();
             }
-            None => self.deliver(pkt.msg),
+            // A result or event must come with a sequence number, or it
+            // would be neither acknowledged nor told from a repeat.
+            None if pkt.msg.is_reliable() => self.stats.bad_frames += 1,
+            None => {
+                self.tx.on_ack(pkt.ack, now);
+                self.deliver(pkt.msg);
+            }
         }
     }
 
     fn deliver(&mut self, msg: RobotMsg) {
         let ev = match msg {
-            RobotMsg::Telemetry(t) => LinkEvent::Telemetry(t),
+            RobotMsg::Telemetry(t) => return self.push_telemetry(t),
+            RobotMsg::BadFrame(k) => {
+                // A diagnostic sample, unacknowledged like telemetry: shed
+                // rather than crowd out results.
+                if self.control_room() {
+                    self.push_control(LinkEvent::PeerBadFrame(k));
+                } else {
+                    self.telemetry_shed += 1;
+                }
+                return;
+            }
             RobotMsg::Done { seq } => LinkEvent::Done { seq },
             RobotMsg::Refused { seq, error } => LinkEvent::Refused { seq, error },
             RobotMsg::Event(e) => LinkEvent::Event(e),
-            RobotMsg::BadFrame(k) => LinkEvent::PeerBadFrame(k),
             RobotMsg::Pong { .. }
             | RobotMsg::AckOnly
             | RobotMsg::Hello { .. }
             | RobotMsg::NeedHello => return,
         };
-        self.push_event(ev);
+        self.push_control(ev);
     }
 
     /// Records that the robot now holds `plan` (after a commit it acknowledged).
@@ -401,51 +489,62 @@ impl HostLink {
         }
     }
 
-    fn check_timers(&mut self, now_ms: u32) {
+    fn check_timers(&mut self, now: Millis) {
         if self.state == LinkState::Up {
-            if elapsed(now_ms, self.last_rx_ms) >= self.cfg.link_timeout_ms {
-                self.go_down(DownReason::Silent, now_ms);
-            } else if self.tx.exhausted(now_ms) {
-                self.go_down(DownReason::NotAcknowledged, now_ms);
+            if now.saturating_since(self.last_rx) >= self.cfg.link_timeout_ms {
+                self.go_down(DownReason::Silent, now);
+            } else if self.tx.exhausted(now) {
+                self.go_down(DownReason::NotAcknowledged, now);
             }
         }
     }
 
-    fn paced_out(&self, now_ms: u32) -> bool {
-        // Keep at most about two frames queued in the OS ahead of the wire, so
-        // round-trip samples measure the link, not our own backlog.
-        self.cfg.baud > 0
-            && self.wire_free_us > now_ms as u64 * 1000 + self.frame_time_us(MAX_FRAME_LEN)
+    /// Time our frames still need on the wire at `now`, in µs.
+    fn backlog_us(&self, now: Millis) -> u32 {
+        let drained_us = now.saturating_since(self.wire_at).saturating_mul(1000);
+        self.wire_backlog_us.saturating_sub(drained_us)
     }
 
-    fn frame_time_us(&self, bytes: usize) -> u64 {
+    fn paced_out(&self, now: Millis) -> bool {
+        // Keep at most about two frames queued in the OS ahead of the wire, so
+        // round-trip samples measure the link, not our own backlog.
+        self.cfg.baud > 0 && self.backlog_us(now) > self.frame_time_us(MAX_FRAME_LEN)
+    }
+
+    fn frame_time_us(&self, bytes: usize) -> u32 {
         if self.cfg.baud == 0 {
             0
         } else {
-            bytes as u64 * 10 * 1_000_000 / self.cfg.baud as u64
+            (bytes as u64 * 10 * 1_000_000 / self.cfg.baud as u64).min(u32::MAX as u64) as u32
         }
     }
 
-    /// The next frame to write to the device, if one is due now.
-    pub fn poll_transmit(&mut self, now_ms: u32, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
-        self.check_timers(now_ms);
-        if self.paced_out(now_ms) {
+    /// The next frame to write to the device, if one is due at `now`.
+    pub fn poll_transmit(&mut self, now: Millis, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
+        self.check_timers(now);
+        if self.paced_out(now) {
             return None;
         }
         let (seq, msg) = match self.state {
             LinkState::Connecting | LinkState::Incompatible { .. } => {
-                if before(now_ms, self.next_hello_ms) {
+                if now.is_before(self.next_hello) {
                     return None;
                 }
-                self.next_hello_ms = now_ms.wrapping_add(self.cfg.hello_interval_ms);
-                (None, HostMsg::Hello { nonce: self.nonce })
+                self.next_hello = now + self.cfg.hello_interval_ms;
+                (
+                    None,
+                    HostMsg::Hello {
+                        nonce: self.nonce,
+                        link_loss: self.cfg.link_loss(),
+                    },
+                )
             }
             LinkState::Up => {
-                if let Some((seq, msg)) = self.tx.poll_transmit(now_ms) {
+                if let Some((seq, msg)) = self.tx.poll_transmit(now) {
                     (Some(seq), msg)
                 } else if self.ack_due {
                     (None, HostMsg::AckOnly)
-                } else if elapsed(now_ms, self.last_tx_ms) >= self.cfg.heartbeat_ms {
+                } else if now.saturating_since(self.last_tx) >= self.cfg.heartbeat_ms {
                     (None, HostMsg::Ping { nonce: self.nonce })
                 } else {
                     return None;
@@ -459,58 +558,50 @@ impl HostLink {
         };
         let n = encode_counted(&pkt, out, &mut self.stats).ok()?;
         self.ack_due = false;
-        self.last_tx_ms = now_ms;
-        let start = self.wire_free_us.max(now_ms as u64 * 1000);
-        self.wire_free_us = start + self.frame_time_us(n);
+        self.last_tx = now;
+        self.wire_backlog_us = self.backlog_us(now).saturating_add(self.frame_time_us(n));
+        self.wire_at = now;
         Some(n)
     }
 
     /// The latest time at which `poll_transmit` should be called again, absent new bytes.
-    pub fn poll_timeout(&self, now_ms: u32) -> u32 {
-        let mut at =
-            now_ms.wrapping_add(self.cfg.heartbeat_ms.min(self.cfg.hello_interval_ms).max(1));
-        let mut consider = |t: u32| {
-            if before(t, at) {
-                at = t;
-            }
-        };
+    pub fn poll_timeout(&self, now: Millis) -> Millis {
+        let mut at = now + self.cfg.heartbeat_ms.min(self.cfg.hello_interval_ms).max(1);
+        let mut consider = |t: Millis| at = at.earliest(t);
         match self.state {
             LinkState::Up => {
-                if let Some(t) = self.tx.next_timeout_ms() {
+                if let Some(t) = self.tx.next_timeout() {
                     consider(t);
                 }
-                consider(self.last_rx_ms.wrapping_add(self.cfg.link_timeout_ms));
-                consider(self.last_tx_ms.wrapping_add(self.cfg.heartbeat_ms));
+                consider(self.last_rx + self.cfg.link_timeout_ms);
+                consider(self.last_tx + self.cfg.heartbeat_ms);
                 if self.ack_due || self.tx.has_unsent() {
                     let lead = self.frame_time_us(MAX_FRAME_LEN);
-                    consider(self.wire_free_us.saturating_sub(lead).div_ceil(1000) as u32);
+                    let wait_us = self.backlog_us(now).saturating_sub(lead);
+                    consider(now + wait_us.div_ceil(1000));
                 }
             }
-            _ => consider(self.next_hello_ms),
+            _ => consider(self.next_hello),
         }
-        if before(now_ms, at) {
+        if now.is_before(at) {
             at
         } else {
-            now_ms.wrapping_add(1)
+            now + 1
         }
     }
-}
-
-/// Whether `a` comes before `b` on the wrapping millisecond clock.
-fn before(a: u32, b: u32) -> bool {
-    (a.wrapping_sub(b) as i32) < 0
 }
 
 /// Fuzzing entry point: any bytes from a "robot" into a connected host end,
 /// interleaved with time and requests; checks the host's invariants.
 #[doc(hidden)]
 pub fn fuzz_host(data: &[u8]) {
-    let mut link = HostLink::new(HostLinkConfig::default(), 7, 0);
-    let mut now = 0u32;
+    // Starts a little before the clock wraps, so every input crosses it.
+    let mut now = Millis::from_ms(u32::MAX - 2_000);
+    let mut link = HostLink::new(HostLinkConfig::default(), 7, now);
     let mut out = [0u8; MAX_FRAME_LEN];
     for piece in data.chunks(17) {
         let (head, bytes) = piece.split_at(1);
-        now = now.wrapping_add(head[0] as u32 * 3);
+        now += head[0] as u32 * 3;
         link.push_bytes(now, bytes);
         if head[0] & 1 == 1 {
             let _ = link.send(HostMsg::Stop);
@@ -523,7 +614,7 @@ pub fn fuzz_host(data: &[u8]) {
         }
         while link.poll_event().is_some() {}
         let t = link.poll_timeout(now);
-        assert!(t.wrapping_sub(now) as i32 > 0, "timeout in the future");
+        assert!(now.is_before(t), "timeout in the future");
         assert!(link.in_flight() as usize <= MAX_WINDOW);
     }
 }

@@ -10,7 +10,7 @@
 
 use super::rtt::{RtoConfig, RttEstimator};
 use super::{seq_diff, MAX_WINDOW};
-use crate::Ack;
+use crate::{Ack, Millis};
 
 /// Later packets selectively acked before a hole is taken as lost.
 const FAST_RETRANSMIT_THRESHOLD: u16 = 2;
@@ -27,7 +27,15 @@ pub enum Arrival {
 }
 
 /// The receiving half: in-order delivery from a window of `W` slots.
+///
+/// What arrived is acknowledged at once, but stays in its slot until the
+/// owner takes it with [`Receiver::pop`]: an owner with no room to act on a
+/// packet leaves it there, the window stays closed behind it, and the peer
+/// waits (backpressure) instead of either end dropping anything.
 pub struct Receiver<T, const W: usize> {
+    /// Next sequence number to hand to the owner.
+    read: u16,
+    /// Next sequence number not yet received (everything from `read` to it is held).
     next: u16,
     slots: [Option<T>; W],
 }
@@ -37,6 +45,7 @@ impl<T, const W: usize> Receiver<T, W> {
     pub const fn new() -> Self {
         const { assert!(W.is_power_of_two() && W <= MAX_WINDOW) };
         Self {
+            read: 0,
             next: 0,
             slots: [const { None }; W],
         }
@@ -44,6 +53,7 @@ impl<T, const W: usize> Receiver<T, W> {
 
     /// Forgets everything and expects sequence number 0 again (a new session).
     pub fn reset(&mut self) {
+        self.read = 0;
         self.next = 0;
         for s in &mut self.slots {
             *s = None;
@@ -52,11 +62,10 @@ impl<T, const W: usize> Receiver<T, W> {
 
     /// Offers one reliable packet.
     pub fn on_packet(&mut self, seq: u16, msg: T) -> Arrival {
-        let d = seq_diff(seq, self.next);
-        if d < 0 {
+        if seq_diff(seq, self.next) < 0 {
             return Arrival::Duplicate;
         }
-        if d as usize >= W {
+        if seq_diff(seq, self.read) as usize >= W {
             return Arrival::OutOfWindow;
         }
         let slot = &mut self.slots[seq as usize % W];
@@ -64,14 +73,37 @@ impl<T, const W: usize> Receiver<T, W> {
             return Arrival::Duplicate;
         }
         *slot = Some(msg);
+        while (self.next.wrapping_sub(self.read) as usize) < W
+            && self.slots[self.next as usize % W].is_some()
+        {
+            self.next = self.next.wrapping_add(1);
+        }
         Arrival::Accepted
     }
 
     /// The next packet in order, if it has arrived.
     pub fn pop(&mut self) -> Option<T> {
-        let msg = self.slots[self.next as usize % W].take()?;
-        self.next = self.next.wrapping_add(1);
+        if self.read == self.next {
+            return None;
+        }
+        let msg = self.slots[self.read as usize % W].take()?;
+        self.read = self.read.wrapping_add(1);
         Some(msg)
+    }
+
+    /// Sequence number of the packet [`Receiver::pop`] returns next.
+    pub fn next_to_pop(&self) -> u16 {
+        self.read
+    }
+
+    /// Whether a received packet waits to be popped.
+    pub fn has_ready(&self) -> bool {
+        self.read != self.next
+    }
+
+    /// Received packets waiting to be popped.
+    pub fn ready(&self) -> u16 {
+        self.next.wrapping_sub(self.read)
     }
 
     /// The acknowledgement to send back.
@@ -79,6 +111,9 @@ impl<T, const W: usize> Receiver<T, W> {
         let mut sack = 0u16;
         for i in 0..(W - 1).min(16) {
             let seq = self.next.wrapping_add(1 + i as u16);
+            if seq_diff(seq, self.read) as usize >= W {
+                break;
+            }
             if self.slots[seq as usize % W].is_some() {
                 sack |= 1 << i;
             }
@@ -99,8 +134,8 @@ impl<T, const W: usize> Default for Receiver<T, W> {
 struct Slot<T> {
     msg: T,
     /// When it was last sent; `None` while it waits to be (re)sent.
-    sent_at_ms: Option<u32>,
-    first_sent_ms: u32,
+    sent_at: Option<Millis>,
+    first_sent: Millis,
     transmissions: u8,
     sacked: bool,
     fast_retransmitted: bool,
@@ -171,7 +206,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
 
     /// Whether some queued packet waits for its first or next transmission.
     pub fn has_unsent(&self) -> bool {
-        self.slots.iter().flatten().any(|s| s.sent_at_ms.is_none())
+        self.slots.iter().flatten().any(|s| s.sent_at.is_none())
     }
 
     /// Whether everything queued has been acknowledged.
@@ -187,8 +222,8 @@ impl<T: Clone, const W: usize> Sender<T, W> {
         let seq = self.next_seq;
         self.slots[seq as usize % W] = Some(Slot {
             msg,
-            sent_at_ms: None,
-            first_sent_ms: 0,
+            sent_at: None,
+            first_sent: Millis::ZERO,
             transmissions: 0,
             sacked: false,
             fast_retransmitted: false,
@@ -211,7 +246,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Applies an acknowledgement from the peer.
-    pub fn on_ack(&mut self, ack: Ack, now_ms: u32) -> AckOutcome {
+    pub fn on_ack(&mut self, ack: Ack, now: Millis) -> AckOutcome {
         let mut out = AckOutcome::default();
         // An ack beyond what was ever sent is bogus (e.g. from an old session).
         if seq_diff(ack.next, self.next_seq) > 0 {
@@ -219,7 +254,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
         }
         while seq_diff(ack.next, self.base) > 0 {
             if let Some(slot) = self.slots[self.base as usize % W].take() {
-                self.sample(&slot, now_ms);
+                self.sample(&slot, now);
             }
             self.base = self.base.wrapping_add(1);
             out.newly_acked += 1;
@@ -243,9 +278,9 @@ impl<T: Clone, const W: usize> Sender<T, W> {
             };
             if sample {
                 if let Some(slot) = self.slots[idx].as_ref() {
-                    let (t, n) = (slot.first_sent_ms, slot.transmissions);
+                    let (t, n) = (slot.first_sent, slot.transmissions);
                     if n == 1 {
-                        self.rtt.sample(now_ms.wrapping_sub(t));
+                        self.rtt.sample(now.saturating_since(t));
                     }
                 }
             }
@@ -258,11 +293,11 @@ impl<T: Clone, const W: usize> Sender<T, W> {
                 if let Some(slot) = self.slots[seq as usize % W].as_mut() {
                     if !slot.sacked
                         && !slot.fast_retransmitted
-                        && slot.sent_at_ms.is_some()
+                        && slot.sent_at.is_some()
                         && sacked_above >= FAST_RETRANSMIT_THRESHOLD
                     {
                         slot.fast_retransmitted = true;
-                        slot.sent_at_ms = None;
+                        slot.sent_at = None;
                         out.marked_lost += 1;
                     }
                 }
@@ -287,27 +322,23 @@ impl<T: Clone, const W: usize> Sender<T, W> {
         n
     }
 
-    fn sample(&mut self, slot: &Slot<T>, now_ms: u32) {
+    fn sample(&mut self, slot: &Slot<T>, now: Millis) {
         // Karn's rule: a retransmitted packet's ack cannot say which copy it acks.
         if slot.transmissions == 1 && !slot.sacked {
-            self.rtt.sample(now_ms.wrapping_sub(slot.first_sent_ms));
+            self.rtt.sample(now.saturating_since(slot.first_sent));
         }
     }
 
     /// The next packet to put on the wire: new or lost ones first, then timed-out ones.
-    pub fn poll_transmit(&mut self, now_ms: u32) -> Option<(u16, T)> {
+    pub fn poll_transmit(&mut self, now: Millis) -> Option<(u16, T)> {
         let rto = self.rtt.rto_ms();
         let mut timed_out = None;
         let mut seq = self.base;
         while seq != self.next_seq {
             if let Some(slot) = self.slots[seq as usize % W].as_ref() {
-                match slot.sent_at_ms {
-                    None => return Some(self.transmit(seq, now_ms)),
-                    Some(at)
-                        if !slot.sacked
-                            && timed_out.is_none()
-                            && now_ms.wrapping_sub(at) >= rto =>
-                    {
+                match slot.sent_at {
+                    None => return Some(self.transmit(seq, now)),
+                    Some(at) if !slot.sacked && timed_out.is_none() && now.reached(at + rto) => {
                         timed_out = Some(seq)
                     }
                     _ => {}
@@ -317,45 +348,63 @@ impl<T: Clone, const W: usize> Sender<T, W> {
         }
         let seq = timed_out?;
         self.rtt.backoff();
-        Some(self.transmit(seq, now_ms))
+        Some(self.transmit(seq, now))
     }
 
-    fn transmit(&mut self, seq: u16, now_ms: u32) -> (u16, T) {
+    fn transmit(&mut self, seq: u16, now: Millis) -> (u16, T) {
         let slot = self.slots[seq as usize % W]
             .as_mut()
             .expect("transmit is only called for occupied slots");
         if slot.transmissions == 0 {
-            slot.first_sent_ms = now_ms;
+            slot.first_sent = now;
         } else {
             self.retransmissions += 1;
         }
         slot.transmissions = slot.transmissions.saturating_add(1);
-        slot.sent_at_ms = Some(now_ms);
+        slot.sent_at = Some(now);
         (seq, slot.msg.clone())
     }
 
     /// When the earliest retransmission timeout expires, if anything is in flight.
-    pub fn next_timeout_ms(&self) -> Option<u32> {
+    pub fn next_timeout(&self) -> Option<Millis> {
         let rto = self.rtt.rto_ms();
         self.slots
             .iter()
             .flatten()
             .filter(|s| !s.sacked)
-            .filter_map(|s| s.sent_at_ms)
-            .map(|at| at.wrapping_add(rto))
-            .min_by_key(|t| *t)
+            .filter_map(|s| s.sent_at)
+            .map(|at| at + rto)
+            .reduce(Millis::earliest)
     }
 
     /// Whether some packet has been sent `max_transmissions` times unacknowledged
     /// and has timed out again: the peer is not getting through.
-    pub fn exhausted(&self, now_ms: u32) -> bool {
+    pub fn exhausted(&self, now: Millis) -> bool {
         let rto = self.rtt.rto_ms();
         self.slots.iter().flatten().any(|s| {
             !s.sacked
                 && s.transmissions >= self.max_transmissions
-                && s.sent_at_ms
-                    .is_some_and(|at| now_ms.wrapping_sub(at) >= rto)
+                && s.sent_at.is_some_and(|at| now.reached(at + rto))
         })
+    }
+
+    /// Whether `seq` has been acknowledged cumulatively: the peer delivered
+    /// it and everything before it, so no later session reset can lose it.
+    pub fn is_delivered(&self, seq: u16) -> bool {
+        seq_diff(seq, self.base) < 0
+    }
+
+    /// Hands every packet not yet acknowledged cumulatively to `keep`, oldest
+    /// first, then starts again at sequence number 0 as [`Sender::reset`] does.
+    pub fn reset_handing_back(&mut self, mut keep: impl FnMut(T)) {
+        let mut seq = self.base;
+        while seq != self.next_seq {
+            if let Some(slot) = self.slots[seq as usize % W].take() {
+                keep(slot.msg);
+            }
+            seq = seq.wrapping_add(1);
+        }
+        self.reset();
     }
 
     /// Reliable packets sent more than once.
@@ -372,6 +421,10 @@ impl<T: Clone, const W: usize> Sender<T, W> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn t(ms: u32) -> Millis {
+        Millis::from_ms(ms)
+    }
 
     type S = Sender<u32, 8>;
     type R = Receiver<u32, 8>;
@@ -409,10 +462,10 @@ mod tests {
         }
         assert_eq!(s.queue(9), Err(9));
         for i in 0..3 {
-            assert_eq!(s.poll_transmit(0), Some((i, i as u32)));
+            assert_eq!(s.poll_transmit(t(0)), Some((i, i as u32)));
         }
-        assert_eq!(s.poll_transmit(1), None);
-        let out = s.on_ack(Ack { next: 2, sack: 0 }, 30);
+        assert_eq!(s.poll_transmit(t(1)), None);
+        let out = s.on_ack(Ack { next: 2, sack: 0 }, t(30));
         assert_eq!(out.newly_acked, 2);
         assert!(s.is_acked(0) && s.is_acked(1) && !s.is_acked(2));
         assert!(s.can_queue());
@@ -422,16 +475,16 @@ mod tests {
     fn timeout_retransmits_with_backoff() {
         let mut s = S::new(cfg(), 3);
         s.queue(7).expect("room");
-        assert_eq!(s.poll_transmit(0), Some((0, 7)));
-        assert_eq!(s.poll_transmit(99), None);
-        assert_eq!(s.next_timeout_ms(), Some(100));
-        assert_eq!(s.poll_transmit(100), Some((0, 7)));
+        assert_eq!(s.poll_transmit(t(0)), Some((0, 7)));
+        assert_eq!(s.poll_transmit(t(99)), None);
+        assert_eq!(s.next_timeout(), Some(t(100)));
+        assert_eq!(s.poll_transmit(t(100)), Some((0, 7)));
         assert_eq!(s.retransmissions(), 1);
         assert_eq!(s.rtt().rto_ms(), 200, "backed off");
-        assert_eq!(s.poll_transmit(299), None);
-        assert_eq!(s.poll_transmit(300), Some((0, 7)));
-        assert!(!s.exhausted(300));
-        assert!(s.exhausted(300 + 400));
+        assert_eq!(s.poll_transmit(t(299)), None);
+        assert_eq!(s.poll_transmit(t(300)), Some((0, 7)));
+        assert!(!s.exhausted(t(300)));
+        assert!(s.exhausted(t(300 + 400)));
     }
 
     #[test]
@@ -439,7 +492,7 @@ mod tests {
         let mut s = S::new(cfg(), 5);
         for i in 0..5 {
             s.queue(i).expect("room");
-            s.poll_transmit(0);
+            s.poll_transmit(t(0));
         }
         // 1 was lost; 2, 3, 4 arrived.
         let out = s.on_ack(
@@ -447,17 +500,17 @@ mod tests {
                 next: 1,
                 sack: 0b111,
             },
-            10,
+            t(10),
         );
         assert_eq!(out.newly_acked, 1);
         assert_eq!(out.marked_lost, 1);
         assert_eq!(
-            s.poll_transmit(11),
+            s.poll_transmit(t(11)),
             Some((1, 1)),
             "resent before any timeout"
         );
-        assert_eq!(s.poll_transmit(12), None);
-        let out = s.on_ack(Ack { next: 5, sack: 0 }, 20);
+        assert_eq!(s.poll_transmit(t(12)), None);
+        let out = s.on_ack(Ack { next: 5, sack: 0 }, t(20));
         assert_eq!(out.newly_acked, 4);
         assert!(s.is_idle());
     }
@@ -476,7 +529,7 @@ mod tests {
                 s.queue(next).expect("room");
                 next += 1;
             }
-            while let Some((seq, msg)) = s.poll_transmit(now) {
+            while let Some((seq, msg)) = s.poll_transmit(t(now)) {
                 sent += 1;
                 if sent % 3 != 0 {
                     r.on_packet(seq, msg);
@@ -485,7 +538,7 @@ mod tests {
                     }
                     acks += 1;
                     if acks % 4 != 0 {
-                        s.on_ack(r.ack(), now + 5);
+                        s.on_ack(r.ack(), t(now + 5));
                     }
                 }
             }
@@ -501,11 +554,66 @@ mod tests {
         let mut r = Receiver::<u32, 4>::new();
         for i in 0..70_000u32 {
             s.queue(i).expect("room");
-            let (seq, m) = s.poll_transmit(i).expect("sends");
+            let (seq, m) = s.poll_transmit(t(i)).expect("sends");
             assert_eq!(r.on_packet(seq, m), Arrival::Accepted);
             assert_eq!(r.pop(), Some(i));
-            s.on_ack(r.ack(), i);
+            s.on_ack(r.ack(), t(i));
             assert!(s.is_idle());
         }
+    }
+
+    #[test]
+    fn a_held_packet_is_acked_and_closes_the_window_until_popped() {
+        let mut r = Receiver::<u32, 4>::new();
+        for seq in 0..4 {
+            assert_eq!(r.on_packet(seq, seq as u32), Arrival::Accepted);
+        }
+        // Nothing popped yet: all four are acknowledged, and held.
+        assert_eq!(r.ack(), Ack { next: 4, sack: 0 });
+        assert_eq!(r.on_packet(4, 4), Arrival::OutOfWindow);
+        assert_eq!(r.on_packet(2, 2), Arrival::Duplicate);
+        assert_eq!((r.next_to_pop(), r.ready()), (0, 4));
+        assert_eq!(r.pop(), Some(0));
+        assert_eq!(r.on_packet(4, 4), Arrival::Accepted);
+        assert_eq!(r.ack(), Ack { next: 5, sack: 0 });
+        let popped: heapless::Vec<u32, 8> = core::iter::from_fn(|| r.pop()).collect();
+        assert_eq!(&popped[..], &[1, 2, 3, 4]);
+        assert!(!r.has_ready());
+    }
+
+    #[test]
+    fn timers_order_across_the_clock_wrap() {
+        let mut s = S::new(cfg(), 5);
+        let before = Millis::from_ms(u32::MAX - 150);
+        s.queue(1).expect("room");
+        s.queue(2).expect("room");
+        assert_eq!(s.poll_transmit(before), Some((0, 1)));
+        // The second goes out after the wrap; the first still times out first.
+        assert_eq!(s.poll_transmit(before + 200), Some((1, 2)));
+        assert_eq!(s.next_timeout(), Some(before + 100));
+        assert!(s.poll_transmit(before + 99).is_none());
+        assert_eq!(s.poll_transmit(before + 200), Some((0, 1)), "timed out");
+        s.on_ack(Ack { next: 2, sack: 0 }, before + 230);
+        assert!(s.is_idle() && s.is_delivered(1) && !s.is_delivered(2));
+    }
+
+    #[test]
+    fn a_reset_hands_back_what_was_not_delivered() {
+        let mut s = S::new(cfg(), 5);
+        for i in 0..4 {
+            s.queue(i).expect("room");
+            s.poll_transmit(t(0));
+        }
+        s.on_ack(
+            Ack {
+                next: 1,
+                sack: 0b10,
+            },
+            t(5),
+        );
+        let mut back = heapless::Vec::<u32, 8>::new();
+        s.reset_handing_back(|m| back.push(m).expect("room"));
+        assert_eq!(&back[..], &[1, 2, 3], "a selective ack is no delivery");
+        assert!(s.is_idle());
     }
 }

@@ -4,6 +4,10 @@
 //! reliable messages (results and events) are retransmitted until acked.
 //! Telemetry is newest-wins: a new sample replaces one not yet sent, so it
 //! never queues behind anything.
+//!
+//! A request is handed to the robot only when the window has room for its
+//! answer; until then it waits, acknowledged, in the receive window, which
+//! closes behind it (backpressure), so no answer is ever dropped.
 
 use heapless::Deque;
 
@@ -11,7 +15,8 @@ use super::reliable::{Arrival, Receiver, Sender};
 use super::rtt::RtoConfig;
 use super::{encode_counted, LinkStats};
 use crate::{
-    DecodeError, FrameDecoder, HostMsg, HostPacket, RobotMsg, RobotPacket, Telemetry, MAX_FRAME_LEN,
+    DecodeError, Event, FrameDecoder, FrameErrorKind, HostMsg, HostPacket, Millis, RobotMsg,
+    RobotPacket, Telemetry, MAX_FRAME_LEN,
 };
 
 /// A host message handed to the robot, with its sequence number if it is a request.
@@ -34,6 +39,9 @@ pub struct RobotLink<const RW: usize, const TW: usize> {
     incoming: Deque<HostMsg, 4>,
     control: Deque<RobotMsg, 4>,
     telemetry: Option<Telemetry>,
+    /// Events of a dropped session the host never acknowledged, for the next.
+    handed_back: Deque<Event, TW>,
+    last_heard: Option<Millis>,
     stats: LinkStats,
 }
 
@@ -57,6 +65,8 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
             incoming: Deque::new(),
             control: Deque::new(),
             telemetry: None,
+            handed_back: Deque::new(),
+            last_heard: None,
             stats: LinkStats::ZERO,
         }
     }
@@ -79,22 +89,52 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
         }
     }
 
+    /// When the last valid frame from a host arrived, session or not.
+    pub fn last_heard(&self) -> Option<Millis> {
+        self.last_heard
+    }
+
     /// Starts a new session: called when the host's hello is answered.
     pub fn start_session(&mut self) {
-        self.rx.reset();
-        self.tx.reset();
+        self.end_session();
         self.session = true;
+    }
+
+    /// Forgets the session; events the host never acknowledged are kept for
+    /// [`RobotLink::take_handed_back`], answers to its requests are not (no
+    /// later host asked for them).
+    fn end_session(&mut self) {
+        let handed_back = &mut self.handed_back;
+        self.tx.reset_handing_back(|msg| {
+            if let RobotMsg::Event(ev) = msg {
+                // At most a window of them, and `handed_back` holds a window.
+                let _ = handed_back.push_back(ev);
+            }
+        });
+        self.rx.reset();
+        self.session = false;
         self.ack_due = false;
         self.need_hello_due = false;
     }
 
-    /// Feeds one byte from the host.
-    pub fn push_byte(&mut self, now_ms: u32, byte: u8) {
+    /// An event a dropped session did not deliver, oldest first: the robot
+    /// sends it again in its next session.
+    pub fn take_handed_back(&mut self) -> Option<Event> {
+        self.handed_back.pop_front()
+    }
+
+    /// Whether a reliable message would be accepted now.
+    pub fn can_send(&self) -> bool {
+        self.session && self.tx.can_queue()
+    }
+
+    /// Feeds one byte from the host, received at `now`.
+    pub fn push_byte(&mut self, now: Millis, byte: u8) {
         match self.decoder.push::<HostPacket>(byte) {
             None => {}
             Some(Ok(pkt)) => {
                 self.stats.frames_received += 1;
-                self.on_packet(pkt, now_ms);
+                self.on_packet(pkt, now);
             }
             Some(Err(e)) => {
                 self.stats.bad_frames += 1;
@@ -107,11 +147,20 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
         }
     }
 
-    fn on_packet(&mut self, pkt: HostPacket, now_ms: u32) {
+    fn on_packet(&mut self, pkt: HostPacket, now: Millis) {
+        if pkt.seq.is_some() != pkt.msg.is_reliable() {
+            // A request without a sequence number could be neither
+            // acknowledged nor told from a repeat, so it is never carried
+            // out; nor is a hello or ping that claims one.
+            self.stats.bad_frames += 1;
+            self.queue_control(RobotMsg::BadFrame(FrameErrorKind::Payload));
+            return;
+        }
+        self.last_heard = Some(now);
         match pkt.seq {
             None => {
                 if self.session {
-                    self.tx.on_ack(pkt.ack, now_ms);
+                    self.tx.on_ack(pkt.ack, now);
                 }
                 if pkt.msg != HostMsg::AckOnly && self.incoming.push_back(pkt.msg).is_err() {
                     // Unreliable by definition; the host repeats hellos and pings.
@@ -122,7 +171,7 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
                     self.need_hello_due = true;
                     return;
                 }
-                self.tx.on_ack(pkt.ack, now_ms);
+                self.tx.on_ack(pkt.ack, now);
                 let _: Arrival = self.rx.on_packet(seq, pkt.msg);
                 // Duplicates are acked again: the host's copy of our ack was lost.
                 self.ack_due = true;
@@ -130,14 +179,18 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
         }
     }
 
-    /// The next message to act on: hellos and pings first, then requests in order.
+    /// The next message to act on: hellos and pings first, then requests in
+    /// order, each only once the window has room for its answer.
     pub fn poll_message(&mut self) -> Option<Incoming> {
         if let Some(msg) = self.incoming.pop_front() {
             return Some(Incoming { seq: None, msg });
         }
-        let next = self.rx.ack().next;
+        if !self.can_send() {
+            return None;
+        }
+        let seq = self.rx.next_to_pop();
         self.rx.pop().map(|msg| Incoming {
-            seq: Some(next),
+            seq: Some(seq),
             msg,
         })
     }
@@ -151,7 +204,9 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
 
     /// Sends a message: reliably if it is a result or event, else as soon as possible.
     ///
-    /// Gives a reliable message back if the window is full or there is no session.
+    /// Gives a reliable message back if the window is full or there is no
+    /// session; an answer to a request from [`RobotLink::poll_message`] always
+    /// finds room.
     pub fn send(&mut self, msg: RobotMsg) -> Result<(), RobotMsg> {
         if msg.is_reliable() {
             if !self.session {
@@ -167,20 +222,18 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
     }
 
     /// The next frame to write to the host, if any.
-    pub fn poll_transmit(&mut self, now_ms: u32, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
-        if self.session && self.tx.exhausted(now_ms) {
-            // The host is gone: drop the session and what it did not take.
-            // The plan keeps running; a returning host says hello again.
-            self.session = false;
-            self.tx.reset();
-            self.rx.reset();
+    pub fn poll_transmit(&mut self, now: Millis, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
+        if self.session && self.tx.exhausted(now) {
+            // The host is gone: drop the session. A returning host says hello
+            // again and gets the events this one did not take.
+            self.end_session();
         }
         let (seq, msg) = if let Some(m) = self.control.pop_front() {
             (None, m)
         } else if self.need_hello_due {
             self.need_hello_due = false;
             (None, RobotMsg::NeedHello)
-        } else if let Some((seq, m)) = self.tx.poll_transmit(now_ms) {
+        } else if let Some((seq, m)) = self.tx.poll_transmit(now) {
             (Some(seq), m)
         } else if let Some(t) = self.telemetry.take() {
             (None, RobotMsg::Telemetry(t))
