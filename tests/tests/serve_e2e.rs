@@ -129,7 +129,7 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
         robot["v_r_mm_s"], 40.0,
         "the paper's reference velocity is in force"
     );
-    assert_eq!(robot["protocol_version"], 1);
+    assert_eq!(robot["protocol_version"], hilare_protocol::PROTOCOL_VERSION);
 
     let r = c
         .put(server.url("/api/v1/robots/sim-1/pose"))
