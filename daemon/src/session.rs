@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use hilare_protocol::link::host::{HostLink, HostLinkConfig, LinkEvent, RobotInfo};
 use hilare_protocol::link::upload::Uploader;
 use hilare_protocol::link::LinkStats;
-use hilare_protocol::{HostMsg, Waypoint, MAX_FRAME_LEN};
+use hilare_protocol::{HostMsg, Millis, Waypoint, MAX_FRAME_LEN};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
@@ -267,15 +267,15 @@ type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
 
 struct Pending {
     reply: Reply<()>,
-    deadline_ms: u32,
+    deadline: Millis,
 }
 
 struct ActiveUpload {
     up: Uploader<Vec<Waypoint>>,
     progress: watch::Sender<(usize, usize)>,
     reply: Reply<UploadReport>,
-    started_ms: u32,
-    deadline_ms: u32,
+    started: Millis,
+    deadline: Millis,
     before: LinkStats,
     last_progress: usize,
 }
@@ -283,12 +283,7 @@ struct ActiveUpload {
 struct Closing {
     done: oneshot::Sender<()>,
     stop: Option<oneshot::Receiver<Result<(), CommandError>>>,
-    deadline_ms: u32,
-}
-
-/// Whether `a` comes before `b` on the wrapping millisecond clock.
-fn before(a: u32, b: u32) -> bool {
-    (a.wrapping_sub(b) as i32) < 0
+    deadline: Millis,
 }
 
 /// The session with one connected device, without I/O: fed bytes, commands
@@ -310,10 +305,10 @@ pub struct SessionCore {
 }
 
 impl SessionCore {
-    /// A session that starts its handshake at `now_ms`.
-    pub fn new(config: HostLinkConfig, nonce: u32, now_ms: u32) -> Self {
+    /// A session that starts its handshake at `now`.
+    pub fn new(config: HostLinkConfig, nonce: u32, now: Millis) -> Self {
         Self {
-            link: HostLink::new(config, nonce, now_ms),
+            link: HostLink::new(config, nonce, now),
             config,
             waiting: VecDeque::new(),
             pending: HashMap::new(),
@@ -340,9 +335,9 @@ impl SessionCore {
     }
 
     /// Takes one command.
-    pub fn command(&mut self, now_ms: u32, cmd: SessionCommand) {
+    pub fn command(&mut self, now: Millis, cmd: SessionCommand) {
         match cmd {
-            SessionCommand::Shutdown { done } => self.shutdown(now_ms, true, done),
+            SessionCommand::Shutdown { done } => self.shutdown(now, true, done),
             _ if self.closing.is_some() => cmd.refuse(CommandError::NotConnected(
                 "the daemon is shutting down".into(),
             )),
@@ -381,19 +376,19 @@ impl SessionCore {
                     up: Uploader::new(waypoints, plan_id, start),
                     progress,
                     reply,
-                    started_ms: now_ms,
-                    deadline_ms: now_ms.wrapping_add(UPLOAD_TIMEOUT.as_millis() as u32),
+                    started: now,
+                    deadline: now + UPLOAD_TIMEOUT.as_millis() as u32,
                     before: self.link.stats(),
                     last_progress: usize::MAX,
                 });
-                self.poll_upload(now_ms, 0);
+                self.poll_upload(now, 0);
             }
         }
     }
 
     /// Ends the session: stops the robot first if `stop` and the link is up,
     /// and tells `done` once that is over (or has failed, at most a second later).
-    pub fn shutdown(&mut self, now_ms: u32, stop: bool, done: oneshot::Sender<()>) {
+    pub fn shutdown(&mut self, now: Millis, stop: bool, done: oneshot::Sender<()>) {
         if self.closing.is_some() {
             let _ = done.send(());
             return;
@@ -414,12 +409,12 @@ impl SessionCore {
         self.closing = Some(Closing {
             done,
             stop,
-            deadline_ms: now_ms.wrapping_add(SHUTDOWN_STOP_TIMEOUT.as_millis() as u32),
+            deadline: now + SHUTDOWN_STOP_TIMEOUT.as_millis() as u32,
         });
-        self.check_closing(now_ms);
+        self.check_closing(now);
     }
 
-    fn check_closing(&mut self, now_ms: u32) {
+    fn check_closing(&mut self, now: Millis) {
         let Some(c) = self.closing.as_mut() else {
             return;
         };
@@ -427,7 +422,7 @@ impl SessionCore {
             None => true,
             Some(rx) => !matches!(rx.try_recv(), Err(oneshot::error::TryRecvError::Empty)),
         };
-        if over || !before(now_ms, c.deadline_ms) {
+        if over || now.reached(c.deadline) {
             if let Some(c) = self.closing.take() {
                 let _ = c.done.send(());
             }
@@ -453,9 +448,9 @@ impl SessionCore {
     }
 
     /// Feeds bytes read from the device.
-    pub fn push_bytes(&mut self, now_ms: u32, bytes: &[u8]) {
-        self.link.push_bytes(now_ms, bytes);
-        self.process_events(now_ms);
+    pub fn push_bytes(&mut self, now: Millis, bytes: &[u8]) {
+        self.link.push_bytes(now, bytes);
+        self.process_events(now);
     }
 
     fn window(&self) -> u16 {
@@ -464,16 +459,16 @@ impl SessionCore {
     }
 
     /// The next frame to write, if one is due now.
-    pub fn poll_transmit(&mut self, now_ms: u32, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
-        self.expire(now_ms);
+    pub fn poll_transmit(&mut self, now: Millis, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
+        self.expire(now);
         while self.link.can_send() {
             let Some((msg, reply)) = self.waiting.pop_front() else {
                 break;
             };
             match self.link.send(msg) {
                 Ok(seq) => {
-                    let deadline_ms = now_ms.wrapping_add(REQUEST_TIMEOUT.as_millis() as u32);
-                    self.pending.insert(seq, Pending { reply, deadline_ms });
+                    let deadline = now + REQUEST_TIMEOUT.as_millis() as u32;
+                    self.pending.insert(seq, Pending { reply, deadline });
                 }
                 Err(e) => {
                     let _ = reply.send(Err(CommandError::NotConnected(format!(
@@ -488,22 +483,22 @@ impl SessionCore {
         let reserve = u16::from(window > 1);
         let feed = self.waiting.is_empty()
             && !self.link.has_unsent()
-            && !self.link.paced_out(now_ms)
+            && !self.link.paced_out(now)
             && self.link.in_flight() + reserve < window;
-        self.poll_upload(now_ms, usize::from(feed));
-        let n = self.link.poll_transmit(now_ms, out);
-        self.process_events(now_ms);
+        self.poll_upload(now, usize::from(feed));
+        let n = self.link.poll_transmit(now, out);
+        self.process_events(now);
         n
     }
 
-    fn poll_upload(&mut self, now_ms: u32, limit: usize) {
+    fn poll_upload(&mut self, now: Millis, limit: usize) {
         if let Some(u) = self.upload.as_mut() {
             u.up.poll_at_most(&mut self.link, limit);
         }
-        self.check_upload(now_ms);
+        self.check_upload(now);
     }
 
-    fn check_upload(&mut self, now_ms: u32) {
+    fn check_upload(&mut self, now: Millis) {
         let Some(u) = self.upload.as_mut() else {
             return;
         };
@@ -513,7 +508,7 @@ impl SessionCore {
         }
         let result = match u.up.result() {
             Some(r) => r,
-            None if !before(now_ms, u.deadline_ms) => {
+            None if now.reached(u.deadline) => {
                 if let Some(u) = self.upload.take() {
                     let _ = u
                         .reply
@@ -535,7 +530,7 @@ impl SessionCore {
                     total,
                     u.before,
                     self.link.stats(),
-                    now_ms.wrapping_sub(u.started_ms) as f64 / 1000.0,
+                    now.since(u.started) as f64 / 1000.0,
                     self.config.baud,
                 ))
             }
@@ -544,11 +539,11 @@ impl SessionCore {
         let _ = u.reply.send(r);
     }
 
-    fn expire(&mut self, now_ms: u32) {
+    fn expire(&mut self, now: Millis) {
         let late: Vec<u16> = self
             .pending
             .iter()
-            .filter(|(_, p)| !before(now_ms, p.deadline_ms))
+            .filter(|(_, p)| now.reached(p.deadline))
             .map(|(&seq, _)| seq)
             .collect();
         for seq in late {
@@ -558,11 +553,11 @@ impl SessionCore {
                     .send(Err(CommandError::from(LinkError::Timeout(REQUEST_TIMEOUT))));
             }
         }
-        self.check_upload(now_ms);
-        self.check_closing(now_ms);
+        self.check_upload(now);
+        self.check_closing(now);
     }
 
-    fn process_events(&mut self, now_ms: u32) {
+    fn process_events(&mut self, now: Millis) {
         while let Some(ev) = self.link.poll_event() {
             if let Some(u) = self.upload.as_mut() {
                 u.up.on_event(&ev, &mut self.link);
@@ -587,8 +582,8 @@ impl SessionCore {
             }
             self.events.push_back(SessionEvent::Link(ev));
         }
-        self.check_upload(now_ms);
-        self.check_closing(now_ms);
+        self.check_upload(now);
+        self.check_closing(now);
     }
 
     fn fail_requests(&mut self, error: CommandError) {
@@ -613,32 +608,28 @@ impl SessionCore {
     }
 
     /// The latest time to call [`Self::poll_transmit`] again, absent new bytes or commands.
-    pub fn poll_timeout(&self, now_ms: u32) -> u32 {
-        let mut at = self.link.poll_timeout(now_ms);
-        let mut consider = |t: u32| {
-            if before(t, at) {
-                at = t;
-            }
-        };
+    pub fn poll_timeout(&self, now: Millis) -> Millis {
+        let mut at = self.link.poll_timeout(now);
+        let mut consider = |t: Millis| at = at.earliest(t);
         for p in self.pending.values() {
-            consider(p.deadline_ms);
+            consider(p.deadline);
         }
         if let Some(u) = &self.upload {
-            consider(u.deadline_ms);
+            consider(u.deadline);
             if u.up.result().is_none() {
-                consider(self.link.unpaced_at_ms());
+                consider(self.link.unpaced_at(now));
             }
         }
         if !self.waiting.is_empty() {
-            consider(self.link.unpaced_at_ms());
+            consider(self.link.unpaced_at(now));
         }
         if let Some(c) = &self.closing {
-            consider(c.deadline_ms);
+            consider(c.deadline);
         }
-        if before(now_ms, at) {
+        if now.is_before(at) {
             at
         } else {
-            now_ms.wrapping_add(1)
+            now + 1
         }
     }
 
@@ -758,7 +749,7 @@ async fn drive(
     backoff: &mut Backoff,
 ) -> Option<LinkError> {
     let epoch = Instant::now();
-    let now = || epoch.elapsed().as_millis() as u32;
+    let now = || Millis::from_ms(epoch.elapsed().as_millis() as u32);
     let mut core = SessionCore::new(cfg.link.host_config(), fresh_nonce(), now());
     let mut frame = [0u8; MAX_FRAME_LEN];
     let mut buf = vec![0u8; 1024];
@@ -786,7 +777,7 @@ async fn drive(
             return None;
         }
         let wake =
-            Instant::now() + Duration::from_millis(core.poll_timeout(t).wrapping_sub(t) as u64);
+            Instant::now() + Duration::from_millis(core.poll_timeout(t).saturating_since(t) as u64);
         tokio::select! {
             // Commands first: a stop must not wait behind bytes or timers.
             biased;

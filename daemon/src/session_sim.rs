@@ -4,7 +4,9 @@
 
 use hilare_firmware_link::sim::radio::{Radio, RadioConfig};
 use hilare_firmware_link::sim::{SimConfig, SimRobot};
-use hilare_protocol::{FrameDecoder, HostMsg, HostPacket, Pose, RunState, Waypoint, MAX_FRAME_LEN};
+use hilare_protocol::{
+    FrameDecoder, HostMsg, HostPacket, Millis, Pose, RunState, Waypoint, MAX_FRAME_LEN,
+};
 use tokio::sync::{oneshot, watch};
 
 use crate::link::{LinkOptions, UploadReport};
@@ -43,9 +45,10 @@ impl SessionHarness {
         let opts = LinkOptions {
             baud: radio.baud,
             window: None,
+            ..LinkOptions::default()
         };
         Self {
-            core: SessionCore::new(opts.host_config(), 7, 0),
+            core: SessionCore::new(opts.host_config(), 7, Millis::ZERO),
             robot: SimRobot::new(&sim),
             uplink: Radio::new(radio, seed * 2 + 1),
             downlink: Radio::new(radio, seed * 2 + 2),
@@ -56,12 +59,17 @@ impl SessionHarness {
         }
     }
 
+    /// Virtual time as the session reads it.
+    pub fn now(&self) -> Millis {
+        Millis::from_ms(self.now_ms)
+    }
+
     /// Advances one millisecond.
     pub fn step_ms(&mut self) {
         self.now_ms += 1;
         let now_ns = self.now_ms as u64 * 1_000_000;
         let mut frame = [0u8; MAX_FRAME_LEN];
-        while let Some(n) = self.core.poll_transmit(self.now_ms, &mut frame) {
+        while let Some(n) = self.core.poll_transmit(self.now(), &mut frame) {
             self.uplink.send(now_ns, &frame[..n]);
         }
         let mut bytes = Vec::new();
@@ -77,7 +85,7 @@ impl SessionHarness {
         self.downlink.send(now_ns, &out);
         bytes.clear();
         self.downlink.recv(now_ns, &mut bytes);
-        self.core.push_bytes(self.now_ms, &bytes);
+        self.core.push_bytes(self.now(), &bytes);
         while let Some(ev) = self.core.poll_event() {
             self.events.push(ev);
         }
@@ -98,7 +106,7 @@ impl SessionHarness {
     pub fn request(&mut self, msg: HostMsg) -> oneshot::Receiver<Result<(), CommandError>> {
         let (reply, rx) = oneshot::channel();
         self.core
-            .command(self.now_ms, SessionCommand::Request { msg, reply });
+            .command(self.now(), SessionCommand::Request { msg, reply });
         rx
     }
 
@@ -112,7 +120,7 @@ impl SessionHarness {
         let (progress, prx) = watch::channel((0, waypoints.len()));
         let (reply, rx) = oneshot::channel();
         self.core.command(
-            self.now_ms,
+            self.now(),
             SessionCommand::Upload {
                 waypoints,
                 plan_id,

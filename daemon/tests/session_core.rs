@@ -153,7 +153,7 @@ fn shutdown_stops_a_running_robot_and_then_ends_the_session() {
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     b.upload_and_run(rectangle());
     let (done, mut done_rx) = oneshot::channel();
-    b.core.shutdown(b.now_ms, true, done);
+    b.core.shutdown(b.now(), true, done);
     let mut late = b.request(HostMsg::Start);
     assert!(b.run_until(2_000, |b| b.core.is_finished()));
     assert_eq!(b.robot.robot().state(), RunState::Stopped);
@@ -170,7 +170,7 @@ fn shutdown_with_continue_leaves_the_robot_running() {
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
     b.upload_and_run(rectangle());
     let (done, _rx) = oneshot::channel();
-    b.core.shutdown(b.now_ms, false, done);
+    b.core.shutdown(b.now(), false, done);
     assert!(b.core.is_finished(), "nothing to wait for");
     b.run_until(200, |_| false);
     assert_eq!(b.robot.robot().state(), RunState::Running);

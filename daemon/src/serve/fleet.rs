@@ -349,6 +349,8 @@ impl Robot {
         let mut scfg = SessionConfig::new(device);
         scfg.link.baud = baud;
         scfg.on_link_loss = config.on_link_loss;
+        // hilare's firmware enforces this itself, told in the hello.
+        scfg.link.stop_on_link_loss = config.on_link_loss == LinkLossPolicy::Stop;
         scfg.on_shutdown = config.on_shutdown;
         let session = match config.protocol {
             crate::emulate::RobotProtocol::Hilare => Session::spawn(scfg),
