@@ -209,3 +209,93 @@ async fn a_daemon_that_stops_stops_its_robot_unless_told_to_leave_it_running() {
         stop(daemon, Signal::SIGKILL).await;
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_whose_daemon_vanishes_stops_by_itself_unless_told_to_continue() {
+    let c = reqwest::Client::new();
+    for (on_link_loss, expected) in [("stop", "faulted"), ("continue", "running")] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let dev = dir.path().join("epuck");
+        let cfg = dir.path().join("h.toml");
+        std::fs::write(
+            &cfg,
+            format!(
+                "[[robots]]\nid = \"r\"\ndevice = {:?}\non_link_loss = {on_link_loss:?}\n",
+                dev.display().to_string()
+            ),
+        )
+        .expect("config");
+        let args = ["--config".into(), cfg.display().to_string()];
+        let logs = dir.path().join("logs");
+        let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+        let (daemon, base) = serve_with(&args, &logs).await;
+        robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+        let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+        let r = c
+            .put(format!("{base}/api/v1/robots/r/plan"))
+            .json(&plan)
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(r.status(), 202);
+        robot_until(&c, &base, "the run", |v| {
+            v["telemetry"]["state"] == "running"
+        })
+        .await;
+        // Killed outright: nothing is sent, the robot only notices the silence.
+        stop(daemon, Signal::SIGKILL).await;
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let (daemon, base) = serve_with(&args, &logs).await;
+        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+        assert_eq!(
+            v["telemetry"]["state"], expected,
+            "on_link_loss = {on_link_loss}: {v}"
+        );
+        stop(daemon, Signal::SIGKILL).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
+    let c = reqwest::Client::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/r/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    robot_until(&c, &base, "the run", |v| {
+        v["telemetry"]["state"] == "running"
+    })
+    .await;
+    stop(emu, Signal::SIGKILL).await;
+    let t0 = Instant::now();
+    let runs = loop {
+        let runs: Value = c
+            .get(format!("{base}/api/v1/robots/r/runs"))
+            .send()
+            .await
+            .expect("sent")
+            .json()
+            .await
+            .expect("json");
+        if runs[0]["active"] == false {
+            break runs;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the run never ended: {runs}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(runs[0]["end_state"], "link_lost", "{runs}");
+    assert_eq!(runs[0]["reached_final_waypoint"], false, "{runs}");
+    stop(daemon, Signal::SIGINT).await;
+}
