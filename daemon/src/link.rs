@@ -77,7 +77,6 @@ pub struct SerialLink {
     epoch: Instant,
     rx: Vec<u8>,
     baud: u32,
-    sink: Option<tokio::sync::mpsc::Sender<LinkEvent>>,
     /// Events not yet taken by the caller.
     pub events: Vec<LinkEvent>,
 }
@@ -189,7 +188,6 @@ impl SerialLink {
             epoch: Instant::now(),
             rx: vec![0; 1024],
             baud: opts.baud.max(1),
-            sink: None,
             events: Vec::new(),
         })
     }
@@ -230,11 +228,6 @@ impl SerialLink {
             _ = tokio::time::sleep_until(wake.into()) => {}
         }
         while let Some(ev) = self.link.poll_event() {
-            if let Some(sink) = &self.sink {
-                // A consumer that falls behind loses events (telemetry first
-                // in practice, as it is most of them) rather than stalling the link.
-                let _ = sink.try_send(ev.clone());
-            }
             self.events.push(ev);
         }
         Ok(())
@@ -343,11 +336,6 @@ impl SerialLink {
             }
             self.pump(deadline).await?;
         }
-    }
-
-    /// Also sends every event to `sink` as it happens.
-    pub fn set_event_sink(&mut self, sink: tokio::sync::mpsc::Sender<LinkEvent>) {
-        self.sink = Some(sink);
     }
 
     /// Takes the events gathered so far.
