@@ -419,6 +419,8 @@ pub struct StopBench {
     pub max_ms: f64,
     /// Worst time from the call until the robot's run state read stopped.
     pub max_stopped_ms: f64,
+    /// The same upload run to its end through the session (no stop): upload time over wire time.
+    pub session_upload_ratio: f64,
 }
 
 /// Starts the rectangle, then a 4096-waypoint upload, and sends Stop at a
@@ -466,6 +468,20 @@ pub fn stop_under_upload(latency_ms: u32, loss: f64, runs: u32) -> anyhow::Resul
         }
     }
     anyhow::ensure!(!arrived.is_empty(), "no stop arrived");
+    let mut h = SessionHarness::new(radio, 0);
+    anyhow::ensure!(
+        h.run_until(5_000, |h| h.core.link().is_up()),
+        "no handshake"
+    );
+    let (mut reply, _) = h.upload(big, false);
+    let mut report = None;
+    h.run_until(120_000, |_| {
+        report = reply.try_recv().ok();
+        report.is_some()
+    });
+    let report = report
+        .ok_or_else(|| anyhow::anyhow!("the upload did not end"))?
+        .map_err(|e| anyhow::anyhow!("the upload failed: {e}"))?;
     arrived.sort_by(f64::total_cmp);
     Ok(StopBench {
         latency_ms,
@@ -475,5 +491,6 @@ pub fn stop_under_upload(latency_ms: u32, loss: f64, runs: u32) -> anyhow::Resul
         p50_ms: arrived[arrived.len() / 2],
         max_ms: arrived[arrived.len() - 1],
         max_stopped_ms: stopped_ms,
+        session_upload_ratio: report.elapsed_s / report.wire_time_s.max(1e-9),
     })
 }

@@ -197,14 +197,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&b)?);
             } else {
                 println!(
-                    "stop: 4096-waypoint upload at 115200 baud, {} ms latency, {:.1} % loss: Stop on the robot's wire {:.1} ms after the call at the median, {:.1} ms at worst (bound: one frame {:.1} ms + 10 ms + latency), robot stopped {:.1} ms after at worst; {} runs",
+                    "stop: 4096-waypoint upload at 115200 baud, {} ms latency, {:.1} % loss: Stop on the robot's wire {:.1} ms after the call at the median, {:.1} ms at worst (bound: one frame {:.1} ms + 10 ms + latency), robot stopped {:.1} ms after at worst; {} runs. The same upload to its end through the session: {:.3}× its wire time",
                     b.latency_ms,
                     b.loss * 100.0,
                     b.p50_ms,
                     b.max_ms,
                     b.frame_time_ms,
                     b.max_stopped_ms,
-                    b.runs
+                    b.runs,
+                    b.session_upload_ratio
                 );
             }
         }
