@@ -66,6 +66,18 @@ pub struct EmulateCmd {
     /// Firmware to emulate: hilare's own, or the stock Advanced Sercom firmware.
     #[arg(long, value_enum, default_value_t = crate::emulate::RobotProtocol::Hilare)]
     pub protocol: crate::emulate::RobotProtocol,
+    /// Stock firmware only: probability that a byte is lost, each way.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
+    pub byte_loss: f64,
+    /// Stock firmware only: hold back every N-th answer (0: never).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub stall_every: u32,
+    /// Stock firmware only: how long a held-back answer waits.
+    #[arg(long, default_value_t = 0)]
+    pub stall_ms: u32,
+    /// Stock firmware only: lose the first set-speed command byte received after this robot time.
+    #[arg(long, value_name = "MS")]
+    pub drop_set_speed_at_ms: Option<u64>,
 }
 
 /// `hilare report`.

@@ -39,6 +39,14 @@ pub struct EmulatorConfig {
     pub time_scale: f64,
     /// Which firmware the emulated robot runs.
     pub protocol: RobotProtocol,
+    /// Stock robots only: probability that a byte is lost, each way.
+    pub byte_loss: f64,
+    /// Stock robots only: every this many answers, one is held back (0: never).
+    pub stall_every: u32,
+    /// Stock robots only: how long a held-back answer waits, ms.
+    pub stall_ms: u32,
+    /// Stock robots only: the first set-speed byte after this robot time is lost.
+    pub drop_set_speed_at_ms: Option<u64>,
 }
 
 /// The firmware a robot runs, and so the protocol it speaks.
@@ -63,18 +71,44 @@ pub enum RobotProtocol {
 }
 
 /// The emulated robot of either kind.
+// One per emulator: the size of its variants does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Emulated {
     Hilare(SimRobot),
     Stock(hilare_firmware_link::sim::asercom::StockRobot),
 }
 
 impl Emulated {
-    fn new(protocol: RobotProtocol, config: &SimConfig) -> Self {
-        match protocol {
+    fn new(emu: &EmulatorConfig, config: &SimConfig) -> Self {
+        use hilare_firmware_link::sim::asercom::{Impairments, StockRobot};
+        match emu.protocol {
             RobotProtocol::Hilare => Self::Hilare(SimRobot::new(config)),
-            RobotProtocol::Asercom => {
-                Self::Stock(hilare_firmware_link::sim::asercom::StockRobot::new(config))
-            }
+            RobotProtocol::Asercom => Self::Stock(StockRobot::with_impairments(
+                config,
+                Impairments {
+                    byte_loss: emu.byte_loss,
+                    corrupt: 0.0,
+                    stall_every: emu.stall_every,
+                    stall_ms: emu.stall_ms,
+                    drop_set_speed_at_ms: emu.drop_set_speed_at_ms,
+                    seed: emu.seed.wrapping_mul(2).wrapping_add(3) ^ config.boot_id as u64,
+                },
+            )),
+        }
+    }
+
+    /// Wheel speeds the motors run at, steps/s, for a stock robot.
+    fn motor_speeds(&self) -> Option<(i16, i16)> {
+        match self {
+            Self::Hilare(_) => None,
+            Self::Stock(r) => Some(r.speeds()),
+        }
+    }
+
+    fn true_pose(&self) -> Pose {
+        match self {
+            Self::Hilare(r) => r.true_pose(),
+            Self::Stock(r) => r.true_pose(),
         }
     }
 
@@ -111,6 +145,10 @@ impl Default for EmulatorConfig {
             start: Pose::default(),
             time_scale: 1.0,
             protocol: RobotProtocol::Hilare,
+            byte_loss: 0.0,
+            stall_every: 0,
+            stall_ms: 0,
+            drop_set_speed_at_ms: None,
         }
     }
 }
@@ -207,6 +245,10 @@ pub struct EmulatorStats {
     pub downlink: RadioStats,
     /// Robot boots (1 + restarts).
     pub boots: u32,
+    /// A stock robot's motor speeds at the end (left, right), steps/s.
+    pub final_speeds: Option<(i16, i16)>,
+    /// Where the robot really was at the end.
+    pub true_pose: Pose,
 }
 
 /// A running emulator.
@@ -293,7 +335,7 @@ fn run(
     let mut uplink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(1));
     let mut downlink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(2));
     let mut boots = 1;
-    let mut robot = Emulated::new(config.protocol, &sim_config(&config, boots));
+    let mut robot = Emulated::new(&config, &sim_config(&config, boots));
     let mut pty = Some(pty);
     let scale = if config.time_scale.is_finite() && config.time_scale > 0.0 {
         config.time_scale
@@ -314,11 +356,13 @@ fn run(
                         uplink: uplink.stats(),
                         downlink: downlink.stats(),
                         boots,
+                        final_speeds: robot.motor_speeds(),
+                        true_pose: robot.true_pose(),
                     })
                 }
                 Control::RestartRobot => {
                     boots += 1;
-                    robot = Emulated::new(config.protocol, &sim_config(&config, boots));
+                    robot = Emulated::new(&config, &sim_config(&config, boots));
                 }
                 Control::Stall { ms } => {
                     let until = (sim_ms + ms as u64) * 1_000_000;

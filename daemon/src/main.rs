@@ -1,6 +1,6 @@
 //! The `hilare` command.
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::time::Duration;
 
 use anyhow::Context;
@@ -304,6 +304,10 @@ async fn emulate(cmd: EmulateCmd) -> anyhow::Result<()> {
             start: cmd.start,
             time_scale: cmd.time_scale,
             protocol: cmd.protocol,
+            byte_loss: cmd.byte_loss,
+            stall_every: cmd.stall_every,
+            stall_ms: cmd.stall_ms,
+            drop_set_speed_at_ms: cmd.drop_set_speed_at_ms,
         },
         pty,
     );
@@ -323,6 +327,20 @@ async fn emulate(cmd: EmulateCmd) -> anyhow::Result<()> {
         stats.uplink.bytes_corrupted,
         stats.downlink.bytes_corrupted
     );
+    // On stdout, for whoever started the emulator to check what the robot was
+    // left doing; nobody may be reading any more, which is fine.
+    let p = stats.true_pose;
+    let speeds = match stats.final_speeds {
+        Some((l, r)) => format!("{l},{r}"),
+        None => "-".into(),
+    };
+    let mut out = std::io::stdout();
+    let _ = writeln!(
+        out,
+        "final wheel speeds {speeds} steps/s, true pose {:.2},{:.2},{:.4}",
+        p.x_mm, p.y_mm, p.theta_rad
+    );
+    let _ = out.flush();
     Ok(())
 }
 
