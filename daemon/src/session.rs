@@ -83,6 +83,8 @@ pub enum SessionEvent {
     },
     /// Something on the link: up (with the plan the robot holds), down, telemetry, events.
     Link(LinkEvent),
+    /// Something the daemon should log that is neither a link change nor a robot event.
+    Notice(String),
 }
 
 /// Why the session did not carry out a command.

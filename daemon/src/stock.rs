@@ -1,48 +1,89 @@
 //! Robots on their stock firmware (Advanced Sercom), driven without flashing:
-//! the paper's controller runs here in the daemon. Each cycle it sends the
+//! the paper's controller runs here in the daemon. Each cycle sends the
 //! wheel speeds and reads the 16-bit step counters in one binary packet,
-//! integrates odometry from the steps (Eq 31, across the counters' wrap),
-//! and computes the next speeds with the same tracker the firmware runs.
+//! one exchange ahead of the answers, integrates odometry from the steps
+//! (Eq 31) and computes the next speeds with the tracker the firmware runs.
 //!
-//! The session speaks to the fleet exactly like a hilare-firmware session
-//! (`SessionEvent`s in, `SessionCommand`s out), so the API, telemetry, MCAP,
-//! runs and metrics are the same for both kinds of robot.
+//! The stock firmware has no timeout and no framing: one lost or corrupted
+//! byte can leave it reading binary packets as a text line, deaf, driving at
+//! its last speeds. So the driver resynchronises (see
+//! [`hilare_protocol::asercom::resync_sequence`]: zeros, CR, text `S`) at
+//! open, after any missed or implausible answer, on Stop, and before it lets
+//! go of the robot, then reads the 32-bit counters as text and carries on
+//! from the last good reading without losing a step.
+//!
+//! [`Driver`] is that logic without I/O and without a clock (time comes in
+//! as a parameter), so it runs against the emulated stock robot in virtual
+//! time ([`VirtualRig`]); [`spawn`] puts it behind a serial port. The session
+//! speaks to the fleet exactly like a hilare-firmware session, so the API,
+//! telemetry, MCAP, runs and metrics are the same for both kinds of robot.
 
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use hilare_firmware_link::control::wheel_speeds;
 use hilare_firmware_link::odometry::Odometry;
+use hilare_firmware_link::sim::asercom::{Impairments, StockRobot};
+use hilare_firmware_link::sim::SimConfig;
 use hilare_firmware_link::stepgen::WheelSteps;
 use hilare_firmware_link::tracker::Tracker;
 use hilare_firmware_link::Geometry;
 use hilare_protocol::asercom::{
-    control_packet, parse_steps, StepUnwrapper, CONTROL_ANSWER_LEN, MAX_STEPS_PER_S,
+    control_packet, parse_steps, parse_text_steps, resync_sequence, CONTROL_ANSWER_LEN,
+    HW_VERSION_LINE, MAX_STEPS_PER_S, SET_SPEED, STOP_ANSWER,
 };
 use hilare_protocol::link::host::{DownReason, LinkEvent, RobotInfo};
 use hilare_protocol::{
-    ControllerParams, ErrorCode, Event, HostMsg, PlanInfo, Pose, RunState, Telemetry, Waypoint,
+    ControllerParams, ErrorCode, Event, Fault, HostMsg, PlanInfo, Pose, RunState, Telemetry,
+    Waypoint,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
-use tokio_serial::SerialPortBuilderExt;
+use tokio_serial::{SerialPort, SerialPortBuilderExt};
 
 use crate::link::UploadReport;
 use crate::reconnect::{wait_refusing, Backoff, Waited};
 use crate::session::{
-    CommandError, Session, SessionCommand, SessionConfig, SessionEvent, ShutdownPolicy,
+    CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
+    ShutdownPolicy,
 };
 
-/// Control cycle of the host-side loop: one exchange per cycle.
-pub const CYCLE: Duration = Duration::from_millis(20);
+/// Control cycle of the host-side loop, ms: one exchange per cycle.
+pub const CYCLE_MS: u64 = 20;
 
-/// How long to wait for the robot's answer to one exchange.
-const ANSWER_TIMEOUT: Duration = Duration::from_millis(300);
+/// Control cycle of the host-side loop.
+pub const CYCLE: Duration = Duration::from_millis(CYCLE_MS);
 
-/// Exchanges that may go unanswered in a row before the link counts as down.
-const MISSES: u32 = 5;
+/// Exchanges in flight at most: one ahead of the answer being waited for,
+/// so a round trip of up to two cycles keeps the 20 ms period.
+pub const PIPELINE_DEPTH: usize = 2;
+
+/// An exchange unanswered this long after it was sent is missed.
+const ANSWER_TIMEOUT_MS: u64 = 250;
+
+/// A resynchronisation unanswered this long is sent again.
+const RESYNC_TIMEOUT_MS: u64 = 400;
+
+/// No good answer for this long: the link counts as lost.
+const LINK_LOSS_MS: u64 = 1000;
+
+/// Steps a counter may move beyond what 1100 steps/s allow, for rounding
+/// and the firmware's microstep counting.
+const STEP_MARGIN: i64 = 4;
+
+/// How long a shutdown waits for the robot to confirm its stop.
+const SHUTDOWN_WAIT: Duration = Duration::from_millis(300);
+
+/// A write that takes longer than this means the device is stuck.
+const WRITE_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// Most waypoints the daemon holds for a stock robot.
 pub const PLAN_CAPACITY: u16 = 4096;
+
+/// Largest step count a wheel can make in `dt_ms`, with the margin.
+fn max_steps(dt_ms: u64) -> i64 {
+    MAX_STEPS_PER_S as i64 * dt_ms as i64 / 1000 + STEP_MARGIN
+}
 
 /// Starts a session for a stock-firmware robot on `cfg.device`.
 pub fn spawn(cfg: SessionConfig, geometry: Geometry) -> Session {
@@ -52,6 +93,8 @@ pub fn spawn(cfg: SessionConfig, geometry: Geometry) -> Session {
     Session::from_parts(ctx, erx, task)
 }
 
+/// The plan, tracker and odometry of one stock robot: what a hilare robot
+/// keeps on board, kept here.
 struct Robot {
     geometry: Geometry,
     params: ControllerParams,
@@ -59,13 +102,10 @@ struct Robot {
     tracker: Tracker,
     plan: Vec<Waypoint>,
     plan_info: Option<PlanInfo>,
-    left: StepUnwrapper,
-    right: StepUnwrapper,
-    counts: (i64, i64),
     speeds: (i16, i16),
     telemetry_every: u32,
     cycle: u32,
-    started: Instant,
+    last_telemetry_ms: u64,
 }
 
 impl Robot {
@@ -77,13 +117,10 @@ impl Robot {
             tracker: Tracker::new(),
             plan: Vec::new(),
             plan_info: None,
-            left: StepUnwrapper::new(),
-            right: StepUnwrapper::new(),
-            counts: (0, 0),
             speeds: (0, 0),
             telemetry_every: 1,
             cycle: 0,
-            started: Instant::now(),
+            last_telemetry_ms: 0,
         }
     }
 
@@ -95,12 +132,9 @@ impl Robot {
         }
     }
 
-    /// Applies the steps counted since the last answer, interleaving the two
+    /// Applies steps counted since the last reading, interleaving the two
     /// wheels so that odometry sees them move together, as they did.
-    fn apply_steps(&mut self, raw: (i16, i16)) {
-        let now = (self.left.update(raw.0), self.right.update(raw.1));
-        let (dl, dr) = (now.0 - self.counts.0, now.1 - self.counts.1);
-        self.counts = now;
+    fn apply_steps(&mut self, dl: i64, dr: i64) {
         let n = dl.abs().max(dr.abs());
         let (mut done_l, mut done_r) = (0i64, 0i64);
         for k in 1..=n {
@@ -141,7 +175,9 @@ impl Robot {
         };
     }
 
-    fn telemetry(&mut self, dt_s: f32) -> Telemetry {
+    fn telemetry(&mut self, now_ms: u64) -> Telemetry {
+        let dt_s = (now_ms.saturating_sub(self.last_telemetry_ms) as f32 / 1000.0).max(1e-3);
+        self.last_telemetry_ms = now_ms;
         // As the hilare firmware reports it: the velocity the wheels are
         // commanded to run at (steps counted over one 20 ms cycle alias by ±6 mm/s).
         let _ = self.odom.take_cycle_velocity(dt_s);
@@ -150,7 +186,7 @@ impl Robot {
         let (v, w) = ((l + r) / 2.0, (r - l) / self.geometry.axle_mm);
         let (steps_left, steps_right) = self.odom.steps();
         Telemetry {
-            time_ms: self.started.elapsed().as_millis() as u32,
+            time_ms: now_ms as u32,
             pose: self.odom.pose(),
             steps_left,
             steps_right,
@@ -162,16 +198,24 @@ impl Robot {
     }
 
     /// Carries out a request; the answer as the session reports it.
-    fn request(&mut self, msg: HostMsg) -> Result<(), CommandError> {
+    fn request(&mut self, msg: HostMsg, link_up: bool) -> Result<(), CommandError> {
         let refused = |e: ErrorCode| {
             Err(CommandError::Refused(format!(
                 "the robot refused the request: {e}"
             )))
         };
+        let away = || {
+            Err(CommandError::NotConnected(
+                "the robot is not connected; it would start driving when it comes back".into(),
+            ))
+        };
         match msg {
             HostMsg::Start => {
                 if self.plan_info.is_none() {
                     return refused(ErrorCode::NoPlan);
+                }
+                if !link_up {
+                    return away();
                 }
                 self.tracker.start(&self.odom.pose());
             }
@@ -186,6 +230,9 @@ impl Robot {
                 self.speeds = (0, 0);
             }
             HostMsg::Resume => {
+                if self.tracker.state() == RunState::Paused && !link_up {
+                    return away();
+                }
                 if !self.tracker.resume() {
                     return refused(ErrorCode::NotRunning);
                 }
@@ -204,7 +251,7 @@ impl Robot {
                 Err(e) => return refused(ErrorCode::InvalidParams(e)),
             },
             HostMsg::SetTelemetry { period_ms } => {
-                self.telemetry_every = (period_ms as u32 / CYCLE.as_millis() as u32).max(1);
+                self.telemetry_every = (period_ms as u32 / CYCLE_MS as u32).max(1);
             }
             _ => {
                 return Err(CommandError::Refused(
@@ -220,11 +267,17 @@ impl Robot {
         waypoints: Vec<Waypoint>,
         plan_id: u32,
         start: bool,
+        link_up: bool,
     ) -> Result<UploadReport, CommandError> {
         if waypoints.is_empty() || waypoints.len() > PLAN_CAPACITY as usize {
             return Err(CommandError::Refused(format!(
                 "a plan must have 1 to {PLAN_CAPACITY} waypoints"
             )));
+        }
+        if start && !link_up {
+            return Err(CommandError::NotConnected(
+                "the robot is not connected; a plan cannot start now".into(),
+            ));
         }
         let info = PlanInfo {
             plan_id,
@@ -252,14 +305,482 @@ impl Robot {
     }
 }
 
+/// What the driver is doing with the wire.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    /// No device open.
+    Closed,
+    /// The resynchronisation went out at `sent_ms`; waiting for `s\r\n`,
+    /// the version lines if `identify`, and the text counters.
+    Resync { sent_ms: u64, identify: bool },
+    /// Control exchanges, pipelined.
+    Running,
+    /// Told to let go of the robot: the stop went out, waiting for its `s\r\n`.
+    ShuttingDown,
+}
+
+/// Counters of what the driver went through.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct DriverStats {
+    /// Control exchanges answered and applied.
+    pub exchanges: u64,
+    /// Exchanges unanswered in time.
+    pub missed: u64,
+    /// Answers rejected as implausible (loss of sync).
+    pub implausible: u64,
+    /// Resynchronisations completed.
+    pub resyncs: u64,
+    /// Times odometry had to start from a new baseline.
+    pub new_baselines: u64,
+    /// Times the link was declared lost.
+    pub link_losses: u64,
+}
+
+/// The stock-robot driver without I/O: bytes and time in, bytes and events out.
+pub struct Driver {
+    robot: Robot,
+    phase: Phase,
+    on_link_loss: LinkLossPolicy,
+    depth: usize,
+    inbox: Vec<u8>,
+    outbox: Vec<u8>,
+    /// Send times of the exchanges whose answers are due, oldest first.
+    in_flight: VecDeque<u64>,
+    next_send_ms: u64,
+    /// The 32-bit counters at the last good reading.
+    counts: Option<(i64, i64)>,
+    /// When the request of the last good reading went out: the counters
+    /// were read after that.
+    good_sent_ms: u64,
+    /// When the last good answer came.
+    last_good_ms: u64,
+    up: bool,
+    lost: bool,
+    firmware_id: heapless::String<24>,
+    events: Vec<SessionEvent>,
+    stats: DriverStats,
+}
+
+impl Driver {
+    /// A driver with no device yet, keeping `depth` exchanges in flight (1: stop-and-wait).
+    pub fn new(geometry: Geometry, on_link_loss: LinkLossPolicy, depth: usize) -> Self {
+        Self {
+            robot: Robot::new(geometry),
+            phase: Phase::Closed,
+            on_link_loss,
+            depth: depth.max(1),
+            inbox: Vec::new(),
+            outbox: Vec::new(),
+            in_flight: VecDeque::new(),
+            next_send_ms: 0,
+            counts: None,
+            good_sent_ms: 0,
+            last_good_ms: 0,
+            up: false,
+            lost: false,
+            firmware_id: heapless::String::new(),
+            events: Vec::new(),
+            stats: DriverStats::default(),
+        }
+    }
+
+    /// Whether the link is up (the robot identified and answering).
+    pub fn is_up(&self) -> bool {
+        self.up
+    }
+
+    /// What the driver went through.
+    pub fn stats(&self) -> DriverStats {
+        self.stats
+    }
+
+    /// The odometry pose.
+    pub fn pose(&self) -> Pose {
+        self.robot.odom.pose()
+    }
+
+    /// Run state of the plan.
+    pub fn run_state(&self) -> RunState {
+        self.robot.state()
+    }
+
+    /// The segment being tracked, for cross-track errors.
+    pub fn segment(&self) -> (Waypoint, Waypoint) {
+        self.robot.tracker.segment(&self.robot.plan)
+    }
+
+    /// Wheel speeds the controller wants now (left, right), steps/s.
+    pub fn commanded(&self) -> (i16, i16) {
+        self.robot.speeds
+    }
+
+    /// Bytes to write to the robot now.
+    pub fn take_output(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.outbox)
+    }
+
+    /// What happened since the last call, for the fleet.
+    pub fn take_events(&mut self) -> Vec<SessionEvent> {
+        std::mem::take(&mut self.events)
+    }
+
+    /// The device was opened (again): drop what came before, resynchronise
+    /// and identify the firmware before announcing the link up.
+    pub fn open(&mut self, now_ms: u64) {
+        self.inbox.clear();
+        self.in_flight.clear();
+        // A fresh start of the loss clock: the device just came.
+        self.last_good_ms = now_ms;
+        self.start_resync(now_ms, true);
+    }
+
+    /// The device went away.
+    pub fn device_lost(&mut self, now_ms: u64) {
+        self.phase = Phase::Closed;
+        self.in_flight.clear();
+        self.inbox.clear();
+        self.lose_link(now_ms);
+    }
+
+    /// When [`Driver::poll`] wants to run next, ms.
+    pub fn next_deadline_ms(&self) -> u64 {
+        let loss = if self.lost || self.phase == Phase::Closed {
+            u64::MAX
+        } else {
+            self.last_good_ms + LINK_LOSS_MS
+        };
+        let own = match self.phase {
+            Phase::Closed | Phase::ShuttingDown => u64::MAX,
+            Phase::Resync { sent_ms, .. } => sent_ms + RESYNC_TIMEOUT_MS,
+            Phase::Running => {
+                let miss = self
+                    .in_flight
+                    .front()
+                    .map_or(u64::MAX, |s| s + ANSWER_TIMEOUT_MS);
+                let send = if self.in_flight.len() < self.depth {
+                    self.next_send_ms
+                } else {
+                    u64::MAX
+                };
+                miss.min(send)
+            }
+        };
+        own.min(loss)
+    }
+
+    /// Runs the timers: misses, resends, the link-loss clock, the next exchange.
+    pub fn poll(&mut self, now_ms: u64) {
+        if !self.lost && self.phase != Phase::Closed && now_ms >= self.last_good_ms + LINK_LOSS_MS {
+            self.lose_link(now_ms);
+        }
+        match self.phase {
+            Phase::Resync { sent_ms, identify } if now_ms >= sent_ms + RESYNC_TIMEOUT_MS => {
+                // Keep at it: every attempt ends in `S`, so the robot stops
+                // as soon as bytes get through.
+                self.start_resync(now_ms, identify);
+            }
+            Phase::Running => {
+                if self
+                    .in_flight
+                    .front()
+                    .is_some_and(|s| now_ms >= s + ANSWER_TIMEOUT_MS)
+                {
+                    self.stats.missed += 1;
+                    self.start_resync(now_ms, false);
+                } else {
+                    self.send_due(now_ms);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// Bytes from the robot.
+    pub fn received(&mut self, bytes: &[u8], now_ms: u64) {
+        self.inbox.extend_from_slice(bytes);
+        match self.phase {
+            Phase::Closed => self.inbox.clear(),
+            Phase::Resync { sent_ms, identify } => self.resync_answer(sent_ms, identify, now_ms),
+            Phase::Running => self.control_answers(now_ms),
+            Phase::ShuttingDown => {}
+        }
+    }
+
+    /// Carries out a command from the fleet (a shutdown is the I/O loop's).
+    pub fn command(&mut self, c: SessionCommand, now_ms: u64) {
+        match c {
+            SessionCommand::Upload {
+                waypoints,
+                plan_id,
+                start,
+                progress,
+                reply,
+            } => {
+                let total = waypoints.len();
+                let r = self.robot.upload(waypoints, plan_id, start, self.up);
+                if r.is_ok() {
+                    let _ = progress.send((total, total));
+                }
+                let _ = reply.send(r);
+                self.send_due(now_ms);
+            }
+            SessionCommand::Request { msg, reply } => {
+                let stops = matches!(msg, HostMsg::Stop | HostMsg::Pause);
+                let r = self.robot.request(msg, self.up);
+                if stops && r.is_ok() {
+                    self.stop_now(now_ms);
+                }
+                let _ = reply.send(r);
+            }
+            SessionCommand::Shutdown { done } => {
+                let _ = done.send(());
+            }
+        }
+    }
+
+    /// The daemon lets go of the robot: a stop that works in every firmware
+    /// state goes out; [`Driver::stop_confirmed`] tells when it was answered.
+    pub fn shutdown(&mut self) {
+        self.robot.tracker.stop();
+        self.robot.speeds = (0, 0);
+        if self.phase != Phase::Closed {
+            self.outbox.extend_from_slice(&[SET_SPEED, 0, 0, 0, 0, 0]);
+            self.outbox.extend_from_slice(&resync_sequence());
+            self.inbox.clear();
+            self.phase = Phase::ShuttingDown;
+        }
+    }
+
+    /// Whether the robot answered the shutdown's stop.
+    pub fn stop_confirmed(&self) -> bool {
+        self.phase == Phase::ShuttingDown && find_last(&self.inbox, STOP_ANSWER).is_some()
+    }
+
+    /// Speeds 0 at once, in binary for a robot in step with us, then the
+    /// whole resynchronisation for one that is not.
+    fn stop_now(&mut self, now_ms: u64) {
+        if matches!(self.phase, Phase::Running | Phase::Resync { .. }) {
+            self.outbox.extend_from_slice(&[SET_SPEED, 0, 0, 0, 0, 0]);
+            let identify = matches!(self.phase, Phase::Resync { identify: true, .. });
+            self.start_resync(now_ms, identify);
+        }
+    }
+
+    fn start_resync(&mut self, now_ms: u64, identify: bool) {
+        self.in_flight.clear();
+        self.inbox.clear();
+        self.outbox.extend_from_slice(&resync_sequence());
+        if identify {
+            self.outbox.extend_from_slice(b"V\r");
+        }
+        self.outbox.extend_from_slice(b"Q\r");
+        self.phase = Phase::Resync {
+            sent_ms: now_ms,
+            identify,
+        };
+    }
+
+    fn lose_link(&mut self, _now_ms: u64) {
+        if self.lost {
+            return;
+        }
+        self.lost = true;
+        self.stats.link_losses += 1;
+        if self.up {
+            self.up = false;
+            self.events
+                .push(SessionEvent::Link(LinkEvent::Down(DownReason::Silent)));
+        }
+        if self.on_link_loss == LinkLossPolicy::Stop {
+            if self.robot.tracker.stop() {
+                self.events
+                    .push(SessionEvent::Link(LinkEvent::Event(Event::Fault(
+                        Fault::LinkLost,
+                    ))));
+            }
+            self.robot.speeds = (0, 0);
+        }
+    }
+
+    /// Looks for the end of a resynchronisation's answer. Everything before
+    /// the last `s\r\n` is what the firmware made of the bytes it was stuck
+    /// on (nothing after our `S` can contain `s\r\n`).
+    fn resync_answer(&mut self, sent_ms: u64, identify: bool, now_ms: u64) {
+        let Some(at) = find_last(&self.inbox, STOP_ANSWER) else {
+            return;
+        };
+        let tail = &self.inbox[at + STOP_ANSWER.len()..];
+        let want = if identify { 3 } else { 1 };
+        let lines: Vec<&[u8]> = tail.split_inclusive(|&b| b == b'\n').collect();
+        let complete: Vec<&[u8]> = lines
+            .iter()
+            .filter(|l| l.ends_with(b"\r\n"))
+            .map(|l| &l[..l.len() - 2])
+            .collect();
+        if complete.len() < want {
+            return;
+        }
+        let garbage = &self.inbox[..at];
+        let reset = counters_were_set(garbage);
+        let id = identify.then(|| complete[0]);
+        let hw_ok = !identify || complete[1] == &HW_VERSION_LINE[..HW_VERSION_LINE.len() - 2];
+        let version_ok = id.is_none_or(|v| v.starts_with(b"v,"));
+        let q = parse_text_steps(complete[want - 1]);
+        let (Some((l, r)), true, true) = (q, hw_ok, version_ok) else {
+            // A corrupted answer: try again at once.
+            self.start_resync(now_ms, identify);
+            return;
+        };
+        if let Some(v) = id {
+            let text = String::from_utf8_lossy(&v[2..]);
+            self.firmware_id.clear();
+            for c in text.chars() {
+                if self.firmware_id.push(c).is_err() {
+                    break;
+                }
+            }
+        }
+        let now = (l as i64, r as i64);
+        if let Some(last) = self.counts {
+            let (dl, dr) = (now.0 - last.0, now.1 - last.1);
+            let bound = max_steps(now_ms.saturating_sub(self.good_sent_ms));
+            if reset || dl.abs() > bound || dr.abs() > bound {
+                self.stats.new_baselines += 1;
+                let why = if reset {
+                    "a garbled line set the robot's step counters".to_string()
+                } else {
+                    format!(
+                        "the step counters moved {dl}, {dr} steps in {} ms, more than the motors can",
+                        now_ms.saturating_sub(self.good_sent_ms)
+                    )
+                };
+                self.events.push(SessionEvent::Notice(format!(
+                    "odometry starts from a new baseline: {why}; the pose may be off by what the robot did meanwhile"
+                )));
+            } else {
+                self.robot.apply_steps(dl, dr);
+            }
+        }
+        self.counts = Some(now);
+        self.good_sent_ms = sent_ms;
+        self.last_good_ms = now_ms;
+        self.stats.resyncs += 1;
+        self.inbox.clear();
+        self.phase = Phase::Running;
+        self.next_send_ms = now_ms;
+        if !self.up {
+            self.up = true;
+            self.lost = false;
+            let info = RobotInfo {
+                firmware_id: self.firmware_id.clone(),
+                plan_capacity: PLAN_CAPACITY,
+                max_frame_len: 0,
+                window: self.depth as u8,
+                boot_id: 0,
+                plan: self.robot.plan_info,
+            };
+            self.events.push(SessionEvent::Link(LinkEvent::Up(info)));
+        }
+        self.lost = false;
+        // `S` stopped the wheels; the next exchange gives them the current speeds.
+        self.send_due(now_ms);
+    }
+
+    fn control_answers(&mut self, now_ms: u64) {
+        while !self.in_flight.is_empty() && self.inbox.len() >= CONTROL_ANSWER_LEN {
+            let a: [u8; CONTROL_ANSWER_LEN] =
+                [self.inbox[0], self.inbox[1], self.inbox[2], self.inbox[3]];
+            self.inbox.drain(..CONTROL_ANSWER_LEN);
+            let sent_ms = self.in_flight.pop_front().unwrap_or(now_ms);
+            let Some(last) = self.counts else {
+                self.start_resync(now_ms, false);
+                return;
+            };
+            let (l, r) = parse_steps(&a);
+            let dl = l.wrapping_sub(last.0 as i16) as i64;
+            let dr = r.wrapping_sub(last.1 as i16) as i64;
+            let bound = max_steps(now_ms.saturating_sub(self.good_sent_ms));
+            if dl.abs() > bound || dr.abs() > bound {
+                // Bytes out of step with the answers we expect: not odometry.
+                self.stats.implausible += 1;
+                self.start_resync(now_ms, false);
+                return;
+            }
+            self.counts = Some((last.0 + dl, last.1 + dr));
+            self.good_sent_ms = sent_ms;
+            self.last_good_ms = now_ms;
+            self.stats.exchanges += 1;
+            self.robot.apply_steps(dl, dr);
+            let mut evs = Vec::new();
+            self.robot.control(&mut evs);
+            self.events.extend(
+                evs.into_iter()
+                    .map(|e| SessionEvent::Link(LinkEvent::Event(e))),
+            );
+            self.robot.cycle += 1;
+            if self.robot.cycle % self.robot.telemetry_every == 0 {
+                let t = self.robot.telemetry(now_ms);
+                self.events
+                    .push(SessionEvent::Link(LinkEvent::Telemetry(t)));
+            }
+        }
+        if self.in_flight.is_empty() && !self.inbox.is_empty() {
+            // More bytes than we asked for: out of step.
+            self.stats.implausible += 1;
+            self.start_resync(now_ms, false);
+            return;
+        }
+        self.send_due(now_ms);
+    }
+
+    fn send_due(&mut self, now_ms: u64) {
+        if self.phase != Phase::Running
+            || self.in_flight.len() >= self.depth
+            || now_ms < self.next_send_ms
+        {
+            return;
+        }
+        let (l, r) = self.robot.speeds;
+        self.outbox.extend_from_slice(&control_packet(l, r));
+        self.in_flight.push_back(now_ms);
+        self.next_send_ms = (self.next_send_ms + CYCLE_MS).max(now_ms + CYCLE_MS / 2);
+    }
+}
+
+/// Where `needle` last occurs in `hay`.
+fn find_last(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    hay.windows(needle.len()).rposition(|w| w == needle)
+}
+
+/// Whether the firmware's answers show the counters were set: a text `P`
+/// line (answered `p\r\n` at the start of a line) or a restart (the banner).
+fn counters_were_set(answers: &[u8]) -> bool {
+    let p = answers
+        .windows(3)
+        .enumerate()
+        .any(|(i, w)| w == b"p\r\n" && (i == 0 || !answers[i - 1].is_ascii_alphanumeric()));
+    p || answers.windows(7).any(|w| w == b"WELCOME")
+}
+
+/// How the I/O loop left a device.
+enum Served {
+    /// Nobody can send commands any more.
+    Closed,
+    /// Shut down as told; the session ends.
+    Shutdown,
+    /// The device failed.
+    DeviceError(String),
+}
+
 async fn run(
     cfg: SessionConfig,
     geometry: Geometry,
     mut commands: mpsc::Receiver<SessionCommand>,
     events: mpsc::Sender<SessionEvent>,
 ) {
-    // The plan and pose live here, so they survive a reconnect as they would on a robot.
-    let mut robot = Robot::new(geometry);
+    // The plan, pose and counters live here, so they survive a reconnect.
+    let mut driver = Driver::new(geometry, cfg.on_link_loss, PIPELINE_DEPTH);
+    let clock = Instant::now();
     let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
     loop {
         let port = tokio_serial::new(&cfg.device, cfg.link.baud).open_native_async();
@@ -282,79 +803,28 @@ async fn run(
                 }
             }
         };
-        let mut up = false;
-        let mut misses = 0;
-        let mut tick = tokio::time::interval(CYCLE);
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut last = Instant::now();
-        let reason = loop {
-            tokio::select! {
-                _ = tick.tick() => {}
-                c = commands.recv() => match c {
-                    None => return,
-                    Some(SessionCommand::Shutdown { done }) => {
-                        if cfg.on_shutdown == ShutdownPolicy::Stop {
-                            let _ = port.write_all(&control_packet(0, 0)).await;
-                        }
-                        let _ = done.send(());
-                        return;
-                    }
-                    Some(c) => { handle(&mut robot, c); continue; }
-                },
-            }
-            let packet = control_packet(robot.speeds.0, robot.speeds.1);
-            if let Err(e) = port.write_all(&packet).await {
-                break format!("write failed: {e}");
-            }
-            let mut answer = [0u8; CONTROL_ANSWER_LEN];
-            match tokio::time::timeout(ANSWER_TIMEOUT, port.read_exact(&mut answer)).await {
-                Ok(Ok(_)) => misses = 0,
-                Ok(Err(e)) => break format!("read failed: {e}"),
-                Err(_) => {
-                    misses += 1;
-                    if misses >= MISSES {
-                        break "the robot stopped answering Advanced Sercom".to_string();
-                    }
-                    continue;
-                }
-            }
-            if !up {
-                up = true;
-                backoff.reset();
-                let info = RobotInfo {
-                    firmware_id: heapless::String::try_from("stock Advanced Sercom")
-                        .unwrap_or_default(),
-                    plan_capacity: PLAN_CAPACITY,
-                    max_frame_len: 0,
-                    window: 1,
-                    boot_id: 0,
-                    plan: robot.plan_info,
-                };
-                let _ = events.send(SessionEvent::Link(LinkEvent::Up(info))).await;
-            }
-            robot.apply_steps(parse_steps(&answer));
-            let mut evs = Vec::new();
-            robot.control(&mut evs);
-            for e in evs {
-                let _ = events.try_send(SessionEvent::Link(LinkEvent::Event(e)));
-            }
-            robot.cycle += 1;
-            if robot.cycle % robot.telemetry_every == 0 {
-                let dt = last.elapsed().as_secs_f32().max(1e-3);
-                last = Instant::now();
-                let t = robot.telemetry(dt);
-                let _ = events.try_send(SessionEvent::Link(LinkEvent::Telemetry(t)));
-            }
+        // The banner and whatever else came before us.
+        let _ = port.clear(tokio_serial::ClearBuffer::Input);
+        driver.open(ms_since(clock));
+        let served = serve(
+            &mut port,
+            &mut driver,
+            &mut commands,
+            &events,
+            &mut backoff,
+            &cfg,
+            clock,
+        )
+        .await;
+        let error = match served {
+            Served::Closed | Served::Shutdown => return,
+            Served::DeviceError(e) => e,
         };
-        robot.speeds = (0, 0);
-        if up {
-            let _ = events
-                .send(SessionEvent::Link(LinkEvent::Down(DownReason::Silent)))
-                .await;
-        }
+        driver.device_lost(ms_since(clock));
+        forward(&mut driver, &events, &mut backoff).await;
         let _ = events
             .send(SessionEvent::DeviceLost {
-                error: reason,
+                error,
                 retry_in: backoff.peek(),
             })
             .await;
@@ -370,27 +840,518 @@ async fn run(
     }
 }
 
-fn handle(robot: &mut Robot, c: SessionCommand) {
-    match c {
-        SessionCommand::Upload {
-            waypoints,
-            plan_id,
-            start,
-            progress,
-            reply,
-        } => {
-            let total = waypoints.len();
-            let r = robot.upload(waypoints, plan_id, start);
-            if r.is_ok() {
-                let _ = progress.send((total, total));
+fn ms_since(clock: Instant) -> u64 {
+    clock.elapsed().as_millis() as u64
+}
+
+/// Passes the driver's events on; telemetry may be dropped if nobody reads,
+/// the rest waits for room (a fault must reach the run record).
+async fn forward(driver: &mut Driver, events: &mpsc::Sender<SessionEvent>, backoff: &mut Backoff) {
+    for ev in driver.take_events() {
+        match ev {
+            SessionEvent::Link(LinkEvent::Telemetry(_)) => {
+                let _ = events.try_send(ev);
             }
-            let _ = reply.send(r);
+            _ => {
+                if matches!(ev, SessionEvent::Link(LinkEvent::Up(_))) {
+                    backoff.reset();
+                }
+                let _ = events.send(ev).await;
+            }
         }
-        SessionCommand::Request { msg, reply } => {
-            let _ = reply.send(robot.request(msg));
+    }
+}
+
+async fn write_out(
+    port: &mut tokio_serial::SerialStream,
+    driver: &mut Driver,
+) -> Result<(), String> {
+    let out = driver.take_output();
+    if out.is_empty() {
+        return Ok(());
+    }
+    match tokio::time::timeout(WRITE_TIMEOUT, port.write_all(&out)).await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(format!("write failed: {e}")),
+        Err(_) => Err("the device took no bytes for 500 ms".into()),
+    }
+}
+
+async fn serve(
+    port: &mut tokio_serial::SerialStream,
+    driver: &mut Driver,
+    commands: &mut mpsc::Receiver<SessionCommand>,
+    events: &mpsc::Sender<SessionEvent>,
+    backoff: &mut Backoff,
+    cfg: &SessionConfig,
+    clock: Instant,
+) -> Served {
+    let mut buf = [0u8; 512];
+    loop {
+        if let Err(e) = write_out(port, driver).await {
+            return Served::DeviceError(e);
         }
-        SessionCommand::Shutdown { done } => {
-            let _ = done.send(());
+        forward(driver, events, backoff).await;
+        let deadline = driver.next_deadline_ms();
+        let wake = clock + Duration::from_millis(deadline.min(ms_since(clock) + 1000));
+        tokio::select! {
+            // Commands first: a Stop must not wait behind bytes or timers.
+            biased;
+            c = commands.recv() => match c {
+                None => return Served::Closed,
+                Some(SessionCommand::Shutdown { done }) => {
+                    if cfg.on_shutdown == ShutdownPolicy::Stop {
+                        shutdown(port, driver, &mut buf).await;
+                    }
+                    let _ = done.send(());
+                    return Served::Shutdown;
+                }
+                Some(c) => driver.command(c, ms_since(clock)),
+            },
+            r = port.read(&mut buf) => match r {
+                Ok(0) => return Served::DeviceError("the device closed".into()),
+                Ok(n) => driver.received(&buf[..n], ms_since(clock)),
+                Err(e) => return Served::DeviceError(format!("read failed: {e}")),
+            },
+            _ = tokio::time::sleep_until(wake.into()) => driver.poll(ms_since(clock)),
+        }
+    }
+}
+
+/// Sends the stop that works in every firmware state and waits briefly for its answer.
+async fn shutdown(port: &mut tokio_serial::SerialStream, driver: &mut Driver, buf: &mut [u8]) {
+    driver.shutdown();
+    if write_out(port, driver).await.is_err() {
+        return;
+    }
+    let until = tokio::time::Instant::now() + SHUTDOWN_WAIT;
+    while !driver.stop_confirmed() {
+        match tokio::time::timeout_at(until, port.read(buf)).await {
+            Ok(Ok(n)) if n > 0 => driver.received(&buf[..n], 0),
+            _ => return,
+        }
+    }
+}
+
+/// One direction of the virtual wire: 10 bits a byte at the baud rate, then a fixed latency.
+struct Wire {
+    byte_us: u64,
+    latency_us: u64,
+    busy_until_us: u64,
+    in_transit: VecDeque<(u64, u8)>,
+}
+
+impl Wire {
+    fn new(baud: u32, latency_us: u64) -> Self {
+        Self {
+            byte_us: 10_000_000 / baud.max(1) as u64,
+            latency_us,
+            busy_until_us: 0,
+            in_transit: VecDeque::new(),
+        }
+    }
+
+    fn send(&mut self, now_us: u64, bytes: &[u8]) {
+        for &b in bytes {
+            let done = self.busy_until_us.max(now_us) + self.byte_us;
+            self.busy_until_us = done;
+            self.in_transit.push_back((done + self.latency_us, b));
+        }
+    }
+
+    fn recv(&mut self, now_us: u64) -> Vec<u8> {
+        let mut out = Vec::new();
+        while let Some(&(t, b)) = self.in_transit.front() {
+            if t > now_us {
+                break;
+            }
+            out.push(b);
+            self.in_transit.pop_front();
+        }
+        out
+    }
+}
+
+/// The driver wired to an emulated stock robot at 115200 baud, in virtual
+/// time (1 ms a step): for tests and `hilare bench stock`.
+pub struct VirtualRig {
+    /// The driver.
+    pub driver: Driver,
+    /// The emulated robot.
+    pub robot: StockRobot,
+    up: Wire,
+    down: Wire,
+    now_ms: u64,
+    outage: bool,
+    /// Every event the driver reported, in order.
+    pub events: Vec<SessionEvent>,
+}
+
+impl VirtualRig {
+    /// A robot just switched on behind `imp`, `rtt_ms` of round trip, the driver opening it.
+    pub fn new(
+        geometry: Geometry,
+        sim: &SimConfig,
+        imp: Impairments,
+        rtt_ms: u32,
+        depth: usize,
+        on_link_loss: LinkLossPolicy,
+    ) -> Self {
+        let one_way_us = rtt_ms as u64 * 500;
+        let mut rig = Self {
+            driver: Driver::new(geometry, on_link_loss, depth),
+            robot: StockRobot::with_impairments(sim, imp),
+            up: Wire::new(115_200, one_way_us),
+            down: Wire::new(115_200, one_way_us),
+            now_ms: 0,
+            outage: false,
+            events: Vec::new(),
+        };
+        rig.driver.open(0);
+        rig.flush();
+        rig
+    }
+
+    /// Virtual time, ms.
+    pub fn now_ms(&self) -> u64 {
+        self.now_ms
+    }
+
+    /// While set, every byte is lost both ways (the robot out of range).
+    pub fn set_outage(&mut self, on: bool) {
+        self.outage = on;
+    }
+
+    /// Bytes that reach the robot after what the driver has sent so far.
+    pub fn inject_to_robot(&mut self, bytes: &[u8]) {
+        self.up.send(self.now_ms * 1000, bytes);
+    }
+
+    fn flush(&mut self) {
+        let out = self.driver.take_output();
+        self.up.send(self.now_ms * 1000, &out);
+        self.events.extend(self.driver.take_events());
+    }
+
+    /// Advances one millisecond.
+    pub fn step_ms(&mut self) {
+        self.now_ms += 1;
+        let now_us = self.now_ms * 1000;
+        let to_robot = self.up.recv(now_us);
+        if !self.outage {
+            self.robot.host_send(&to_robot);
+        }
+        self.robot.step_ms();
+        let from_robot = self.robot.host_take();
+        if !self.outage {
+            self.down.send(now_us, &from_robot);
+        }
+        let to_host = self.down.recv(now_us);
+        if !to_host.is_empty() {
+            self.driver.received(&to_host, self.now_ms);
+        }
+        if self.now_ms >= self.driver.next_deadline_ms() {
+            self.driver.poll(self.now_ms);
+        }
+        self.flush();
+    }
+
+    /// Steps until `done` or `max_ms` more have passed; whether `done` held.
+    pub fn run_until(&mut self, max_ms: u64, mut done: impl FnMut(&Self) -> bool) -> bool {
+        let end = self.now_ms + max_ms;
+        while self.now_ms < end {
+            if done(self) {
+                return true;
+            }
+            self.step_ms();
+        }
+        done(self)
+    }
+
+    /// Hands the driver a command.
+    pub fn command(&mut self, c: SessionCommand) {
+        self.driver.command(c, self.now_ms);
+        self.flush();
+    }
+
+    /// Uploads a plan, started or not.
+    pub fn upload(&mut self, waypoints: Vec<Waypoint>, start: bool) -> Result<(), CommandError> {
+        let (ptx, _prx) = tokio::sync::watch::channel((0, waypoints.len()));
+        let (rtx, mut rrx) = tokio::sync::oneshot::channel();
+        self.command(SessionCommand::Upload {
+            waypoints,
+            plan_id: 1,
+            start,
+            progress: ptx,
+            reply: rtx,
+        });
+        match rrx.try_recv() {
+            Ok(r) => r.map(|_| ()),
+            Err(_) => Err(CommandError::session_ended()),
+        }
+    }
+
+    /// Sends one request.
+    pub fn request(&mut self, msg: HostMsg) -> Result<(), CommandError> {
+        let (rtx, mut rrx) = tokio::sync::oneshot::channel();
+        self.command(SessionCommand::Request { msg, reply: rtx });
+        rrx.try_recv()
+            .unwrap_or_else(|_| Err(CommandError::session_ended()))
+    }
+
+    /// Whether the plan completed (a `PlanCompleted` event came).
+    pub fn completed(&self) -> bool {
+        self.events.iter().any(|e| {
+            matches!(
+                e,
+                SessionEvent::Link(LinkEvent::Event(Event::PlanCompleted { .. }))
+            )
+        })
+    }
+
+    /// Distance between the driver's odometry and where the robot really is, mm.
+    pub fn odometry_error_mm(&self) -> f64 {
+        let (a, b) = (self.driver.pose(), self.robot.true_pose());
+        ((a.x_mm - b.x_mm) as f64).hypot((a.y_mm - b.y_mm) as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hilare_protocol::asercom::control_packet;
+
+    fn rectangle() -> Vec<Waypoint> {
+        crate::bench::paper_rectangle().1
+    }
+
+    fn rig(imp: Impairments, rtt_ms: u32, policy: LinkLossPolicy) -> VirtualRig {
+        let sim = SimConfig {
+            start: Pose::new(200.0, 200.0, 0.0),
+            ..SimConfig::default()
+        };
+        let mut rig = VirtualRig::new(sim.geometry, &sim, imp, rtt_ms, PIPELINE_DEPTH, policy);
+        assert!(
+            rig.run_until(2_000, |r| r.driver.is_up()),
+            "the link comes up"
+        );
+        rig.request(HostMsg::SetPose(sim.start)).expect("pose");
+        rig
+    }
+
+    fn faults(rig: &VirtualRig) -> usize {
+        rig.events
+            .iter()
+            .filter(|e| {
+                matches!(
+                    e,
+                    SessionEvent::Link(LinkEvent::Event(Event::Fault(Fault::LinkLost)))
+                )
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_link_comes_up_only_once_the_firmware_said_what_it_is() {
+        let r = rig(Impairments::default(), 0, LinkLossPolicy::Stop);
+        let ups: Vec<_> = r
+            .events
+            .iter()
+            .filter_map(|e| match e {
+                SessionEvent::Link(LinkEvent::Up(info)) => Some(info.firmware_id.to_string()),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(ups, ["Version 2.0 January 2018"]);
+        assert_eq!(r.driver.stats().new_baselines, 0, "the banner is no reset");
+    }
+
+    #[test]
+    fn a_lost_set_speed_byte_is_resynced_and_the_run_completes() {
+        let imp = Impairments {
+            drop_set_speed_at_ms: Some(4_000),
+            ..Impairments::default()
+        };
+        let mut r = rig(imp, 20, LinkLossPolicy::Stop);
+        r.upload(rectangle(), true).expect("upload");
+        // Deaf on the first straight: 318 steps/s is 0x3E 0x01, no CR or LF.
+        assert!(r.run_until(5_000, |r| r.robot.in_text_line()));
+        assert!(
+            r.run_until(500, |r| r.robot.speeds() == (0, 0)),
+            "the driver notices and stops the robot with text S"
+        );
+        assert!(
+            r.run_until(60_000, VirtualRig::completed),
+            "and the run goes on"
+        );
+        let s = r.driver.stats();
+        assert!(s.missed >= 1 && s.resyncs >= 2, "{s:?}");
+        assert_eq!(faults(&r), 0, "a quick resync is no link loss");
+        assert!(r.odometry_error_mm() < 2.0, "{}", r.odometry_error_mm());
+    }
+
+    #[test]
+    fn stalls_and_byte_loss_lose_no_step() {
+        let imp = Impairments {
+            byte_loss: 0.002,
+            stall_every: 50,
+            stall_ms: 400,
+            seed: 11,
+            ..Impairments::default()
+        };
+        let mut r = rig(imp, 20, LinkLossPolicy::Stop);
+        r.upload(rectangle(), true).expect("upload");
+        assert!(r.run_until(120_000, VirtualRig::completed));
+        // Let the last readings come in with the robot at rest.
+        r.run_until(2_000, |_| false);
+        let s = r.driver.stats();
+        assert!(s.missed + s.implausible >= 5, "the impairments bit: {s:?}");
+        assert_eq!(s.new_baselines, 0, "{s:?}");
+        let (l, rr) = r.robot.counts();
+        let odo = r.driver.robot.odom.steps();
+        assert_eq!(odo, (l, rr), "every step the robot made, counted once");
+        assert!(r.odometry_error_mm() < 3.0, "{}", r.odometry_error_mm());
+    }
+
+    #[test]
+    fn corrupted_answers_are_loss_of_sync_not_odometry() {
+        let imp = Impairments {
+            corrupt: 0.003,
+            seed: 5,
+            ..Impairments::default()
+        };
+        let mut r = rig(imp, 20, LinkLossPolicy::Continue);
+        r.upload(rectangle(), true).expect("upload");
+        assert!(r.run_until(120_000, VirtualRig::completed));
+        r.run_until(2_000, |_| false);
+        let s = r.driver.stats();
+        assert!(s.implausible >= 1, "{s:?}");
+        let (l, rr) = r.robot.counts();
+        let (ol, or) = r.driver.robot.odom.steps();
+        assert!(
+            (ol - l).abs() < 50 && (or - rr).abs() < 50,
+            "odometry {ol},{or} against the robot's {l},{rr}"
+        );
+        assert!(r.odometry_error_mm() < 10.0, "{}", r.odometry_error_mm());
+    }
+
+    #[test]
+    fn link_loss_with_stop_ends_the_run_and_the_robot_does_not_resume() {
+        let mut r = rig(Impairments::default(), 20, LinkLossPolicy::Stop);
+        r.upload(rectangle(), true).expect("upload");
+        r.run_until(3_000, |_| false);
+        r.set_outage(true);
+        r.run_until(3_000, |_| false);
+        assert_ne!(
+            r.robot.speeds(),
+            (0, 0),
+            "out of range, nothing can stop it"
+        );
+        assert_eq!(
+            faults(&r),
+            1,
+            "the run ended with a fault the daemon records"
+        );
+        assert_eq!(r.driver.run_state(), RunState::Stopped);
+        assert!(!r.driver.is_up());
+        r.set_outage(false);
+        assert!(
+            r.run_until(1_000, |r| r.robot.speeds() == (0, 0)),
+            "stopped as soon as bytes get through"
+        );
+        assert!(
+            r.run_until(1_000, |r| r.driver.is_up()),
+            "and the link is back"
+        );
+        r.run_until(3_000, |_| false);
+        assert_eq!(r.robot.speeds(), (0, 0), "it does not drive on");
+        assert!(!r.completed());
+    }
+
+    #[test]
+    fn link_loss_with_continue_resumes_the_run() {
+        let mut r = rig(Impairments::default(), 20, LinkLossPolicy::Continue);
+        r.upload(rectangle(), true).expect("upload");
+        r.run_until(3_000, |_| false);
+        r.set_outage(true);
+        r.run_until(2_000, |_| false);
+        r.set_outage(false);
+        assert!(r.run_until(60_000, VirtualRig::completed));
+        assert_eq!(faults(&r), 0);
+        assert!(r.driver.stats().link_losses == 1);
+        assert!(r.odometry_error_mm() < 2.0, "{}", r.odometry_error_mm());
+    }
+
+    #[test]
+    fn stop_reaches_the_robot_whatever_state_its_firmware_is_in() {
+        let states: [&[u8]; 4] = [&[], &[0x3E, 0x01], &[SET_SPEED, 0x3E], b"\r"];
+        for s in states {
+            let mut r = rig(Impairments::default(), 20, LinkLossPolicy::Stop);
+            r.upload(rectangle(), true).expect("upload");
+            r.run_until(2_000, |_| false);
+            r.inject_to_robot(s);
+            r.run_until(15, |_| false);
+            assert_ne!(r.robot.speeds(), (0, 0));
+            r.request(HostMsg::Stop).expect("stop");
+            assert!(
+                r.run_until(30, |r| r.robot.speeds() == (0, 0)),
+                "stopped within one round trip after {s:?}"
+            );
+            r.run_until(2_000, |_| false);
+            assert_eq!(r.robot.speeds(), (0, 0), "and stays stopped after {s:?}");
+        }
+    }
+
+    #[test]
+    fn shutdown_stops_a_deaf_robot() {
+        let mut r = rig(Impairments::default(), 20, LinkLossPolicy::Stop);
+        r.upload(rectangle(), true).expect("upload");
+        r.run_until(2_000, |_| false);
+        r.inject_to_robot(&control_packet(300, 300)[1..3]);
+        r.run_until(15, |_| false);
+        assert!(r.robot.in_text_line());
+        r.driver.shutdown();
+        r.flush();
+        assert!(r.run_until(100, |r| r.driver.stop_confirmed()));
+        assert_eq!(r.robot.speeds(), (0, 0));
+    }
+
+    #[test]
+    fn a_garbled_p_line_starts_a_new_baseline_and_says_so() {
+        let mut r = rig(Impairments::default(), 20, LinkLossPolicy::Continue);
+        r.upload(rectangle(), true).expect("upload");
+        r.run_until(3_000, |_| false);
+        r.inject_to_robot(b"P,0,0\r");
+        r.run_until(500, |_| false);
+        assert_eq!(r.driver.stats().new_baselines, 1);
+        assert!(r
+            .events
+            .iter()
+            .any(|e| matches!(e, SessionEvent::Notice(m) if m.contains("new baseline"))));
+        assert!(r.run_until(60_000, VirtualRig::completed));
+    }
+
+    #[test]
+    fn pipelining_keeps_20_ms_cycles_up_to_a_40_ms_round_trip() {
+        for (rtt, depth, min_hz) in [(0, 2, 49.0), (40, 2, 45.0), (40, 1, 0.0)] {
+            let sim = SimConfig::default();
+            let mut r = VirtualRig::new(
+                sim.geometry,
+                &sim,
+                Impairments::default(),
+                rtt,
+                depth,
+                LinkLossPolicy::Stop,
+            );
+            assert!(r.run_until(2_000, |r| r.driver.is_up()));
+            let before = r.driver.stats().exchanges;
+            r.run_until(10_000, |_| false);
+            let hz = (r.driver.stats().exchanges - before) as f64 / 10.0;
+            if depth == 1 {
+                assert!(hz < 25.0, "stop-and-wait at {rtt} ms: {hz} Hz");
+            } else {
+                assert!(hz >= min_hz, "{rtt} ms round trip: {hz} Hz");
+            }
         }
     }
 }

@@ -500,6 +500,10 @@ impl Robot {
                     };
                     self.event_line(level, msg);
                 }
+                SessionEvent::Notice(message) => {
+                    tracing::warn!(robot = %self.config.id, "{message}");
+                    self.event_line(Level::Warning, message);
+                }
                 SessionEvent::Link(_) => {}
             }
         }
