@@ -61,11 +61,14 @@ pub const PIPELINE_DEPTH: usize = 2;
 /// An exchange unanswered this long after it was sent is missed.
 const ANSWER_TIMEOUT_MS: u64 = 250;
 
-/// A resynchronisation unanswered this long is sent again.
-const RESYNC_TIMEOUT_MS: u64 = 400;
+/// A resynchronisation unanswered this long is sent again (longer than
+/// the radio stalls seen, so a stalled answer is not taken for a lost one).
+const RESYNC_TIMEOUT_MS: u64 = 600;
 
-/// No good answer for this long: the link counts as lost.
-const LINK_LOSS_MS: u64 = 1000;
+/// No good answer for this long: the link counts as lost. The robot itself
+/// was stopped by the first resynchronisation that got through; this only
+/// decides when the run is given up.
+const LINK_LOSS_MS: u64 = 2000;
 
 /// Steps a counter may move beyond what 1100 steps/s allow, for rounding
 /// and the firmware's microstep counting.
@@ -573,7 +576,9 @@ impl Driver {
         if identify {
             self.outbox.extend_from_slice(b"V\r");
         }
-        self.outbox.extend_from_slice(b"Q\r");
+        // Twice: `S` has stopped the wheels, so two good readings are equal,
+        // and a reading with a lost or flipped byte shows.
+        self.outbox.extend_from_slice(b"Q\rQ\r");
         self.phase = Phase::Resync {
             sent_ms: now_ms,
             identify,
@@ -610,7 +615,7 @@ impl Driver {
             return;
         };
         let tail = &self.inbox[at + STOP_ANSWER.len()..];
-        let want = if identify { 3 } else { 1 };
+        let want = if identify { 4 } else { 2 };
         let lines: Vec<&[u8]> = tail.split_inclusive(|&b| b == b'\n').collect();
         let complete: Vec<&[u8]> = lines
             .iter()
@@ -625,7 +630,8 @@ impl Driver {
         let id = identify.then(|| complete[0]);
         let hw_ok = !identify || complete[1] == &HW_VERSION_LINE[..HW_VERSION_LINE.len() - 2];
         let version_ok = id.is_none_or(|v| v.starts_with(b"v,"));
-        let q = parse_text_steps(complete[want - 1]);
+        let q = parse_text_steps(complete[want - 1])
+            .filter(|q| parse_text_steps(complete[want - 2]) == Some(*q));
         let (Some((l, r)), true, true) = (q, hw_ok, version_ok) else {
             // A corrupted answer: try again at once.
             self.start_resync(now_ms, identify);
@@ -1192,16 +1198,27 @@ mod tests {
 
     #[test]
     fn stalls_and_byte_loss_lose_no_step() {
+        for seed in 1..=6 {
+            stalls_and_byte_loss_lose_no_step_with(seed);
+        }
+    }
+
+    fn stalls_and_byte_loss_lose_no_step_with(seed: u64) {
         let imp = Impairments {
             byte_loss: 0.002,
             stall_every: 50,
             stall_ms: 400,
-            seed: 11,
+            seed,
             ..Impairments::default()
         };
         let mut r = rig(imp, 20, LinkLossPolicy::Stop);
         r.upload(rectangle(), true).expect("upload");
-        assert!(r.run_until(120_000, VirtualRig::completed));
+        assert!(
+            r.run_until(120_000, VirtualRig::completed),
+            "seed {seed}: {:?}, {:?}",
+            r.driver.stats(),
+            r.driver.run_state()
+        );
         // Let the last readings come in with the robot at rest.
         r.run_until(2_000, |_| false);
         let s = r.driver.stats();
@@ -1209,7 +1226,11 @@ mod tests {
         assert_eq!(s.new_baselines, 0, "{s:?}");
         let (l, rr) = r.robot.counts();
         let odo = r.driver.robot.odom.steps();
-        assert_eq!(odo, (l, rr), "every step the robot made, counted once");
+        assert_eq!(
+            odo,
+            (l, rr),
+            "every step the robot made, counted once (seed {seed})"
+        );
         assert!(r.odometry_error_mm() < 3.0, "{}", r.odometry_error_mm());
     }
 
@@ -1274,7 +1295,7 @@ mod tests {
         r.upload(rectangle(), true).expect("upload");
         r.run_until(3_000, |_| false);
         r.set_outage(true);
-        r.run_until(2_000, |_| false);
+        r.run_until(3_000, |_| false);
         r.set_outage(false);
         assert!(r.run_until(60_000, VirtualRig::completed));
         assert_eq!(faults(&r), 0);
