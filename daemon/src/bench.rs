@@ -401,3 +401,91 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
     std::fs::create_dir_all(&d)?;
     Ok(d)
 }
+
+/// The rectangle on an emulated stock robot at one round trip, in virtual time.
+#[derive(Debug, Clone, Serialize)]
+pub struct StockBench {
+    /// Round trip of the link on top of the bytes' wire time, ms.
+    pub rtt_ms: u32,
+    /// Exchanges kept in flight (1: stop-and-wait, 2: pipelined).
+    pub depth: usize,
+    /// Average cross-track error of the robot's true pose, per control cycle.
+    pub avg_cross_track_error_mm: f64,
+    /// Average |v − v_r| of the commanded velocity, per control cycle.
+    pub avg_velocity_error_mm_s: f64,
+    /// From start to the final waypoint, virtual s.
+    pub duration_s: f64,
+    /// Control cycles (answered exchanges) per second achieved.
+    pub cycles_per_s: f64,
+    /// Odometry against the true pose at the end, mm.
+    pub final_odometry_error_mm: f64,
+}
+
+/// Runs the paper's rectangle through the stock driver and the emulated
+/// stock robot at each round trip, pipelined and stop-and-wait.
+pub fn stock(rtts_ms: &[u32]) -> anyhow::Result<Vec<StockBench>> {
+    use crate::session::LinkLossPolicy;
+    use crate::stock::{VirtualRig, PIPELINE_DEPTH};
+    use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
+    use hilare_firmware_link::sim::asercom::Impairments;
+    use hilare_protocol::HostMsg;
+
+    let (start, wps) = paper_rectangle();
+    let sim = SimConfig {
+        start,
+        ..SimConfig::default()
+    };
+    let mut out = Vec::new();
+    for &rtt_ms in rtts_ms {
+        for depth in [PIPELINE_DEPTH, 1] {
+            let mut rig = VirtualRig::new(
+                sim.geometry,
+                &sim,
+                Impairments::default(),
+                rtt_ms,
+                depth,
+                LinkLossPolicy::Stop,
+            );
+            anyhow::ensure!(
+                rig.run_until(5_000, |r| r.driver.is_up()),
+                "the emulated stock robot did not come up"
+            );
+            rig.request(HostMsg::SetPose(start))
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            rig.upload(wps.clone(), true)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let t0 = rig.now_ms();
+            let first = rig.driver.stats().exchanges;
+            let mut seen = first;
+            let mut metrics = RunMetrics::new();
+            let step_mm = sim.geometry.step_mm();
+            let v_r = hilare_protocol::ControllerParams::PAPER.v_r_mm_s;
+            while !rig.completed() {
+                anyhow::ensure!(
+                    rig.now_ms() - t0 < 300_000,
+                    "the rectangle did not complete at {rtt_ms} ms"
+                );
+                rig.step_ms();
+                let n = rig.driver.stats().exchanges;
+                if n != seen {
+                    seen = n;
+                    let (a, b) = rig.driver.segment();
+                    let (l, r) = rig.driver.commanded();
+                    let v = (l as f32 + r as f32) * step_mm / 2.0;
+                    metrics.record(cross_track_error_mm(&rig.robot.true_pose(), &a, &b), v, v_r);
+                }
+            }
+            let duration_s = (rig.now_ms() - t0) as f64 / 1000.0;
+            out.push(StockBench {
+                rtt_ms,
+                depth,
+                avg_cross_track_error_mm: metrics.avg_cross_track_error_mm(),
+                avg_velocity_error_mm_s: metrics.avg_linear_velocity_error_mm_s(),
+                duration_s,
+                cycles_per_s: (seen - first) as f64 / duration_s,
+                final_odometry_error_mm: rig.odometry_error_mm(),
+            });
+        }
+    }
+    Ok(out)
+}

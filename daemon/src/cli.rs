@@ -271,6 +271,15 @@ pub enum BenchCmd {
     },
     /// Plan upload time over wire time for the same bytes, in virtual time.
     Upload(BenchUploadCmd),
+    /// The rectangle on an emulated stock robot at several round trips, in virtual time.
+    Stock {
+        /// Round trips to measure, ms.
+        #[arg(long, value_delimiter = ',', default_value = "0,20,40,100")]
+        rtt_ms: Vec<u32>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// CPU of many emulated robots streaming into MCAP, and HTTP latency under load.
     Serve {
         /// Emulated robots.

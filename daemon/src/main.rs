@@ -160,6 +160,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 );
             }
         }
+        Command::Bench(BenchCmd::Stock { rtt_ms, json }) => {
+            let rows = bench::stock(&rtt_ms)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                println!(
+                    "stock: the rectangle on an emulated stock robot, 115200 baud, virtual time"
+                );
+                for b in rows {
+                    println!(
+                        "  {:>3} ms round trip, {}: cross-track {:.2} mm, velocity error {:.2} mm/s, {:.2} s, {:.1} cycles/s, odometry {:.2} mm off at the end",
+                        b.rtt_ms,
+                        if b.depth > 1 { "pipelined     " } else { "stop-and-wait " },
+                        b.avg_cross_track_error_mm,
+                        b.avg_velocity_error_mm_s,
+                        b.duration_s,
+                        b.cycles_per_s,
+                        b.final_odometry_error_mm
+                    );
+                }
+            }
+        }
         Command::Bench(BenchCmd::Serve {
             robots,
             seconds,
