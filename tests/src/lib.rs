@@ -68,6 +68,48 @@ pub async fn emulate(dev: &std::path::Path, args: &[&str]) -> tokio::process::Ch
     emu
 }
 
+/// Like [`emulate`], keeping the emulator's stdout for [`emulator_final_line`].
+pub async fn emulate_piped(
+    dev: &std::path::Path,
+    args: &[&str],
+) -> (
+    tokio::process::Child,
+    tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
+) {
+    use tokio::io::AsyncBufReadExt;
+    let mut emu = tokio::process::Command::new(hilare_bin())
+        .arg("emulate")
+        .args(args)
+        .arg("--pty")
+        .arg(dev)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("emulator starts");
+    let mut lines = tokio::io::BufReader::new(emu.stdout.take().expect("piped")).lines();
+    lines
+        .next_line()
+        .await
+        .expect("stdout")
+        .expect("prints its path");
+    (emu, lines)
+}
+
+/// Stops an emulator from [`emulate_piped`] with SIGINT and returns what it
+/// printed last: `final wheel speeds L,R steps/s, true pose X,Y,THETA`.
+pub async fn emulator_final_line(
+    emu: tokio::process::Child,
+    mut lines: tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
+) -> String {
+    assert!(stop(emu, nix::sys::signal::Signal::SIGINT).await.success());
+    let mut last = String::new();
+    while let Ok(Some(l)) = lines.next_line().await {
+        last = l;
+    }
+    last
+}
+
 /// Starts `hilare serve` on a free loopback port with `args`; returns it and its base URL.
 pub async fn serve(args: &[String]) -> (tokio::process::Child, String) {
     use tokio::io::AsyncBufReadExt;

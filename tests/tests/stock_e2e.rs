@@ -1,19 +1,17 @@
 //! A robot on its stock firmware (Advanced Sercom), driven from `hilare serve`:
 //! `hilare emulate --protocol asercom` on a pty, the daemon running the controller.
 
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 
-use hilare_tests::{emulate, serve, stop};
+use hilare_tests::{emulate, emulate_piped, emulator_final_line, serve, stop};
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn stock_robot_runs_the_rectangle_end_to_end() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let dev = dir.path().join("stock");
-    let emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
-    let cfg = dir.path().join("h.toml");
+/// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds it.
+async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
+    let cfg = dir.join("h.toml");
     std::fs::write(
         &cfg,
         format!(
@@ -22,83 +20,107 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
         ),
     )
     .expect("config");
-    let (daemon, base) = serve(&[
+    serve(&[
         "--config".into(),
         cfg.display().to_string(),
         "--log-dir".into(),
-        dir.path().join("logs").display().to_string(),
+        dir.join("logs").display().to_string(),
     ])
-    .await;
-    let c = reqwest::Client::new();
-    let url = |p: &str| format!("{base}{p}");
+    .await
+}
+
+async fn get(c: &reqwest::Client, url: String) -> Value {
+    c.get(url)
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json")
+}
+
+/// Waits for the robot's link to come up; returns the robot as the API shows it.
+async fn wait_up(c: &reqwest::Client, base: &str) -> Value {
     let t0 = Instant::now();
-    let robot = loop {
-        let v: Value = c
-            .get(url("/api/v1/robots/stock"))
-            .send()
-            .await
-            .expect("get")
-            .json()
-            .await
-            .expect("json");
+    loop {
+        let v = get(c, format!("{base}/api/v1/robots/stock")).await;
         if v["link_state"] == "up" {
-            break v;
+            return v;
         }
         assert!(
             t0.elapsed() < Duration::from_secs(15),
             "stock robot never came up: {v}"
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
-    };
-    assert_eq!(
-        robot["firmware"], "stock Advanced Sercom",
-        "the probe says which firmware answered"
-    );
+    }
+}
+
+async fn start_rectangle(c: &reqwest::Client, base: &str) {
     let plan = json!({"waypoints": [
         {"x_mm": 200, "y_mm": 200}, {"x_mm": 600, "y_mm": 200},
         {"x_mm": 600, "y_mm": 500}, {"x_mm": 200, "y_mm": 500}
     ], "start": true});
     let r = c
-        .put(url("/api/v1/robots/stock/plan"))
+        .put(format!("{base}/api/v1/robots/stock/plan"))
         .json(&plan)
         .send()
         .await
         .expect("put");
     assert_eq!(r.status(), 202);
+}
+
+/// Waits for the first run to end; returns its record.
+async fn wait_run_end(c: &reqwest::Client, base: &str) -> Value {
     let t0 = Instant::now();
-    let run = loop {
-        let runs: Value = c
-            .get(url("/api/v1/robots/stock/runs"))
-            .send()
-            .await
-            .expect("runs")
-            .json()
-            .await
-            .expect("json");
+    loop {
+        let runs = get(c, format!("{base}/api/v1/robots/stock/runs")).await;
         if let Some(r) = runs
             .as_array()
             .and_then(|a| a.first())
             .filter(|r| r["active"] == false)
         {
-            break r.clone();
+            return r.clone();
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(90),
+            t0.elapsed() < Duration::from_secs(120),
             "the run did not end: {runs}"
         );
         tokio::time::sleep(Duration::from_millis(250)).await;
-    };
+    }
+}
+
+/// The numbers of `key A,B[,C]` in the emulator's final line.
+fn numbers_after(line: &str, key: &str) -> Vec<f64> {
+    let rest = line
+        .split(key)
+        .nth(1)
+        .unwrap_or_else(|| panic!("{key} in {line:?}"));
+    rest.split_whitespace()
+        .next()
+        .unwrap_or("")
+        .split(',')
+        .map(|v| v.parse().unwrap_or_else(|_| panic!("a number in {line:?}")))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stock_robot_runs_the_rectangle_end_to_end() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("stock");
+    let emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let c = reqwest::Client::new();
+    let robot = wait_up(&c, &base).await;
+    assert_eq!(
+        robot["firmware"], "Version 2.0 January 2018",
+        "what the firmware answered to V"
+    );
+    start_rectangle(&c, &base).await;
+    let run = wait_run_end(&c, &base).await;
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
     let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
     assert!(xte > 0.5 && xte < 10.0, "{run}");
-    let pose: Value = c
-        .get(url("/api/v1/robots/stock"))
-        .send()
-        .await
-        .expect("get")
-        .json()
-        .await
-        .expect("json");
+    let pose = get(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         pose["pose"]["x_mm"].as_f64().expect("x"),
         pose["pose"]["y_mm"].as_f64().expect("y"),
@@ -106,4 +128,84 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     assert!((x - 200.0).hypot(y - 500.0) < 3.0, "ended at ({x}, {y})");
     assert!(stop(daemon, Signal::SIGINT).await.success());
     drop(emu);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("stock");
+    let (emu, out) = emulate_piped(
+        &dev,
+        &[
+            "--protocol",
+            "asercom",
+            "--start",
+            "200,200,0",
+            "--byte-loss",
+            "0.002",
+            "--stall-every",
+            "50",
+            "--stall-ms",
+            "400",
+            "--seed",
+            "3",
+        ],
+    )
+    .await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let c = reqwest::Client::new();
+    wait_up(&c, &base).await;
+    start_rectangle(&c, &base).await;
+    let run = wait_run_end(&c, &base).await;
+    assert_eq!(run["reached_final_waypoint"], true, "{run}");
+    let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
+    assert!(xte < 15.0, "{run}");
+    let robot = get(&c, format!("{base}/api/v1/robots/stock")).await;
+    let (x, y) = (
+        robot["pose"]["x_mm"].as_f64().expect("x"),
+        robot["pose"]["y_mm"].as_f64().expect("y"),
+    );
+    assert!(stop(daemon, Signal::SIGINT).await.success());
+    let last = emulator_final_line(emu, out).await;
+    let truth = numbers_after(&last, "true pose ");
+    let off = (x - truth[0]).hypot(y - truth[1]);
+    assert!(
+        off < 5.0,
+        "odometry ({x}, {y}) is {off:.1} mm from the robot's true pose: {last}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("stock");
+    // On the first straight the speeds are 0x013E steps/s: without its
+    // 0xBC, a packet holds no CR or LF and the firmware would stay deaf.
+    let (emu, out) = emulate_piped(
+        &dev,
+        &[
+            "--protocol",
+            "asercom",
+            "--start",
+            "200,200,0",
+            "--drop-set-speed-at-ms",
+            "4000",
+        ],
+    )
+    .await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let c = reqwest::Client::new();
+    wait_up(&c, &base).await;
+    start_rectangle(&c, &base).await;
+    // Past the lost byte, the robot driving its plan.
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    let plan = get(&c, format!("{base}/api/v1/robots/stock/plan")).await;
+    assert_eq!(plan["state"], "running", "{plan}");
+    assert!(stop(daemon, Signal::SIGINT).await.success());
+    let last = emulator_final_line(emu, out).await;
+    assert_eq!(
+        numbers_after(&last, "final wheel speeds "),
+        [0.0, 0.0],
+        "the robot was left driving: {last}"
+    );
 }
