@@ -1,6 +1,6 @@
 //! The `hilare` command.
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::time::Duration;
 
 use anyhow::Context;
@@ -158,6 +158,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     b.simulated_s_per_wall_s,
                     if b.optimized_build { "" } else { ", DEBUG build: use --release" }
                 );
+            }
+        }
+        Command::Bench(BenchCmd::Stock { rtt_ms, json }) => {
+            let rows = bench::stock(&rtt_ms)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                println!(
+                    "stock: the rectangle on an emulated stock robot, 115200 baud, virtual time"
+                );
+                for b in rows {
+                    println!(
+                        "  {:>3} ms round trip, {}: cross-track {:.2} mm, velocity error {:.2} mm/s, {:.2} s, {:.1} cycles/s, odometry {:.2} mm off at the end",
+                        b.rtt_ms,
+                        if b.depth > 1 { "pipelined     " } else { "stop-and-wait " },
+                        b.avg_cross_track_error_mm,
+                        b.avg_velocity_error_mm_s,
+                        b.duration_s,
+                        b.cycles_per_s,
+                        b.final_odometry_error_mm
+                    );
+                }
             }
         }
         Command::Bench(BenchCmd::Serve {
@@ -327,6 +349,10 @@ async fn emulate(cmd: EmulateCmd) -> anyhow::Result<()> {
             start: cmd.start,
             time_scale: cmd.time_scale,
             protocol: cmd.protocol,
+            byte_loss: cmd.byte_loss,
+            stall_every: cmd.stall_every,
+            stall_ms: cmd.stall_ms,
+            drop_set_speed_at_ms: cmd.drop_set_speed_at_ms,
         },
         pty,
     );
@@ -346,6 +372,20 @@ async fn emulate(cmd: EmulateCmd) -> anyhow::Result<()> {
         stats.uplink.bytes_corrupted,
         stats.downlink.bytes_corrupted
     );
+    // On stdout, for whoever started the emulator to check what the robot was
+    // left doing; nobody may be reading any more, which is fine.
+    let p = stats.true_pose;
+    let speeds = match stats.final_speeds {
+        Some((l, r)) => format!("{l},{r}"),
+        None => "-".into(),
+    };
+    let mut out = std::io::stdout();
+    let _ = writeln!(
+        out,
+        "final wheel speeds {speeds} steps/s, true pose {:.2},{:.2},{:.4}",
+        p.x_mm, p.y_mm, p.theta_rad
+    );
+    let _ = out.flush();
     Ok(())
 }
 
