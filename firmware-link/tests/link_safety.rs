@@ -564,3 +564,28 @@ fn a_host_that_keeps_heartbeating_never_triggers_the_link_loss_stop() {
         .iter()
         .any(|(_, e)| matches!(e, LinkEvent::Event(Event::Fault(_)) | LinkEvent::Down(_))));
 }
+
+#[test]
+fn a_robot_whose_answers_are_lost_stops_though_it_still_hears_hellos() {
+    // The robot's frames no longer reach the host (a dead receive wire, a
+    // one-sided fade); the host's do reach the robot. The host gives up after
+    // its link timeout and goes back to hellos, which the robot hears and
+    // answers in vain: it must stop all the same.
+    let mut h = running(true);
+    h.downlink = hilare_firmware_link::sim::radio::Radio::new(
+        RadioConfig {
+            loss: 1.0,
+            ..RadioConfig::default()
+        },
+        2,
+    );
+    let cut = h.now_ms();
+    assert!(h.run_until(10_000, |h| h.robot.robot().state() != RunState::Running));
+    assert_eq!(h.robot.robot().state(), RunState::Faulted);
+    let after_ms = h.now_ms() - cut;
+    // The host's link timeout (3 s) plus the robot's (1.5 s), and a heartbeat.
+    assert!(
+        after_ms <= 3_000 + 1_500 + 600,
+        "stopped {after_ms} ms after the cut"
+    );
+}

@@ -156,7 +156,12 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
             self.queue_control(RobotMsg::BadFrame(FrameErrorKind::Payload));
             return;
         }
-        self.last_heard = Some(now);
+        // A host that cannot hear the robot goes back to sending hellos, so
+        // hellos do not count as hearing from a host that is in charge: a
+        // robot whose answers are lost must still stop on link loss.
+        if !matches!(pkt.msg, HostMsg::Hello { .. }) {
+            self.last_heard = Some(now);
+        }
         match pkt.seq {
             None => {
                 if self.session {
