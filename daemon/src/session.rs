@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use hilare_protocol::link::host::{HostLink, HostLinkConfig, LinkEvent, RobotInfo};
 use hilare_protocol::link::upload::Uploader;
 use hilare_protocol::link::LinkStats;
-use hilare_protocol::{HostMsg, Millis, Waypoint, MAX_FRAME_LEN};
+use hilare_protocol::{ControllerParams, HostMsg, Millis, Waypoint, MAX_FRAME_LEN};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
@@ -138,6 +138,9 @@ pub enum SessionCommand {
         plan_id: u32,
         /// Start it once committed.
         start: bool,
+        /// Controller parameters the robot takes before any of the plan is
+        /// sent; the upload fails, sending nothing, if the robot refuses them.
+        params: Option<ControllerParams>,
         /// Acknowledged and total waypoints, as the upload goes.
         progress: watch::Sender<(usize, usize)>,
         /// The result.
@@ -227,6 +230,7 @@ impl Session {
                 waypoints,
                 plan_id,
                 start,
+                params: None,
                 progress: ptx,
                 reply: rtx,
             })
@@ -280,6 +284,8 @@ struct ActiveUpload {
     deadline: Millis,
     before: LinkStats,
     last_progress: usize,
+    /// The answer to the parameters sent first, until it came.
+    params: Option<oneshot::Receiver<Result<(), CommandError>>>,
 }
 
 struct Closing {
@@ -364,6 +370,7 @@ impl SessionCore {
                 waypoints,
                 plan_id,
                 start,
+                params,
                 progress,
                 reply,
             } => {
@@ -374,6 +381,11 @@ impl SessionCore {
                     )));
                     return;
                 }
+                let params = params.map(|p| {
+                    let (tx, rx) = oneshot::channel();
+                    self.waiting.push_back((HostMsg::SetParams(p), tx));
+                    rx
+                });
                 self.upload = Some(ActiveUpload {
                     up: Uploader::new(waypoints, plan_id, start),
                     progress,
@@ -382,6 +394,7 @@ impl SessionCore {
                     deadline: now + UPLOAD_TIMEOUT.as_millis() as u32,
                     before: self.link.stats(),
                     last_progress: usize::MAX,
+                    params,
                 });
                 self.poll_upload(now, 0);
             }
@@ -483,7 +496,9 @@ impl SessionCore {
         // and never the window's last slot: whatever comes next is not stuck behind it.
         let window = self.window();
         let reserve = u16::from(window > 1);
+        let params_pending = self.upload.as_ref().is_some_and(|u| u.params.is_some());
         let feed = self.waiting.is_empty()
+            && !params_pending
             && !self.link.has_unsent()
             && !self.link.paced_out(now)
             && self.link.in_flight() + reserve < window;
@@ -504,6 +519,29 @@ impl SessionCore {
         let Some(u) = self.upload.as_mut() else {
             return;
         };
+        if let Some(rx) = u.params.as_mut() {
+            match rx.try_recv() {
+                Ok(Ok(())) => u.params = None,
+                Err(oneshot::error::TryRecvError::Empty) => {}
+                Ok(Err(e)) => {
+                    if let Some(u) = self.upload.take() {
+                        let _ = u.reply.send(Err(CommandError::Refused(format!(
+                            "setting the controller parameters failed, so no waypoint was sent: {e}"
+                        ))));
+                    }
+                    return;
+                }
+                Err(oneshot::error::TryRecvError::Closed) => {
+                    if let Some(u) = self.upload.take() {
+                        let _ = u.reply.send(Err(CommandError::NotConnected(
+                            "the controller parameters were not confirmed; no waypoint was sent"
+                                .into(),
+                        )));
+                    }
+                    return;
+                }
+            }
+        }
         if u.up.waypoints_acked() != u.last_progress {
             u.last_progress = u.up.waypoints_acked();
             let _ = u.progress.send((u.last_progress, u.up.waypoints_total()));
@@ -822,6 +860,40 @@ pub fn held_plan(ev: &SessionEvent) -> Option<Option<hilare_protocol::PlanInfo>>
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_consumer_that_falls_behind_loses_only_telemetry() {
+        let (tx, mut rx) = mpsc::channel(2);
+        let mut out = Outbox {
+            tx,
+            backlog: VecDeque::new(),
+        };
+        let tel = || SessionEvent::Link(LinkEvent::Telemetry(Default::default()));
+        let done = |seq| SessionEvent::Link(LinkEvent::Done { seq });
+        for seq in 0..5 {
+            out.push(tel());
+            out.push(done(seq));
+        }
+        let mut got = Vec::new();
+        loop {
+            while let Ok(ev) = rx.try_recv() {
+                got.push(ev);
+            }
+            if out.backlog.is_empty() {
+                break;
+            }
+            out.flush();
+        }
+        let dones: Vec<u16> = got
+            .iter()
+            .filter_map(|e| match e {
+                SessionEvent::Link(LinkEvent::Done { seq }) => Some(*seq),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(dones, [0, 1, 2, 3, 4], "every answer, in order");
+        assert!(got.len() < 10, "telemetry was shed: {}", got.len());
+    }
+
     use hilare_protocol::link::host::DownReason;
     use hilare_protocol::link::upload::UploadError;
     use hilare_protocol::ErrorCode;

@@ -125,6 +125,7 @@ impl SessionHarness {
                 waypoints,
                 plan_id,
                 start,
+                params: None,
                 progress,
                 reply,
             },

@@ -516,9 +516,16 @@ impl Driver {
                 waypoints,
                 plan_id,
                 start,
+                params,
                 progress,
                 reply,
             } => {
+                if let Some(p) = params {
+                    if let Err(e) = self.robot.request(HostMsg::SetParams(p), self.up) {
+                        let _ = reply.send(Err(e));
+                        return;
+                    }
+                }
                 let total = waypoints.len();
                 let r = self.robot.upload(waypoints, plan_id, start, self.up);
                 if r.is_ok() {
@@ -1088,6 +1095,7 @@ impl VirtualRig {
             waypoints,
             plan_id: 1,
             start,
+            params: None,
             progress: ptx,
             reply: rtx,
         });

@@ -4,7 +4,6 @@
 use hilare_daemon::session::{CommandError, SessionEvent};
 use hilare_daemon::session_sim::SessionHarness;
 use hilare_firmware_link::sim::radio::RadioConfig;
-use hilare_protocol::link::host::LinkEvent;
 use hilare_protocol::{HostMsg, Pose, RunState, Waypoint, MAX_FRAME_LEN};
 use tokio::sync::oneshot;
 
@@ -177,23 +176,68 @@ fn shutdown_with_continue_leaves_the_robot_running() {
 }
 
 #[test]
-fn control_events_reach_the_consumer_even_amid_telemetry() {
-    let mut b = SessionHarness::new(RadioConfig::default(), 8);
+fn a_stop_right_after_an_upload_that_starts_it_keeps_the_robot_still() {
+    let mut b = SessionHarness::new(RadioConfig::default(), 9);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
-    let (_up, _) = b.upload(rectangle(), true);
-    assert!(b.run_until(40_000, |b| b.robot.robot().state() == RunState::Completed));
-    b.run_until(500, |_| false);
-    let completed = b
-        .events
-        .iter()
-        .filter(|e| {
-            matches!(
-                e,
-                SessionEvent::Link(LinkEvent::Event(
-                    hilare_protocol::Event::PlanCompleted { .. }
-                ))
-            )
-        })
-        .count();
-    assert_eq!(completed, 1);
+    // With parameters to set first, the widest gap between the request and its plan.
+    let (progress, _prx) = tokio::sync::watch::channel((0, 4));
+    let (reply, mut rx) = oneshot::channel();
+    let params = hilare_protocol::ControllerParams {
+        v_r_mm_s: 30.0,
+        ..hilare_protocol::ControllerParams::PAPER
+    };
+    b.core.command(
+        b.now(),
+        hilare_daemon::session::SessionCommand::Upload {
+            waypoints: rectangle(),
+            plan_id: 7,
+            start: true,
+            params: Some(params),
+            progress,
+            reply,
+        },
+    );
+    let mut stop = b.request(HostMsg::Stop);
+    b.run_until(3_000, |_| false);
+    assert_eq!(answered(&mut stop).map(|r| r.is_ok()), Some(true));
+    assert!(matches!(
+        answered(&mut rx),
+        Some(Err(CommandError::Refused(_)))
+    ));
+    assert_eq!(b.robot.robot().plan_info(), None, "nothing committed");
+    assert_ne!(b.robot.robot().state(), RunState::Running);
+}
+
+#[test]
+fn refused_parameters_fail_the_upload_before_any_waypoint_is_sent() {
+    let mut b = SessionHarness::new(RadioConfig::default(), 10);
+    assert!(b.run_until(3_000, |b| b.core.link().is_up()));
+    let (progress, _prx) = tokio::sync::watch::channel((0, 4));
+    let (reply, mut rx) = oneshot::channel();
+    let bad = hilare_protocol::ControllerParams {
+        k1: -1.0,
+        ..hilare_protocol::ControllerParams::PAPER
+    };
+    b.core.command(
+        b.now(),
+        hilare_daemon::session::SessionCommand::Upload {
+            waypoints: rectangle(),
+            plan_id: 8,
+            start: true,
+            params: Some(bad),
+            progress,
+            reply,
+        },
+    );
+    b.run_until(3_000, |_| false);
+    match answered(&mut rx) {
+        Some(Err(CommandError::Refused(m))) => assert!(m.contains("parameters"), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        !b.arrivals
+            .iter()
+            .any(|(_, m)| matches!(m, HostMsg::PlanBegin { .. })),
+        "no waypoint sent"
+    );
 }

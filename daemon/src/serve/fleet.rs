@@ -849,6 +849,16 @@ impl Robot {
     ) -> Result<u32, RobotError> {
         let plan_id = hilare_protocol::plan_crc32(&waypoints);
         let waypoints = Arc::new(waypoints);
+        let (ptx, prx) = watch::channel((0usize, waypoints.len()));
+        let (rtx, rrx) = oneshot::channel();
+        let cmd = SessionCommand::Upload {
+            waypoints: waypoints.as_ref().clone(),
+            plan_id,
+            start,
+            params,
+            progress: ptx,
+            reply: rtx,
+        };
         {
             let mut s = self.lock();
             if s.link_state != LinkStateView::Up {
@@ -876,6 +886,15 @@ impl Robot {
                     self.config.id
                 )));
             }
+            // Handed to the session before the API answers, so a Stop sent
+            // after this request is carried out after it and stops the plan
+            // (or abandons its upload) even when it starts the plan.
+            if self.commands.try_send(cmd).is_err() {
+                return Err(RobotError::Conflict(format!(
+                    "robot {} has too many commands waiting; try again",
+                    self.config.id
+                )));
+            }
             s.plan = Some(PlanState {
                 view: PlanView {
                     plan_id,
@@ -889,16 +908,22 @@ impl Robot {
             });
         }
         let me = self.clone();
-        tokio::spawn(async move { me.upload(waypoints, plan_id, params, start).await });
+        tokio::spawn(async move {
+            me.follow_upload(waypoints, plan_id, params, start, prx, rrx)
+                .await
+        });
         Ok(plan_id)
     }
 
-    async fn upload(
+    /// Follows an upload the session carries out, and records how it ends.
+    async fn follow_upload(
         self: Arc<Self>,
         waypoints: Arc<Vec<Waypoint>>,
         plan_id: u32,
         params: Option<ControllerParams>,
         start: bool,
+        mut prx: watch::Receiver<(usize, usize)>,
+        rrx: oneshot::Receiver<Result<crate::link::UploadReport, CommandError>>,
     ) {
         let fail = |me: &Arc<Self>, error: String| {
             let view = {
@@ -920,29 +945,6 @@ impl Robot {
                 me.publish(StreamEvent::Plan(v));
             }
         };
-        if let Some(p) = params {
-            if let Err(e) = self.request(HostMsg::SetParams(p)).await {
-                fail(
-                    &self,
-                    format!("setting the controller parameters failed: {e:?}"),
-                );
-                return;
-            }
-            self.lock().params = p;
-        }
-        let (ptx, mut prx) = watch::channel((0usize, waypoints.len()));
-        let (rtx, rrx) = oneshot::channel();
-        let cmd = SessionCommand::Upload {
-            waypoints: waypoints.as_ref().clone(),
-            plan_id,
-            start,
-            progress: ptx,
-            reply: rtx,
-        };
-        if self.commands.send(cmd).await.is_err() {
-            fail(&self, "the robot's session has ended".into());
-            return;
-        }
         let progress = {
             let me = self.clone();
             tokio::spawn(async move {
@@ -961,6 +963,10 @@ impl Robot {
         progress.abort();
         match result {
             Ok(report) => {
+                if let Some(p) = params {
+                    // The robot took them before the first waypoint went out.
+                    self.lock().params = p;
+                }
                 // Kept before the plan shows as ready, so a daemon stopped
                 // right after still knows it; file I/O, off the runtime's threads.
                 let (plans, kept) = (self.plans.clone(), waypoints.clone());
