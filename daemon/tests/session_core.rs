@@ -1,7 +1,7 @@
 //! The session's sans-IO core against the emulated robot, in virtual time:
 //! a Stop never waits behind an upload, and a shutdown stops the robot.
 
-use hilare_daemon::session::{CommandError, SessionEvent};
+use hilare_daemon::session::CommandError;
 use hilare_daemon::session_sim::SessionHarness;
 use hilare_firmware_link::sim::radio::RadioConfig;
 use hilare_protocol::{HostMsg, Pose, RunState, Waypoint, MAX_FRAME_LEN};
