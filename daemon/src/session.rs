@@ -274,6 +274,16 @@ type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
 struct Pending {
     reply: Reply<()>,
     deadline: Millis,
+    /// Kept for a stop or pause, to send again if the link goes down first.
+    urgent: Option<HostMsg>,
+}
+
+/// A request not yet handed to the link.
+struct Waiting {
+    msg: HostMsg,
+    reply: Reply<()>,
+    /// Only a stop or pause waits while the link is down, and only this long.
+    deadline: Millis,
 }
 
 struct ActiveUpload {
@@ -304,7 +314,7 @@ struct Closing {
 pub struct SessionCore {
     link: HostLink,
     config: HostLinkConfig,
-    waiting: VecDeque<(HostMsg, Reply<()>)>,
+    waiting: VecDeque<Waiting>,
     pending: HashMap<u16, Pending>,
     upload: Option<ActiveUpload>,
     closing: Option<Closing>,
@@ -349,22 +359,27 @@ impl SessionCore {
             _ if self.closing.is_some() => cmd.refuse(CommandError::NotConnected(
                 "the daemon is shutting down".into(),
             )),
+            // A robot may be moving while its link comes back up: a stop
+            // waits for it (briefly) instead of being refused.
+            SessionCommand::Request { msg, reply } if is_urgent(&msg) => {
+                self.abandon_upload(&msg);
+                let deadline = now + REQUEST_TIMEOUT.as_millis() as u32;
+                self.queue_urgent(Waiting {
+                    msg,
+                    reply,
+                    deadline,
+                });
+            }
             _ if !self.link.is_up() => cmd.refuse(CommandError::NotConnected(
                 "the robot is not connected yet".into(),
             )),
             SessionCommand::Request { msg, reply } => {
-                if is_urgent(&msg) {
-                    self.abandon_upload(&msg);
-                    // Behind other urgent requests only: a stop then a pause keep their order.
-                    let at = self
-                        .waiting
-                        .iter()
-                        .position(|(m, _)| !is_urgent(m))
-                        .unwrap_or(self.waiting.len());
-                    self.waiting.insert(at, (msg, reply));
-                } else {
-                    self.waiting.push_back((msg, reply));
-                }
+                let deadline = now + REQUEST_TIMEOUT.as_millis() as u32;
+                self.waiting.push_back(Waiting {
+                    msg,
+                    reply,
+                    deadline,
+                });
             }
             SessionCommand::Upload {
                 waypoints,
@@ -383,7 +398,11 @@ impl SessionCore {
                 }
                 let params = params.map(|p| {
                     let (tx, rx) = oneshot::channel();
-                    self.waiting.push_back((HostMsg::SetParams(p), tx));
+                    self.waiting.push_back(Waiting {
+                        msg: HostMsg::SetParams(p),
+                        reply: tx,
+                        deadline: now + REQUEST_TIMEOUT.as_millis() as u32,
+                    });
                     rx
                 });
                 self.upload = Some(ActiveUpload {
@@ -401,30 +420,50 @@ impl SessionCore {
         }
     }
 
-    /// Ends the session: stops the robot first if `stop` and the link is up,
-    /// and tells `done` once that is over (or has failed, at most a second later).
+    /// Queues a stop or pause behind the other urgent requests only, so a
+    /// stop then a pause keep their order.
+    fn queue_urgent(&mut self, w: Waiting) {
+        let at = self
+            .waiting
+            .iter()
+            .position(|o| !is_urgent(&o.msg))
+            .unwrap_or(self.waiting.len());
+        self.waiting.insert(at, w);
+    }
+
+    /// Ends the session: stops the robot first if `stop`, and tells `done`
+    /// once that is over (or has failed, at most a second later). A link
+    /// that is not up yet gets until then to come up for the stop.
     pub fn shutdown(&mut self, now: Millis, stop: bool, done: oneshot::Sender<()>) {
         if self.closing.is_some() {
             let _ = done.send(());
             return;
         }
         self.abandon_upload(&HostMsg::Stop);
-        for (_, reply) in self.waiting.drain(..) {
-            let _ = reply.send(Err(CommandError::NotConnected(
-                "the daemon is shutting down".into(),
-            )));
+        let deadline = now + SHUTDOWN_STOP_TIMEOUT.as_millis() as u32;
+        for w in std::mem::take(&mut self.waiting) {
+            if is_urgent(&w.msg) {
+                // Already on its way; the shutdown's own stop follows it.
+                self.waiting.push_back(w);
+            } else {
+                let _ = w.reply.send(Err(CommandError::NotConnected(
+                    "the daemon is shutting down".into(),
+                )));
+            }
         }
-        let stop = if stop && self.link.is_up() {
-            let (tx, rx) = oneshot::channel();
-            self.waiting.push_back((HostMsg::Stop, tx));
-            Some(rx)
-        } else {
-            None
-        };
+        let stop = stop.then(|| {
+            let (reply, rx) = oneshot::channel();
+            self.queue_urgent(Waiting {
+                msg: HostMsg::Stop,
+                reply,
+                deadline,
+            });
+            rx
+        });
         self.closing = Some(Closing {
             done,
             stop,
-            deadline: now + SHUTDOWN_STOP_TIMEOUT.as_millis() as u32,
+            deadline,
         });
         self.check_closing(now);
     }
@@ -433,11 +472,20 @@ impl SessionCore {
         let Some(c) = self.closing.as_mut() else {
             return;
         };
-        let over = match c.stop.as_mut() {
-            None => true,
-            Some(rx) => !matches!(rx.try_recv(), Err(oneshot::error::TryRecvError::Empty)),
+        let (over, confirmed) = match c.stop.as_mut() {
+            None => (true, true),
+            Some(rx) => match rx.try_recv() {
+                Err(oneshot::error::TryRecvError::Empty) => (false, false),
+                Ok(Ok(())) => (true, true),
+                _ => (true, false),
+            },
         };
         if over || now.reached(c.deadline) {
+            if !confirmed {
+                self.events.push_back(SessionEvent::Notice(
+                    "the robot did not confirm its stop before the daemon let go of it; it may still be moving".into(),
+                ));
+            }
             if let Some(c) = self.closing.take() {
                 let _ = c.done.send(());
             }
@@ -473,35 +521,61 @@ impl SessionCore {
         robot.min(self.config.window_limit).max(1) as u16
     }
 
+    /// Whether a request other than a stop or pause may take a slot now.
+    fn has_room_for_ordinary(&self) -> bool {
+        let window = self.window();
+        let reserve = u16::from(window > 1);
+        self.link.in_flight() + reserve < window
+    }
+
+    /// Whether the upload may hand the link its next frame (pacing aside).
+    fn can_feed_upload(&self) -> bool {
+        self.upload
+            .as_ref()
+            .is_some_and(|u| u.params.is_none() && u.up.result().is_none())
+            && self.link.is_up()
+            && self.waiting.is_empty()
+            && !self.link.has_unsent()
+            && self.has_room_for_ordinary()
+    }
+
     /// The next frame to write, if one is due now.
     pub fn poll_transmit(&mut self, now: Millis, out: &mut [u8; MAX_FRAME_LEN]) -> Option<usize> {
         self.expire(now);
+        // The window's last slot is a stop's or a pause's: nothing else may
+        // take it, so one can always be sent at once.
         while self.link.can_send() {
-            let Some((msg, reply)) = self.waiting.pop_front() else {
+            let Some(front) = self.waiting.front() else {
                 break;
             };
-            match self.link.send(msg) {
+            if !is_urgent(&front.msg) && !self.has_room_for_ordinary() {
+                break;
+            }
+            let Some(w) = self.waiting.pop_front() else {
+                break;
+            };
+            let urgent = is_urgent(&w.msg).then(|| w.msg.clone());
+            match self.link.send(w.msg) {
                 Ok(seq) => {
                     let deadline = now + REQUEST_TIMEOUT.as_millis() as u32;
-                    self.pending.insert(seq, Pending { reply, deadline });
+                    self.pending.insert(
+                        seq,
+                        Pending {
+                            reply: w.reply,
+                            deadline,
+                            urgent,
+                        },
+                    );
                 }
                 Err(e) => {
-                    let _ = reply.send(Err(CommandError::NotConnected(format!(
+                    let _ = w.reply.send(Err(CommandError::NotConnected(format!(
                         "the request could not be sent: {e:?}"
                     ))));
                 }
             }
         }
-        // One upload frame at a time, only when it can be written at once,
-        // and never the window's last slot: whatever comes next is not stuck behind it.
-        let window = self.window();
-        let reserve = u16::from(window > 1);
-        let params_pending = self.upload.as_ref().is_some_and(|u| u.params.is_some());
-        let feed = self.waiting.is_empty()
-            && !params_pending
-            && !self.link.has_unsent()
-            && !self.link.paced_out(now)
-            && self.link.in_flight() + reserve < window;
+        // One upload frame at a time, only when it can be written at once.
+        let feed = self.can_feed_upload() && !self.link.paced_out(now);
         self.poll_upload(now, usize::from(feed));
         let n = self.link.poll_transmit(now, out);
         self.process_events(now);
@@ -580,6 +654,15 @@ impl SessionCore {
     }
 
     fn expire(&mut self, now: Millis) {
+        for w in std::mem::take(&mut self.waiting) {
+            if now.reached(w.deadline) {
+                let _ = w.reply.send(Err(CommandError::NotConnected(
+                    "the robot's link did not come up in time for the request".into(),
+                )));
+            } else {
+                self.waiting.push_back(w);
+            }
+        }
         let late: Vec<u16> = self
             .pending
             .iter()
@@ -616,7 +699,7 @@ impl SessionCore {
                     }
                 }
                 LinkEvent::Down(reason) => {
-                    self.fail_requests(CommandError::from(LinkError::Down(reason)));
+                    self.link_down(now, CommandError::from(LinkError::Down(reason)));
                 }
                 _ => {}
             }
@@ -627,12 +710,42 @@ impl SessionCore {
     }
 
     fn fail_requests(&mut self, error: CommandError) {
+        for w in self.waiting.drain(..) {
+            let _ = w.reply.send(Err(error.clone()));
+        }
         for (_, p) in self.pending.drain() {
             let _ = p.reply.send(Err(error.clone()));
         }
-        for (_, reply) in self.waiting.drain(..) {
-            let _ = reply.send(Err(error.clone()));
+    }
+
+    /// The link went down: ordinary requests fail; a stop or pause, sent or
+    /// not, waits for the link to come back and goes (again) first.
+    fn link_down(&mut self, now: Millis, error: CommandError) {
+        let mut pending: Vec<(u16, Pending)> = self.pending.drain().collect();
+        pending.sort_by_key(|(seq, _)| *seq);
+        let mut again = Vec::new();
+        for (_, p) in pending {
+            match p.urgent {
+                Some(msg) => again.push(Waiting {
+                    msg,
+                    reply: p.reply,
+                    deadline: p
+                        .deadline
+                        .earliest(now + REQUEST_TIMEOUT.as_millis() as u32),
+                }),
+                None => {
+                    let _ = p.reply.send(Err(error.clone()));
+                }
+            }
         }
+        for w in std::mem::take(&mut self.waiting) {
+            if is_urgent(&w.msg) {
+                again.push(w);
+            } else {
+                let _ = w.reply.send(Err(error.clone()));
+            }
+        }
+        self.waiting = again.into();
     }
 
     /// The device is gone: every request and the upload fail with `error`.
@@ -654,13 +767,20 @@ impl SessionCore {
         for p in self.pending.values() {
             consider(p.deadline);
         }
+        for w in &self.waiting {
+            consider(w.deadline);
+        }
         if let Some(u) = &self.upload {
             consider(u.deadline);
-            if u.up.result().is_none() {
-                consider(self.link.unpaced_at(now));
-            }
         }
-        if !self.waiting.is_empty() {
+        // Woken when the wire frees only if something can then be sent,
+        // not every millisecond while the window is full.
+        let sendable = self.link.can_send()
+            && self
+                .waiting
+                .front()
+                .is_some_and(|w| is_urgent(&w.msg) || self.has_room_for_ordinary());
+        if sendable || self.can_feed_upload() {
             consider(self.link.unpaced_at(now));
         }
         if let Some(c) = &self.closing {
@@ -729,6 +849,9 @@ impl Outbox {
         }
     }
 }
+
+/// Longest a write to the device may take before the device counts as lost.
+const WRITE_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// How long a shutdown waits for the robot to confirm its stop.
 const SHUTDOWN_STOP_TIMEOUT: Duration = Duration::from_secs(1);
@@ -799,9 +922,21 @@ async fn drive(
         let t = now();
         let mut write_error = None;
         while let Some(n) = core.poll_transmit(t, &mut frame) {
-            if let Err(e) = port.write_all(&frame[..n]).await {
-                write_error = Some(e);
-                break;
+            // A device that takes no bytes (a wedged adapter) must not hold
+            // the loop, and with it every Stop, for ever.
+            match tokio::time::timeout(WRITE_TIMEOUT, port.write_all(&frame[..n])).await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => {
+                    write_error = Some(e);
+                    break;
+                }
+                Err(_) => {
+                    write_error = Some(std::io::Error::new(
+                        std::io::ErrorKind::TimedOut,
+                        "the device took no bytes for 500 ms",
+                    ));
+                    break;
+                }
             }
         }
         if let Some(e) = write_error {

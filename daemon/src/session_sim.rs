@@ -25,8 +25,10 @@ pub struct SessionHarness {
     pub uplink: Radio,
     /// Robot → host.
     pub downlink: Radio,
-    /// Virtual time.
+    /// Virtual time since the start.
     pub now_ms: u32,
+    /// What both clocks read at the start.
+    pub clock_start: Millis,
     /// Decodes what reaches the robot, to see when each request arrives.
     pub sniffer: FrameDecoder,
     /// (arrival ms, message) of every host frame the robot received.
@@ -38,17 +40,36 @@ pub struct SessionHarness {
 impl SessionHarness {
     /// A robot at the paper's start pose behind `radio` each way.
     pub fn new(radio: RadioConfig, seed: u64) -> Self {
+        Self::with_options(
+            radio,
+            seed,
+            LinkOptions {
+                baud: radio.baud,
+                ..LinkOptions::default()
+            },
+        )
+    }
+
+    /// The same with the session's link options given.
+    pub fn with_options(radio: RadioConfig, seed: u64, opts: LinkOptions) -> Self {
+        Self::with_clocks(radio, seed, opts, Millis::ZERO)
+    }
+
+    /// The same with both clocks starting at `clock_start` (e.g. just before they wrap).
+    pub fn with_clocks(
+        radio: RadioConfig,
+        seed: u64,
+        opts: LinkOptions,
+        clock_start: Millis,
+    ) -> Self {
         let sim = SimConfig {
             start: Pose::new(200.0, 200.0, 0.0),
+            clock_start,
             ..SimConfig::default()
         };
-        let opts = LinkOptions {
-            baud: radio.baud,
-            window: None,
-            ..LinkOptions::default()
-        };
         Self {
-            core: SessionCore::new(opts.host_config(), 7, Millis::ZERO),
+            clock_start,
+            core: SessionCore::new(opts.host_config(), 7, clock_start),
             robot: SimRobot::new(&sim),
             uplink: Radio::new(radio, seed * 2 + 1),
             downlink: Radio::new(radio, seed * 2 + 2),
@@ -61,7 +82,7 @@ impl SessionHarness {
 
     /// Virtual time as the session reads it.
     pub fn now(&self) -> Millis {
-        Millis::from_ms(self.now_ms)
+        self.clock_start + self.now_ms
     }
 
     /// Advances one millisecond.

@@ -241,3 +241,80 @@ fn refused_parameters_fail_the_upload_before_any_waypoint_is_sent() {
         "no waypoint sent"
     );
 }
+
+#[test]
+fn a_stop_asked_while_the_link_is_down_goes_out_as_soon_as_it_is_back() {
+    // A robot told to keep driving without its daemon: while the radio fades
+    // the daemon loses the link, the user presses Stop, the radio returns.
+    let opts = hilare_daemon::link::LinkOptions {
+        stop_on_link_loss: false,
+        ..hilare_daemon::link::LinkOptions::default()
+    };
+    let mut b = SessionHarness::with_options(RadioConfig::default(), 11, opts);
+    assert!(b.run_until(3_000, |b| b.core.link().is_up()));
+    b.upload_and_run(large_rectangle());
+    b.downlink = hilare_firmware_link::sim::radio::Radio::new(
+        RadioConfig {
+            loss: 1.0,
+            ..RadioConfig::default()
+        },
+        3,
+    );
+    assert!(
+        b.run_until(5_000, |b| !b.core.link().is_up()),
+        "the daemon notices"
+    );
+    let mut stop = b.request(HostMsg::Stop);
+    b.run_until(500, |_| false);
+    assert_eq!(
+        b.robot.robot().state(),
+        RunState::Running,
+        "still driving, unreachable"
+    );
+    assert!(answered(&mut stop).is_none(), "the stop waits, not refused");
+    b.downlink = hilare_firmware_link::sim::radio::Radio::new(RadioConfig::default(), 4);
+    assert!(b.run_until(3_000, |b| b.robot.robot().state() == RunState::Stopped));
+    b.run_until(200, |_| false);
+    assert_eq!(answered(&mut stop).map(|r| r.is_ok()), Some(true));
+}
+
+/// The rectangle scaled up, so a run lasts well over a minute.
+fn large_rectangle() -> Vec<Waypoint> {
+    [
+        (2200.0, 200.0),
+        (2200.0, 1500.0),
+        (200.0, 1500.0),
+        (200.0, 200.0),
+    ]
+    .iter()
+    .map(|&(x, y)| Waypoint::new(x, y))
+    .collect()
+}
+
+#[test]
+fn the_session_uploads_and_stops_across_the_wrap_of_its_millisecond_clock() {
+    let opts = hilare_daemon::link::LinkOptions::default();
+    // 49.7 days of uptime, half a second before the wrap.
+    let start = hilare_protocol::Millis::from_ms(u32::MAX - 500);
+    let mut b = SessionHarness::with_clocks(RadioConfig::default(), 12, opts, start);
+    assert!(b.run_until(3_000, |b| b.core.link().is_up()));
+    b.upload_and_run(rectangle());
+    let (mut big, progress) = b.upload(large_plan(), false);
+    assert!(
+        b.run_until(10_000, |_| progress.borrow().0 >= 2000),
+        "past the wrap"
+    );
+    assert!(b.now().as_ms() < 60_000, "the clock wrapped");
+    let asked_ms = b.now_ms;
+    let mut stop = b.request(HostMsg::Stop);
+    assert!(b.run_until(1_000, |b| b.robot.robot().state() == RunState::Stopped));
+    let t = b.arrived_after(asked_ms, &HostMsg::Stop).expect("arrived") as f64;
+    assert!(t <= frame_time_ms(115_200) + 10.0, "stop took {t} ms");
+    b.run_until(500, |_| false);
+    assert_eq!(answered(&mut stop).map(|r| r.is_ok()), Some(true));
+    assert!(matches!(
+        answered(&mut big),
+        Some(Err(CommandError::Refused(_)))
+    ));
+    assert!(b.core.link().is_up(), "still up after the wrap");
+}

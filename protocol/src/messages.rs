@@ -342,9 +342,9 @@ pub struct LinkLoss {
 }
 
 impl LinkLoss {
-    /// Shortest timeout a robot applies: a shorter one would stop a robot
-    /// between two heartbeats of a healthy link.
-    pub const MIN_TIMEOUT_MS: u16 = 100;
+    /// Shortest timeout a robot applies: two of the host's idle heartbeats
+    /// (500 ms apart), so one lost heartbeat never stops a healthy link.
+    pub const MIN_TIMEOUT_MS: u16 = 1_000;
 
     /// Stop after 1.5 s, three of the host's idle heartbeats.
     pub const DEFAULT: Self = Self {

@@ -831,13 +831,23 @@ impl Robot {
     /// Sends one request to the robot and waits for its result.
     pub async fn request(&self, msg: HostMsg) -> Result<(), RobotError> {
         let (tx, rx) = oneshot::channel();
-        self.commands
-            .send(SessionCommand::Request { msg, reply: tx })
-            .await
-            .map_err(|_| CommandError::session_ended())?;
-        Ok(rx
-            .await
-            .unwrap_or_else(|_| Err(CommandError::session_ended()))?)
+        let ask = async {
+            self.commands
+                .send(SessionCommand::Request { msg, reply: tx })
+                .await
+                .map_err(|_| CommandError::session_ended())?;
+            rx.await
+                .unwrap_or_else(|_| Err(CommandError::session_ended()))
+        };
+        // The session answers within its own request timeout; this bounds a
+        // session that is itself stuck, so no API call hangs for ever.
+        match tokio::time::timeout(REQUEST_TIMEOUT + Duration::from_secs(5), ask).await {
+            Ok(r) => Ok(r?),
+            Err(_) => Err(RobotError::NotConnected(format!(
+                "robot {} did not answer in time; its link may be stuck",
+                self.config.id
+            ))),
+        }
     }
 
     /// Starts an upload in the background; returns the plan id.
@@ -1055,24 +1065,30 @@ impl Fleet {
     /// Ends every robot's session, each stopping its robot first unless its
     /// `on_shutdown` says `continue`; waits at most `timeout` for them all.
     pub async fn shutdown(&self, timeout: Duration) {
-        let mut waits = Vec::new();
-        for r in self.robots.values() {
-            let (done, wait) = oneshot::channel();
-            // A session that already ended has nothing left to stop.
-            if r.commands
-                .send(SessionCommand::Shutdown { done })
-                .await
-                .is_ok()
-            {
-                waits.push((r.config.id.clone(), wait));
-            }
-        }
         let deadline = tokio::time::Instant::now() + timeout;
-        for (id, wait) in waits {
-            if tokio::time::timeout_at(deadline, wait).await.is_err() {
-                tracing::warn!(robot = %id, "the robot's session did not end in time; it may still be moving");
-            }
+        // All at once: one robot that does not answer must not hold up the others' stop.
+        let mut all = tokio::task::JoinSet::new();
+        for r in self.robots.values() {
+            let r = r.clone();
+            all.spawn(async move {
+                let (done, wait) = oneshot::channel();
+                let sent = tokio::time::timeout_at(
+                    deadline,
+                    r.commands.send(SessionCommand::Shutdown { done }),
+                )
+                .await;
+                let ended = match sent {
+                    // A session that already ended has nothing left to stop.
+                    Ok(Err(_)) => true,
+                    Ok(Ok(())) => tokio::time::timeout_at(deadline, wait).await.is_ok(),
+                    Err(_) => false,
+                };
+                if !ended {
+                    tracing::warn!(robot = %r.config.id, "the robot's session did not end in time; it may still be moving");
+                }
+            });
         }
+        while all.join_next().await.is_some() {}
     }
 }
 

@@ -76,20 +76,37 @@ pub async fn run_until(
     let addr = listener.local_addr()?;
     tracing::info!(%addr, "HTTP API on http://{addr}/api/v1/robots");
     on_bound(addr, state.clone());
+    let (stopped_tx, stopped_rx) = tokio::sync::oneshot::channel::<()>();
+    let fleet_state = state.clone();
     let stop = async move {
         stop.await;
+        // Robots first: nothing the HTTP side still does may delay their stop.
+        tracing::info!("shutting down: stopping the robots");
+        fleet_state.fleet.shutdown(ROBOTS_STOP_TIMEOUT).await;
         // Event streams never end by themselves; this ends them.
         let _ = stopping.send(true);
+        let _ = stopped_tx.send(());
     };
-    axum::serve(listener, api::router(state.clone()))
-        .with_graceful_shutdown(stop)
-        .await
-        .context("the HTTP server failed")?;
-    tracing::info!("shutting down: stopping the robots");
-    state
-        .fleet
-        .shutdown(std::time::Duration::from_secs(3))
-        .await;
+    let server = axum::serve(listener, api::router(state.clone())).with_graceful_shutdown(stop);
+    let drain_limit = async {
+        if stopped_rx.await.is_ok() {
+            tokio::time::sleep(HTTP_DRAIN_TIMEOUT).await;
+        } else {
+            std::future::pending::<()>().await;
+        }
+    };
+    let served = tokio::select! {
+        r = server => r.context("the HTTP server failed"),
+        _ = drain_limit => {
+            tracing::warn!("requests still open {HTTP_DRAIN_TIMEOUT:?} after shutdown began; closing them");
+            Ok(())
+        }
+    };
+    if let Err(e) = served {
+        // The robots must still be stopped before the daemon goes.
+        state.fleet.shutdown(ROBOTS_STOP_TIMEOUT).await;
+        return Err(e);
+    }
     tracing::info!("shutting down: finishing the MCAP file");
     drop(state);
     let dropped = logger.dropped();
@@ -106,6 +123,12 @@ pub async fn run_until(
     let _ = std::fs::remove_dir_all(&runtime_dir);
     Ok(())
 }
+
+/// How long shutdown waits for every robot to confirm its stop.
+const ROBOTS_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// How long requests still open at shutdown may take to finish.
+const HTTP_DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 async fn shutdown() {
     let term = async {
