@@ -378,7 +378,12 @@ fn run(
             loop {
                 match p.master.read(&mut buf) {
                     Ok(0) => break,
-                    Ok(n) => uplink.send(sim_ms * 1_000_000, &buf[..n]),
+                    // Stamped with the time they were read, not the time the
+                    // emulator has got to: one that lags (a loaded machine)
+                    // would otherwise act on them in the past, which no robot
+                    // does, and the host would see its robot move faster
+                    // than it can.
+                    Ok(n) => uplink.send(target_ms.max(sim_ms) * 1_000_000, &buf[..n]),
                     Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
                     Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                     // EIO: no client has the slave open right now.

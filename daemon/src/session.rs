@@ -801,13 +801,23 @@ impl SessionCore {
 
 /// Events on their way to the session's consumer. Only telemetry is ever
 /// shed; anything else waits here when the channel is full.
-struct Outbox {
+pub(crate) struct Outbox {
     tx: mpsc::Sender<SessionEvent>,
     backlog: VecDeque<SessionEvent>,
 }
 
 impl Outbox {
-    fn push(&mut self, ev: SessionEvent) {
+    /// Events for `tx`.
+    pub(crate) fn new(tx: mpsc::Sender<SessionEvent>) -> Self {
+        Self {
+            tx,
+            backlog: VecDeque::new(),
+        }
+    }
+
+    /// Hands on `ev` at once if there is room; telemetry is dropped if not,
+    /// anything else waits for [`Outbox::flush`].
+    pub(crate) fn push(&mut self, ev: SessionEvent) {
         let shed = matches!(ev, SessionEvent::Link(LinkEvent::Telemetry(_)));
         if !self.backlog.is_empty() {
             if !shed {
@@ -823,7 +833,7 @@ impl Outbox {
     }
 
     /// Hands on what waited, in order, as far as there is room.
-    fn flush(&mut self) {
+    pub(crate) fn flush(&mut self) {
         while let Some(ev) = self.backlog.pop_front() {
             if let Err(mpsc::error::TrySendError::Full(ev)) = self.tx.try_send(ev) {
                 self.backlog.push_front(ev);
@@ -833,14 +843,15 @@ impl Outbox {
     }
 
     /// Waits until the consumer has room, when something waits for it.
-    async fn room(&self) {
+    pub(crate) async fn room(&self) {
         if self.backlog.is_empty() {
             std::future::pending::<()>().await;
         }
         let _ = self.tx.reserve().await;
     }
 
-    async fn send(&mut self, ev: SessionEvent) {
+    /// Hands on `ev` after what waited, waiting for room.
+    pub(crate) async fn send(&mut self, ev: SessionEvent) {
         self.flush();
         if self.backlog.is_empty() {
             let _ = self.tx.send(ev).await;
@@ -863,10 +874,7 @@ pub async fn run(
     events: mpsc::Sender<SessionEvent>,
 ) {
     let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
-    let mut out = Outbox {
-        tx: events,
-        backlog: VecDeque::new(),
-    };
+    let mut out = Outbox::new(events);
     loop {
         let error = match open_port(&cfg.device, cfg.link.baud) {
             Ok(port) => match drive(port, &cfg, &mut commands, &mut out, &mut backoff).await {

@@ -44,7 +44,7 @@ use tokio_serial::{SerialPort, SerialPortBuilderExt};
 use crate::link::UploadReport;
 use crate::reconnect::{wait_refusing, Backoff, Waited};
 use crate::session::{
-    CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
+    CommandError, LinkLossPolicy, Outbox, Session, SessionCommand, SessionConfig, SessionEvent,
     ShutdownPolicy,
 };
 
@@ -74,8 +74,11 @@ const LINK_LOSS_MS: u64 = 2000;
 /// and the firmware's microstep counting.
 const STEP_MARGIN: i64 = 4;
 
-/// How long a shutdown waits for the robot to confirm its stop.
-const SHUTDOWN_WAIT: Duration = Duration::from_millis(300);
+/// How long a shutdown keeps stopping the robot until it confirms the stop.
+const SHUTDOWN_WAIT: Duration = Duration::from_secs(1);
+
+/// How often a shutdown sends its stop again while unanswered.
+const SHUTDOWN_RESEND: Duration = Duration::from_millis(100);
 
 /// A write that takes longer than this means the device is stuck.
 const WRITE_TIMEOUT: Duration = Duration::from_millis(500);
@@ -791,6 +794,7 @@ async fn run(
     mut commands: mpsc::Receiver<SessionCommand>,
     events: mpsc::Sender<SessionEvent>,
 ) {
+    let mut events = Outbox::new(events);
     // The plan, pose and counters live here, so they survive a reconnect.
     let mut driver = Driver::new(geometry, cfg.on_link_loss, PIPELINE_DEPTH);
     let clock = Instant::now();
@@ -823,7 +827,7 @@ async fn run(
             &mut port,
             &mut driver,
             &mut commands,
-            &events,
+            &mut events,
             &mut backoff,
             &cfg,
             clock,
@@ -834,7 +838,7 @@ async fn run(
             Served::DeviceError(e) => e,
         };
         driver.device_lost(ms_since(clock));
-        forward(&mut driver, &events, &mut backoff).await;
+        forward(&mut driver, &mut events, &mut backoff);
         let _ = events
             .send(SessionEvent::DeviceLost {
                 error,
@@ -857,21 +861,15 @@ fn ms_since(clock: Instant) -> u64 {
     clock.elapsed().as_millis() as u64
 }
 
-/// Passes the driver's events on; telemetry may be dropped if nobody reads,
-/// the rest waits for room (a fault must reach the run record).
-async fn forward(driver: &mut Driver, events: &mpsc::Sender<SessionEvent>, backoff: &mut Backoff) {
+/// Passes the driver's events on without waiting: telemetry may be dropped
+/// if nobody reads, the rest waits in the outbox (a fault must reach the run
+/// record) while the control loop, and any Stop, goes on.
+fn forward(driver: &mut Driver, events: &mut Outbox, backoff: &mut Backoff) {
     for ev in driver.take_events() {
-        match ev {
-            SessionEvent::Link(LinkEvent::Telemetry(_)) => {
-                let _ = events.try_send(ev);
-            }
-            _ => {
-                if matches!(ev, SessionEvent::Link(LinkEvent::Up(_))) {
-                    backoff.reset();
-                }
-                let _ = events.send(ev).await;
-            }
+        if matches!(ev, SessionEvent::Link(LinkEvent::Up(_))) {
+            backoff.reset();
         }
+        events.push(ev);
     }
 }
 
@@ -894,7 +892,7 @@ async fn serve(
     port: &mut tokio_serial::SerialStream,
     driver: &mut Driver,
     commands: &mut mpsc::Receiver<SessionCommand>,
-    events: &mpsc::Sender<SessionEvent>,
+    events: &mut Outbox,
     backoff: &mut Backoff,
     cfg: &SessionConfig,
     clock: Instant,
@@ -904,14 +902,20 @@ async fn serve(
         if let Err(e) = write_out(port, driver).await {
             return Served::DeviceError(e);
         }
-        forward(driver, events, backoff).await;
+        forward(driver, events, backoff);
         let deadline = driver.next_deadline_ms();
         let wake = clock + Duration::from_millis(deadline.min(ms_since(clock) + 1000));
         tokio::select! {
             // Commands first: a Stop must not wait behind bytes or timers.
             biased;
             c = commands.recv() => match c {
-                None => return Served::Closed,
+                // Nobody can command the robot any more: as a shutdown.
+                None => {
+                    if cfg.on_shutdown == ShutdownPolicy::Stop {
+                        shutdown(port, driver, &mut buf).await;
+                    }
+                    return Served::Closed;
+                }
                 Some(SessionCommand::Shutdown { done }) => {
                     if cfg.on_shutdown == ShutdownPolicy::Stop {
                         shutdown(port, driver, &mut buf).await;
@@ -926,24 +930,35 @@ async fn serve(
                 Ok(n) => driver.received(&buf[..n], ms_since(clock)),
                 Err(e) => return Served::DeviceError(format!("read failed: {e}")),
             },
+            _ = events.room() => events.flush(),
             _ = tokio::time::sleep_until(wake.into()) => driver.poll(ms_since(clock)),
         }
     }
 }
 
-/// Sends the stop that works in every firmware state and waits briefly for its answer.
+/// Sends the stop that works in every firmware state, again every 100 ms
+/// (a lost byte of it would leave the robot driving), until it is answered
+/// or [`SHUTDOWN_WAIT`] has passed.
 async fn shutdown(port: &mut tokio_serial::SerialStream, driver: &mut Driver, buf: &mut [u8]) {
-    driver.shutdown();
-    if write_out(port, driver).await.is_err() {
-        return;
-    }
     let until = tokio::time::Instant::now() + SHUTDOWN_WAIT;
-    while !driver.stop_confirmed() {
-        match tokio::time::timeout_at(until, port.read(buf)).await {
-            Ok(Ok(n)) if n > 0 => driver.received(&buf[..n], 0),
-            _ => return,
+    while tokio::time::Instant::now() < until {
+        driver.shutdown();
+        if write_out(port, driver).await.is_err() {
+            return;
+        }
+        let again = (tokio::time::Instant::now() + SHUTDOWN_RESEND).min(until);
+        while !driver.stop_confirmed() {
+            match tokio::time::timeout_at(again, port.read(buf)).await {
+                Ok(Ok(n)) if n > 0 => driver.received(&buf[..n], 0),
+                Ok(_) => return,
+                Err(_) => break,
+            }
+        }
+        if driver.stop_confirmed() {
+            return;
         }
     }
+    tracing::warn!("the stock robot did not confirm its stop before the daemon let go of it; it may still be moving");
 }
 
 /// One direction of the virtual wire: 10 bits a byte at the baud rate, then a fixed latency.
