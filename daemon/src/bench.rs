@@ -268,6 +268,8 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
         rotate_bytes: u64::MAX / 2,
         rotate_age: Duration::from_secs(24 * 3600),
         foxglove: None,
+        web: Default::default(),
+        limits: Default::default(),
     };
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -58,7 +58,8 @@ pub struct Problem {
 pub struct ApiError(StatusCode, String);
 
 impl ApiError {
-    fn new(status: StatusCode, detail: impl Into<String>) -> Self {
+    /// An error with this status and detail.
+    pub fn new(status: StatusCode, detail: impl Into<String>) -> Self {
         Self(status, detail.into())
     }
 }
@@ -558,9 +559,83 @@ async fn get_log(
         PlanPathRequest,
         crate::prm::PlannedPath,
         crate::prm::Arena
-    ))
+    )),
+    modifiers(&ProblemResponses)
 )]
 pub struct ApiDoc;
+
+/// Documents the errors every operation can answer, all as `application/problem+json`.
+struct ProblemResponses;
+
+impl utoipa::Modify for ProblemResponses {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::{Content, Ref, RefOr, ResponseBuilder};
+        let problem = |why: &str| {
+            RefOr::T(
+                ResponseBuilder::new()
+                    .description(why)
+                    .content(
+                        "application/problem+json",
+                        Content::new(Some(Ref::from_schema_name("Problem"))),
+                    )
+                    .build(),
+            )
+        };
+        let every: &[(&str, &str)] = &[
+            (
+                "400",
+                "Malformed request, e.g. a path segment that is not UTF-8",
+            ),
+            ("401", "This server needs a bearer token"),
+            ("414", "Request target too long"),
+            (
+                "421",
+                "Addressed to a host name this daemon does not answer to",
+            ),
+            ("431", "Request headers too large"),
+            (
+                "503",
+                "Too many connections (or the robot is not connected)",
+            ),
+        ];
+        let changing: &[(&str, &str)] = &[
+            ("403", "Sent by a web page of another origin"),
+            ("408", "The body did not arrive in time"),
+            ("413", "Body too large"),
+            ("415", "A body that is not application/json"),
+        ];
+        for item in doc.paths.paths.values_mut() {
+            let ops = [
+                (&mut item.get, false),
+                (&mut item.put, true),
+                (&mut item.post, true),
+            ];
+            for (op, changes) in ops {
+                let Some(op) = op.as_mut() else { continue };
+                let responses = &mut op.responses.responses;
+                for r in responses.values_mut() {
+                    if let RefOr::T(r) = r {
+                        // utoipa files `body = Problem` under application/json.
+                        let is_problem = r.content.get("application/json").is_some_and(|c| {
+                            matches!(&c.schema, Some(RefOr::Ref(x)) if x.ref_location.ends_with("/Problem"))
+                        });
+                        if is_problem {
+                            if let Some(c) = r.content.shift_remove("application/json") {
+                                r.content.insert("application/problem+json".into(), c);
+                            }
+                        }
+                    }
+                }
+                let extra = every.iter().chain(if changes { changing } else { &[] });
+                for (code, why) in extra {
+                    responses
+                        .entry((*code).to_string())
+                        .or_insert_with(|| problem(why));
+                }
+            }
+        }
+    }
+}
 
 async fn openapi() -> Json<utoipa::openapi::OpenApi> {
     Json(ApiDoc::openapi())
@@ -579,7 +654,7 @@ async fn require_token(State(s): State<Arc<AppState>>, req: Request, next: Next)
             .headers()
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "));
+            .and_then(bearer);
         let ok = given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes()));
         if !ok {
             let mut resp = ApiError::new(
@@ -593,6 +668,12 @@ async fn require_token(State(s): State<Arc<AppState>>, req: Request, next: Next)
         }
     }
     next.run(req).await
+}
+
+/// The token of an `Authorization: Bearer TOKEN` header; the scheme is case-insensitive (RFC 9110 §11.1).
+fn bearer(v: &str) -> Option<&str> {
+    let (scheme, token) = v.trim().split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {

@@ -57,6 +57,20 @@ pub struct ServerSection {
     pub log_rotate_minutes: Option<u64>,
     /// Foxglove WebSocket live view address; `false` is not accepted, use `--no-foxglove`.
     pub foxglove: Option<SocketAddr>,
+    /// Web origins (`http://host:port`) whose pages may call the API (CORS); none by default.
+    #[serde(default)]
+    pub cors_origins: Vec<String>,
+    /// Host names, besides loopback and the listen address, that requests may be addressed to.
+    #[serde(default)]
+    pub allowed_hosts: Vec<String>,
+    /// Most connections served at once (default 256).
+    pub max_connections: Option<usize>,
+    /// Seconds a client has to send a request's headers, also the idle keep-alive limit (default 10).
+    pub header_timeout_s: Option<f64>,
+    /// Seconds a client has to send a request's whole body (default 30).
+    pub body_timeout_s: Option<f64>,
+    /// Seconds a response may wait on a client that does not read (default 30).
+    pub send_timeout_s: Option<f64>,
 }
 
 /// A start pose in the file.
@@ -186,6 +200,64 @@ pub struct ServeConfig {
     pub rotate_age: Duration,
     /// Foxglove WebSocket live view address, if enabled.
     pub foxglove: Option<SocketAddr>,
+    /// What web pages may do and which names the daemon answers to.
+    pub web: WebSecurity,
+    /// Connection limits of the HTTP server.
+    pub limits: ConnLimits,
+}
+
+/// Which origins and host names the HTTP server accepts.
+#[derive(Debug, Clone, Default)]
+pub struct WebSecurity {
+    /// Origins allowed by CORS, normalised to `scheme://host[:port]`, lower case.
+    pub cors_origins: Vec<String>,
+    /// Extra host names (lower case, optionally with `:port`).
+    pub allowed_hosts: Vec<String>,
+}
+
+/// Timeouts and the connection cap of the HTTP server.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnLimits {
+    /// Most connections served at once.
+    pub max_connections: usize,
+    /// Time for a request's headers, and for an idle keep-alive connection's next request.
+    pub header_timeout: Duration,
+    /// Time for a request's whole body.
+    pub body_timeout: Duration,
+    /// Time a response may stay blocked on a client that does not read.
+    pub send_timeout: Duration,
+}
+
+impl Default for ConnLimits {
+    fn default() -> Self {
+        Self {
+            max_connections: 256,
+            header_timeout: Duration::from_secs(10),
+            body_timeout: Duration::from_secs(30),
+            send_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+fn seconds(name: &str, v: Option<f64>, default: Duration) -> anyhow::Result<Duration> {
+    match v {
+        None => Ok(default),
+        Some(s) if s.is_finite() && s > 0.0 && s <= 3600.0 => Ok(Duration::from_secs_f64(s)),
+        Some(s) => anyhow::bail!("[server] {name} = {s} must be a number of seconds in (0, 3600]"),
+    }
+}
+
+/// `http://Host:8080/` → `http://host:8080`; `None` for what is not an http(s) origin.
+pub fn normalise_origin(o: &str) -> Option<String> {
+    let o = o.trim().trim_end_matches('/').to_ascii_lowercase();
+    let rest = o
+        .strip_prefix("http://")
+        .or_else(|| o.strip_prefix("https://"))?;
+    let ok = !rest.is_empty()
+        && rest
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | ':' | '[' | ']' | '_'));
+    ok.then_some(o)
 }
 
 /// What the command line says (flags override the file).
@@ -252,13 +324,20 @@ pub fn check_id(id: &str) -> Result<(), String> {
 fn read_token(path: &Path) -> anyhow::Result<String> {
     let t = std::fs::read_to_string(path)
         .map_err(|e| anyhow::anyhow!("cannot read the token file {}: {e}", path.display()))?;
-    let t = t.trim().to_string();
+    check_token(t.trim(), &format!("the token in {}", path.display()))
+}
+
+/// Tokens are typed into headers: at least 16 visible ASCII characters, so none is guessable.
+fn check_token(t: &str, what: &str) -> anyhow::Result<String> {
     anyhow::ensure!(
         t.len() >= 16,
-        "the token in {} is shorter than 16 characters",
-        path.display()
+        "{what} is shorter than 16 characters; use a longer random one, e.g. `openssl rand -hex 16`"
     );
-    Ok(t)
+    anyhow::ensure!(
+        t.bytes().all(|b| b.is_ascii_graphic()),
+        "{what} has characters other than visible ASCII (no spaces), which a header cannot carry"
+    );
+    Ok(t.to_string())
 }
 
 impl ServeConfig {
@@ -285,7 +364,9 @@ impl ServeConfig {
             .unwrap_or_else(|| PathBuf::from("logs"));
         let token = match (&flags.token_file, &flags.env_token, &file.server.token_file) {
             (Some(p), _, _) => Some(read_token(p)?),
-            (None, Some(t), _) if !t.trim().is_empty() => Some(t.trim().to_string()),
+            (None, Some(t), _) if !t.trim().is_empty() => {
+                Some(check_token(t.trim(), "HILARE_TOKEN")?)
+            }
             (None, _, Some(p)) => Some(read_token(p)?),
             _ => None,
         };
@@ -378,11 +459,54 @@ impl ServeConfig {
                 "refusing the Foxglove live view on {f}: it has no authentication. Bind it to 127.0.0.1 and tunnel, or pass --no-foxglove"
             );
         }
+        let mut cors_origins = Vec::new();
+        for o in &file.server.cors_origins {
+            let n = normalise_origin(o).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "[server] cors_origins: {o:?} is not an origin; write it as \"http://host:port\""
+                )
+            })?;
+            cors_origins.push(n);
+        }
+        let mut allowed_hosts = Vec::new();
+        for h in &file.server.allowed_hosts {
+            let h = h.trim().to_ascii_lowercase();
+            let ok = !h.is_empty()
+                && h.chars().all(|c| {
+                    c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | ':' | '[' | ']' | '_')
+                });
+            anyhow::ensure!(
+                ok,
+                "[server] allowed_hosts: {h:?} is not a host name; write it as \"name\" or \"name:port\""
+            );
+            allowed_hosts.push(h);
+        }
+        let d = ConnLimits::default();
+        let limits = ConnLimits {
+            max_connections: file.server.max_connections.unwrap_or(d.max_connections),
+            header_timeout: seconds(
+                "header_timeout_s",
+                file.server.header_timeout_s,
+                d.header_timeout,
+            )?,
+            body_timeout: seconds("body_timeout_s", file.server.body_timeout_s, d.body_timeout)?,
+            send_timeout: seconds("send_timeout_s", file.server.send_timeout_s, d.send_timeout)?,
+        };
+        anyhow::ensure!(
+            (1..=65_536).contains(&limits.max_connections),
+            "[server] max_connections = {} must be between 1 and 65536",
+            limits.max_connections
+        );
         Ok(Self {
             listen,
             log_dir,
             token,
             foxglove,
+            web: WebSecurity {
+                cors_origins,
+                allowed_hosts,
+            },
+            limits,
             robots,
             rotate_bytes: file.server.log_rotate_mib.unwrap_or(256).max(1) * 1024 * 1024,
             rotate_age: Duration::from_secs(
@@ -413,11 +537,51 @@ mod tests {
         };
         let e = ServeConfig::resolve(&flags).expect_err("refused");
         assert!(e.to_string().contains("without a token"), "{e}");
+        let short = ServeFlags {
+            env_token: Some("x".into()),
+            ..flags.clone()
+        };
+        let e = ServeConfig::resolve(&short).expect_err("a one-letter token is refused");
+        assert!(
+            e.to_string().contains("HILARE_TOKEN is shorter than 16"),
+            "{e}"
+        );
         let flags = ServeFlags {
             env_token: Some("0123456789abcdef0123".into()),
             ..flags
         };
         assert!(ServeConfig::resolve(&flags).is_ok());
+    }
+
+    #[test]
+    fn web_security_and_limits_are_read_and_checked() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let resolve = |body: &str| {
+            let p = dir.path().join("w.toml");
+            std::fs::write(&p, body).expect("write");
+            ServeConfig::resolve(&ServeFlags {
+                config: Some(p),
+                ..ServeFlags::default()
+            })
+        };
+        let c = resolve("").expect("defaults");
+        assert!(
+            c.web.cors_origins.is_empty(),
+            "no origin is allowed by default"
+        );
+        assert_eq!(c.limits.max_connections, 256);
+        let c = resolve(
+            "[server]\ncors_origins = [\"http://Lab-Dashboard:3000/\"]\nallowed_hosts = [\"Lab-PC\"]\nheader_timeout_s = 0.5\nmax_connections = 8\n",
+        )
+        .expect("valid");
+        assert_eq!(c.web.cors_origins, ["http://lab-dashboard:3000"]);
+        assert_eq!(c.web.allowed_hosts, ["lab-pc"]);
+        assert_eq!(c.limits.header_timeout, Duration::from_millis(500));
+        assert_eq!(c.limits.max_connections, 8);
+        let e = resolve("[server]\ncors_origins = [\"*\"]\n").expect_err("no wildcard");
+        assert!(e.to_string().contains("not an origin"), "{e}");
+        let e = resolve("[server]\nbody_timeout_s = 0\n").expect_err("zero");
+        assert!(e.to_string().contains("body_timeout_s"), "{e}");
     }
 
     #[test]

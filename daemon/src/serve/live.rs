@@ -1,12 +1,32 @@
 //! Live view over the Foxglove WebSocket protocol (the `foxglove` crate's
 //! server): the same topics, schemas and JSON messages as the MCAP file, so
 //! Foxglove connected to the daemon shows every robot live.
+//!
+//! The crate's server accepts any client and has no hook to refuse one, so
+//! the address Foxglove connects to is our own listener: it reads the
+//! WebSocket upgrade request, refuses web pages (see [`origin_allowed`]) and
+//! names that are not this machine's (DNS rebinding), and forwards the rest,
+//! bytes as they are, to the crate's server on an internal loopback address.
 
 use std::collections::HashMap;
-use std::net::SocketAddr;
+use std::hash::{BuildHasher, Hasher};
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use foxglove::{Context, RawChannel, Schema, WebSocketServerHandle};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+
+use super::config::WebSecurity;
+use super::guard::{split_authority, Guard};
+
+/// Largest upgrade request read before deciding.
+const MAX_HEAD: usize = 16 * 1024;
+/// Time a client has to send its upgrade request.
+const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
+/// Most live-view clients at once.
+const MAX_CLIENTS: usize = 64;
 
 /// The WebSocket server and one raw JSON channel per topic.
 pub struct LiveView {
@@ -14,27 +34,57 @@ pub struct LiveView {
     server: Mutex<Option<WebSocketServerHandle>>,
     channels: Mutex<HashMap<String, Arc<RawChannel>>>,
     addr: SocketAddr,
+    front: Mutex<Option<tokio::task::JoinHandle<()>>>,
+}
+
+/// A loopback address no web page can guess: the crate's server listens there,
+/// and only our front listener connects to it.
+fn internal_ip() -> IpAddr {
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    let r = h.finish().to_le_bytes();
+    IpAddr::V4(Ipv4Addr::new(127, r[0], r[1], r[2].max(2)))
 }
 
 impl LiveView {
-    /// Starts the server on `addr` (port 0 picks one).
-    pub async fn start(addr: SocketAddr) -> anyhow::Result<Arc<Self>> {
+    /// Starts the server on `addr` (port 0 picks one); `web` says which browser origins may connect.
+    pub async fn start(addr: SocketAddr, web: WebSecurity) -> anyhow::Result<Arc<Self>> {
+        let front = TcpListener::bind(addr).await.map_err(|e| {
+            anyhow::anyhow!("cannot start the Foxglove WebSocket server on {addr}: {e}")
+        })?;
+        let bound = front.local_addr()?;
         let ctx = Context::new();
-        let server = foxglove::WebSocketServer::new()
-            .name("hilare")
-            .context(&ctx)
-            .bind(addr.ip().to_string(), addr.port())
-            .start()
-            .await
-            .map_err(|e| {
-                anyhow::anyhow!("cannot start the Foxglove WebSocket server on {addr}: {e}")
-            })?;
-        let bound = SocketAddr::new(addr.ip(), server.port());
+        let mut server = None;
+        // Not every system routes all of 127.0.0.0/8 (macOS has only 127.0.0.1).
+        for ip in [internal_ip(), IpAddr::V4(Ipv4Addr::LOCALHOST)] {
+            let started = foxglove::WebSocketServer::new()
+                .name("hilare")
+                .context(&ctx)
+                .bind(ip.to_string(), 0)
+                .start()
+                .await;
+            if let Ok(s) = started {
+                server = Some((SocketAddr::new(ip, s.port()), s));
+                break;
+            }
+        }
+        let (internal, server) = server.ok_or_else(|| {
+            anyhow::anyhow!(
+                "cannot start the Foxglove WebSocket server on an internal loopback address"
+            )
+        })?;
+        let guard = Arc::new(Guard {
+            bound,
+            web,
+            body_timeout: HEAD_TIMEOUT,
+        });
+        let task = tokio::spawn(front_loop(front, internal, guard));
         Ok(Arc::new(Self {
             ctx,
             server: Mutex::new(Some(server)),
             channels: Mutex::new(HashMap::new()),
             addr: bound,
+            front: Mutex::new(Some(task)),
         }))
     }
 
@@ -92,8 +142,119 @@ impl LiveView {
 
     /// Stops the server.
     pub fn stop(&self) {
+        if let Some(t) = self.front.lock().ok().and_then(|mut t| t.take()) {
+            t.abort();
+        }
         if let Some(s) = self.server.lock().ok().and_then(|mut s| s.take()) {
             drop(s.stop());
         }
     }
+}
+
+async fn front_loop(front: TcpListener, internal: SocketAddr, guard: Arc<Guard>) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CLIENTS));
+    loop {
+        let Ok((stream, _)) = front.accept().await else {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            continue;
+        };
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            continue;
+        };
+        let guard = guard.clone();
+        tokio::spawn(async move {
+            if let Err(e) = front_connection(stream, internal, &guard).await {
+                tracing::debug!("live view client: {e}");
+            }
+            drop(slot);
+        });
+    }
+}
+
+/// Whether a WebSocket client with this `Origin` may watch: native clients
+/// (no `Origin`, `file://`, or an app's own scheme, which no web page can
+/// send) and pages from origins the HTTP server accepts (its own, and
+/// `[server] cors_origins`). `null`, what sandboxed and local pages send, is refused.
+pub fn origin_allowed(origin: Option<&str>, host: Option<&str>, guard: &Guard) -> bool {
+    let Some(o) = origin.map(str::trim) else {
+        return true;
+    };
+    let lower = o.to_ascii_lowercase();
+    if lower == "null" {
+        return false;
+    }
+    if lower.starts_with("http://") || lower.starts_with("https://") {
+        return guard.origin_ok(o, host);
+    }
+    lower.contains("://")
+}
+
+fn header<'a>(head: &'a str, name: &str) -> Option<&'a str> {
+    head.split("\r\n").skip(1).find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        k.trim().eq_ignore_ascii_case(name).then(|| v.trim())
+    })
+}
+
+async fn front_connection(
+    mut client: TcpStream,
+    internal: SocketAddr,
+    guard: &Guard,
+) -> std::io::Result<()> {
+    let mut head = Vec::with_capacity(1024);
+    let read = async {
+        let mut buf = [0u8; 2048];
+        while !head.windows(4).any(|w| w == b"\r\n\r\n") {
+            if head.len() > MAX_HEAD {
+                return Err(std::io::Error::other("upgrade request too large"));
+            }
+            let n = client.read(&mut buf).await?;
+            if n == 0 {
+                return Err(std::io::Error::other("closed before its upgrade request"));
+            }
+            head.extend_from_slice(&buf[..n]);
+        }
+        Ok(())
+    };
+    tokio::time::timeout(HEAD_TIMEOUT, read)
+        .await
+        .map_err(|_| std::io::Error::other("no upgrade request in time"))??;
+    let text = String::from_utf8_lossy(&head);
+    let host = header(&text, "host");
+    let origin = header(&text, "origin");
+    let host_ok =
+        host.is_none_or(|h| split_authority(h).is_some_and(|(h, p)| guard.host_ok(&h, p)));
+    let refusal = if !host_ok {
+        Some(format!(
+            "this live view does not answer to the host {:?}; connect to ws://127.0.0.1:{}",
+            host.unwrap_or(""),
+            guard.bound.port()
+        ))
+    } else if !origin_allowed(origin, host, guard) {
+        Some(format!(
+            "web pages from {:?} may not watch the live view; use the Foxglove desktop app, \
+             or add the page's origin to [server] cors_origins",
+            origin.unwrap_or("")
+        ))
+    } else {
+        None
+    };
+    if let Some(detail) = refusal {
+        let body = serde_json::json!({
+            "type": "about:blank", "title": "Forbidden", "status": 403, "detail": detail
+        })
+        .to_string();
+        let answer = format!(
+            "HTTP/1.1 403 Forbidden\r\ncontent-type: application/problem+json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+            body.len()
+        );
+        client.write_all(answer.as_bytes()).await?;
+        return client.shutdown().await;
+    }
+    let mut server = TcpStream::connect(internal).await?;
+    let _ = server.set_nodelay(true);
+    let _ = client.set_nodelay(true);
+    server.write_all(&head).await?;
+    tokio::io::copy_bidirectional(&mut client, &mut server).await?;
+    Ok(())
 }

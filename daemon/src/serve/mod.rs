@@ -2,7 +2,9 @@
 
 pub mod api;
 pub mod config;
+pub mod conn;
 pub mod fleet;
+pub mod guard;
 pub mod live;
 pub mod mcap_log;
 pub mod plan_cache;
@@ -33,7 +35,7 @@ pub async fn run_until(
     on_bound: impl FnOnce(std::net::SocketAddr, Arc<AppState>),
 ) -> anyhow::Result<()> {
     let live = match cfg.foxglove {
-        Some(addr) => match live::LiveView::start(addr).await {
+        Some(addr) => match live::LiveView::start(addr, cfg.web.clone()).await {
             Ok(l) => {
                 tracing::info!(addr = %l.addr(), "Foxglove live view: open Foxglove and connect to ws://{}", l.addr());
                 println!("live view on ws://{}", l.addr());
@@ -81,10 +83,13 @@ pub async fn run_until(
         // Event streams never end by themselves; this ends them.
         let _ = stopping.send(true);
     };
-    axum::serve(listener, api::router(state.clone()))
-        .with_graceful_shutdown(stop)
-        .await
-        .context("the HTTP server failed")?;
+    let guard = guard::Guard {
+        bound: addr,
+        web: cfg.web.clone(),
+        body_timeout: cfg.limits.body_timeout,
+    };
+    let app = guard::protect(api::router(state.clone()), guard);
+    conn::serve(listener, app, cfg.limits, stop).await;
     tracing::info!("shutting down: stopping the robots");
     state
         .fleet
