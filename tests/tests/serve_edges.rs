@@ -387,10 +387,15 @@ async fn the_live_view_refuses_web_pages_but_not_native_clients() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_short_token_is_refused_and_the_scheme_is_case_insensitive() {
-    let out = std::process::Command::new(bin())
+    let run = Command::new(bin())
         .args(["serve", "--listen", "0.0.0.0:0", "--no-foxglove"])
         .env("HILARE_TOKEN", "x")
-        .output()
+        .stdout(Stdio::null())
+        .kill_on_drop(true)
+        .output();
+    let out = tokio::time::timeout(Duration::from_secs(20), run)
+        .await
+        .expect("refuses at once instead of serving")
         .expect("runs");
     assert!(!out.status.success(), "a one-letter token on 0.0.0.0");
     let err = String::from_utf8_lossy(&out.stderr);
@@ -506,6 +511,14 @@ async fn slow_and_idle_clients_are_cut_off_and_the_cap_holds() {
     let r = raw(&a, "GET /api/v1/robots HTTP/1.1", b"").await;
     assert_eq!(r.status, 200, "{r:?}");
 
+    assert!(server.stop().await.success());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_event_stream_nobody_reads_is_ended() {
+    let server = serve("[server]\nsend_timeout_s = 2\n", &["--no-foxglove"]).await;
+    let a = server.addr.clone();
+    wait_link_up(&a).await;
     // An event stream nobody reads is ended, and its slot freed.
     let sock = tokio::net::TcpSocket::new_v4().expect("socket");
     sock.set_recv_buffer_size(4096).expect("small buffer");
