@@ -2,7 +2,9 @@
 
 pub mod api;
 pub mod config;
+pub mod conn;
 pub mod fleet;
+pub mod guard;
 pub mod live;
 pub mod mcap_log;
 pub mod plan_cache;
@@ -33,7 +35,7 @@ pub async fn run_until(
     on_bound: impl FnOnce(std::net::SocketAddr, Arc<AppState>),
 ) -> anyhow::Result<()> {
     let live = match cfg.foxglove {
-        Some(addr) => match live::LiveView::start(addr).await {
+        Some(addr) => match live::LiveView::start(addr, cfg.web.clone()).await {
             Ok(l) => {
                 tracing::info!(addr = %l.addr(), "Foxglove live view: open Foxglove and connect to ws://{}", l.addr());
                 println!("live view on ws://{}", l.addr());
@@ -76,7 +78,6 @@ pub async fn run_until(
     let addr = listener.local_addr()?;
     tracing::info!(%addr, "HTTP API on http://{addr}/api/v1/robots");
     on_bound(addr, state.clone());
-    let (stopped_tx, stopped_rx) = tokio::sync::oneshot::channel::<()>();
     let fleet_state = state.clone();
     let stop = async move {
         stop.await;
@@ -85,28 +86,16 @@ pub async fn run_until(
         fleet_state.fleet.shutdown(ROBOTS_STOP_TIMEOUT).await;
         // Event streams never end by themselves; this ends them.
         let _ = stopping.send(true);
-        let _ = stopped_tx.send(());
     };
-    let server = axum::serve(listener, api::router(state.clone())).with_graceful_shutdown(stop);
-    let drain_limit = async {
-        if stopped_rx.await.is_ok() {
-            tokio::time::sleep(HTTP_DRAIN_TIMEOUT).await;
-        } else {
-            std::future::pending::<()>().await;
-        }
+    let guard = guard::Guard {
+        bound: addr,
+        web: cfg.web.clone(),
+        body_timeout: cfg.limits.body_timeout,
     };
-    let served = tokio::select! {
-        r = server => r.context("the HTTP server failed"),
-        _ = drain_limit => {
-            tracing::warn!("requests still open {HTTP_DRAIN_TIMEOUT:?} after shutdown began; closing them");
-            Ok(())
-        }
-    };
-    if let Err(e) = served {
-        // The robots must still be stopped before the daemon goes.
-        state.fleet.shutdown(ROBOTS_STOP_TIMEOUT).await;
-        return Err(e);
-    }
+    let app = guard::protect(api::router(state.clone()), guard);
+    // `stop` has stopped the robots by the time connections are drained
+    // (that drain is capped), so nothing left open on the HTTP side delays it.
+    conn::serve(listener, app, cfg.limits, stop).await;
     tracing::info!("shutting down: finishing the MCAP file");
     drop(state);
     let dropped = logger.dropped();
@@ -126,9 +115,6 @@ pub async fn run_until(
 
 /// How long shutdown waits for every robot to confirm its stop.
 const ROBOTS_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
-
-/// How long requests still open at shutdown may take to finish.
-const HTTP_DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 async fn shutdown() {
     let term = async {
