@@ -310,7 +310,7 @@ impl<const CAP: usize> Robot<CAP> {
                 core::iter::once(first).chain(core::iter::from_fn(|| link.take_handed_back()));
             self.events.prepend(older);
         }
-        while self.link.can_send() {
+        while self.link.can_send_own() {
             let Some(ev) = self.events.pop() else {
                 break;
             };

@@ -589,3 +589,35 @@ fn a_robot_whose_answers_are_lost_stops_though_it_still_hears_hellos() {
         "stopped {after_ms} ms after the cut"
     );
 }
+
+#[test]
+fn a_stop_is_carried_out_at_once_though_the_robots_events_go_unacknowledged() {
+    let mut robot = SimRobot::new(&SimConfig::default());
+    // Waypoints every 5 mm: a `WaypointReached` event about every 125 ms.
+    let dense: Vec<Waypoint> = (1..=200)
+        .map(|i| Waypoint::new(5.0 * i as f32, 0.0))
+        .collect();
+    robot
+        .load_plan(&dense, &hilare_protocol::ControllerParams::PAPER)
+        .expect("plan");
+    let mut h = RawHost::hello(&mut robot);
+    h.send(&mut robot, Some(0), HostMsg::SetTelemetry { period_ms: 0 });
+    h.send(&mut robot, Some(1), HostMsg::Start);
+    h.run(&mut robot, 20);
+    assert_eq!(robot.robot().state(), RunState::Running);
+    // The host's acks stop getting through: the robot's events pile up in
+    // its window, retransmitted, while the host still sends (heartbeats).
+    h.acking = false;
+    for _ in 0..6 {
+        h.send(&mut robot, None, HostMsg::Ping { nonce: 5 });
+        h.run(&mut robot, 500);
+    }
+    assert_eq!(robot.robot().state(), RunState::Running);
+    h.send(&mut robot, Some(2), HostMsg::Stop);
+    h.run(&mut robot, 5);
+    assert_eq!(
+        robot.robot().state(),
+        RunState::Stopped,
+        "the Stop waited behind the robot's own events"
+    );
+}

@@ -199,6 +199,11 @@ impl<T: Clone, const W: usize> Sender<T, W> {
         self.next_seq.wrapping_sub(self.base)
     }
 
+    /// Packets it may keep in flight.
+    pub fn window(&self) -> u16 {
+        self.window
+    }
+
     /// Whether another packet may be queued now.
     pub fn can_queue(&self) -> bool {
         self.in_flight() < self.window

@@ -128,6 +128,13 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
         self.session && self.tx.can_queue()
     }
 
+    /// Whether a message of the robot's own (an event) may be queued now:
+    /// it may not take the window's last slot, which stays free for the
+    /// answer to a request, so a Stop that arrives is carried out at once.
+    pub fn can_send_own(&self) -> bool {
+        self.session && self.tx.in_flight() + 1 < self.tx.window()
+    }
+
     /// Feeds one byte from the host, received at `now`.
     pub fn push_byte(&mut self, now: Millis, byte: u8) {
         match self.decoder.push::<HostPacket>(byte) {
