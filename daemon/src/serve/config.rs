@@ -249,6 +249,19 @@ pub fn check_id(id: &str) -> Result<(), String> {
     }
 }
 
+/// Largest `log_rotate_mib`: 1 TiB per file.
+pub const MAX_ROTATE_MIB: u64 = 1024 * 1024;
+/// Largest `log_rotate_minutes`: a year per file.
+pub const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
+
+/// `value` (at least 1) times `unit`, refused above `max` rather than wrapped.
+fn scaled(name: &str, value: u64, unit: u64, max: u64) -> anyhow::Result<u64> {
+    match value.max(1).checked_mul(unit) {
+        Some(v) if value <= max => Ok(v),
+        _ => anyhow::bail!("[server] {name} = {value} is too large; give at most {max}"),
+    }
+}
+
 fn read_token(path: &Path) -> anyhow::Result<String> {
     let t = std::fs::read_to_string(path)
         .map_err(|e| anyhow::anyhow!("cannot read the token file {}: {e}", path.display()))?;
@@ -384,10 +397,18 @@ impl ServeConfig {
             token,
             foxglove,
             robots,
-            rotate_bytes: file.server.log_rotate_mib.unwrap_or(256).max(1) * 1024 * 1024,
-            rotate_age: Duration::from_secs(
-                file.server.log_rotate_minutes.unwrap_or(60).max(1) * 60,
-            ),
+            rotate_bytes: scaled(
+                "log_rotate_mib",
+                file.server.log_rotate_mib.unwrap_or(256),
+                1024 * 1024,
+                MAX_ROTATE_MIB,
+            )?,
+            rotate_age: Duration::from_secs(scaled(
+                "log_rotate_minutes",
+                file.server.log_rotate_minutes.unwrap_or(60),
+                60,
+                MAX_ROTATE_MINUTES,
+            )?),
         })
     }
 }
@@ -448,6 +469,29 @@ mod tests {
         let c = resolve("[[robots]]\nid = \"h\"\ndevice = \"/dev/x\"\naxle_mm = 52.5\n")
             .expect("hilare's firmware takes it over the link");
         assert_eq!(c.robots[0].geometry.map(|g| g.axle_mm), Some(52.5));
+    }
+
+    #[test]
+    fn huge_rotation_limits_are_refused_not_wrapped() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let resolve = |body: &str| {
+            let p = dir.path().join("r.toml");
+            std::fs::write(&p, body).expect("write");
+            ServeConfig::resolve(&ServeFlags {
+                config: Some(p),
+                ..ServeFlags::default()
+            })
+        };
+        let e =
+            resolve("[server]\nlog_rotate_mib = 18446744073709551615\n").expect_err("overflows");
+        assert!(e.to_string().contains("log_rotate_mib"), "{e}");
+        let e = resolve("[server]\nlog_rotate_minutes = 18446744073709551615\n")
+            .expect_err("overflows");
+        assert!(e.to_string().contains("log_rotate_minutes"), "{e}");
+        let c = resolve("[server]\nlog_rotate_mib = 1024\nlog_rotate_minutes = 1440\n")
+            .expect("a GiB and a day are fine");
+        assert_eq!(c.rotate_bytes, 1 << 30);
+        assert_eq!(c.rotate_age, Duration::from_secs(86_400));
     }
 
     #[test]
