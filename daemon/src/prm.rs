@@ -69,6 +69,17 @@ pub struct Arena {
     pub robot_radius_mm: Option<f64>,
 }
 
+/// Largest |coordinate| of the arena: the protocol's limit, 100 m.
+pub const MAX_COORDINATE_MM: f64 = hilare_protocol::MAX_COORDINATE_MM as f64;
+/// Most obstacles in one arena.
+pub const MAX_OBSTACLES: usize = 256;
+/// Most vertices of one polygon obstacle.
+pub const MAX_POLYGON_VERTICES: usize = 64;
+/// Most road-map samples a query may ask for (before the two doublings).
+pub const MAX_SAMPLES: usize = 5_000;
+/// Most waypoints in a planned path: what the robots hold.
+pub const MAX_WAYPOINTS: usize = 4096;
+
 /// Why no plan was made.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PlanError {
@@ -88,6 +99,24 @@ pub enum PlanError {
         why: &'static str,
         /// Robot radius.
         radius: f64,
+    },
+    /// The resampled path would hold more waypoints than a robot does.
+    #[error("the path is {length_mm:.0} mm long: at {spacing_mm} mm spacing that is {count} waypoints, more than the {MAX_WAYPOINTS} a robot holds; give a spacing_mm of at least {min_spacing_mm:.0}")]
+    TooManyWaypoints {
+        /// Length of the shortened path.
+        length_mm: f64,
+        /// Spacing asked for.
+        spacing_mm: f64,
+        /// Waypoints it would give.
+        count: usize,
+        /// Smallest spacing that fits.
+        min_spacing_mm: f64,
+    },
+    /// Planning ran out of its time budget.
+    #[error("planning took longer than {budget_s} s; use fewer obstacles, fewer samples or a smaller arena")]
+    TooSlow {
+        /// The budget, seconds.
+        budget_s: f64,
     },
     /// The road map does not join start and goal.
     #[error("no path from the start to the goal with {samples} samples: the goal is walled off, or the gaps are narrower than the robot ({radius:.0} mm radius)")]
@@ -113,6 +142,34 @@ fn seg_dist(p: P, a: P, b: P) -> f64 {
     }
     let t = (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / l2).clamp(0.0, 1.0);
     dist(p, (a.0 + t * dx, a.1 + t * dy))
+}
+
+fn cross(o: P, a: P, b: P) -> f64 {
+    (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
+}
+
+/// Whether segments `ab` and `cd` touch or cross.
+fn segments_meet(a: P, b: P, c: P, d: P) -> bool {
+    let (d1, d2) = (cross(c, d, a), cross(c, d, b));
+    let (d3, d4) = (cross(a, b, c), cross(a, b, d));
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    {
+        return true;
+    }
+    // Collinear or touching cases come out as a zero point–segment distance below.
+    false
+}
+
+/// Exact distance between segments `ab` and `cd`.
+fn seg_seg_dist(a: P, b: P, c: P, d: P) -> f64 {
+    if segments_meet(a, b, c, d) {
+        return 0.0;
+    }
+    seg_dist(a, c, d)
+        .min(seg_dist(b, c, d))
+        .min(seg_dist(c, a, b))
+        .min(seg_dist(d, a, b))
 }
 
 fn inside_polygon(p: P, poly: &[P]) -> bool {
@@ -147,10 +204,25 @@ impl Map {
                 "bounds must be finite with x_max_mm > x_min_mm and y_max_mm > y_min_mm".into(),
             ));
         }
+        let within = |v: f64| v.abs() <= MAX_COORDINATE_MM;
+        if ![b.x_min_mm, b.y_min_mm, b.x_max_mm, b.y_max_mm]
+            .into_iter()
+            .all(within)
+        {
+            return Err(PlanError::Arena(format!(
+                "the bounds must lie within ±{MAX_COORDINATE_MM} mm, the robots' coordinate range"
+            )));
+        }
+        if arena.obstacles.len() > MAX_OBSTACLES {
+            return Err(PlanError::Arena(format!(
+                "{} obstacles is more than the {MAX_OBSTACLES} the planner takes; merge some",
+                arena.obstacles.len()
+            )));
+        }
         let radius = arena.robot_radius_mm.unwrap_or(EPUCK_RADIUS_MM);
-        if !(radius.is_finite() && radius >= 0.0) {
+        if !(radius.is_finite() && (0.0..=1000.0).contains(&radius)) {
             return Err(PlanError::Arena(
-                "robot_radius_mm must be a non-negative number".into(),
+                "robot_radius_mm must be a number from 0 to 1000".into(),
             ));
         }
         let mut polygons = Vec::new();
@@ -158,21 +230,20 @@ impl Map {
         for (i, o) in arena.obstacles.iter().enumerate() {
             match o {
                 Obstacle::Polygon(v) => {
-                    if v.len() < 3 || v.iter().any(|p| !p.x_mm.is_finite() || !p.y_mm.is_finite()) {
+                    if v.len() < 3
+                        || v.len() > MAX_POLYGON_VERTICES
+                        || v.iter().any(|p| !within(p.x_mm) || !within(p.y_mm))
+                    {
                         return Err(PlanError::Arena(format!(
-                            "obstacle {i}: a polygon needs at least 3 finite vertices"
+                            "obstacle {i}: a polygon needs 3 to {MAX_POLYGON_VERTICES} vertices within ±{MAX_COORDINATE_MM} mm"
                         )));
                     }
                     polygons.push(v.iter().map(|p| (p.x_mm, p.y_mm)).collect());
                 }
                 Obstacle::Circle(c) => {
-                    if !(c.x_mm.is_finite()
-                        && c.y_mm.is_finite()
-                        && c.r_mm.is_finite()
-                        && c.r_mm > 0.0)
-                    {
+                    if !(within(c.x_mm) && within(c.y_mm) && c.r_mm > 0.0 && within(c.r_mm)) {
                         return Err(PlanError::Arena(format!(
-                            "obstacle {i}: a circle needs a finite centre and a positive radius"
+                            "obstacle {i}: a circle needs a centre within ±{MAX_COORDINATE_MM} mm and a positive radius"
                         )));
                     }
                     circles.push(*c);
@@ -225,15 +296,32 @@ impl Map {
         self.why_not_free(p).is_none()
     }
 
+    /// Smallest distance from segment `ab` to any obstacle; negative when it enters one.
+    pub fn segment_clearance(&self, a: P, b: P) -> f64 {
+        let mut c = f64::INFINITY;
+        for poly in &self.polygons {
+            if inside_polygon(a, poly) || inside_polygon(b, poly) {
+                return -1.0;
+            }
+            let n = poly.len();
+            for i in 0..n {
+                let (p, q) = (poly[i], poly[(i + 1) % n]);
+                if segments_meet(a, b, p, q) {
+                    return -1.0;
+                }
+                c = c.min(seg_seg_dist(a, b, p, q));
+            }
+        }
+        for k in &self.circles {
+            c = c.min(seg_dist((k.x_mm, k.y_mm), a, b) - k.r_mm);
+        }
+        c
+    }
+
     /// Whether the robot may drive straight from `a` to `b`.
     pub fn segment_free(&self, a: P, b: P) -> bool {
-        // Steps of at most 2 mm: an obstacle corner cannot slip between samples
-        // by more than 1 mm of the clearance.
-        let n = (dist(a, b) / 2.0).ceil().max(1.0) as usize;
-        (0..=n).all(|i| {
-            let t = i as f64 / n as f64;
-            self.free((a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t))
-        })
+        // The arena is convex: both ends inside its shrunk bounds keep the whole segment there.
+        self.free(a) && self.free(b) && self.segment_clearance(a, b) >= self.radius
     }
 }
 
@@ -279,9 +367,16 @@ impl Ord for Q {
     }
 }
 
-fn roadmap_path(map: &Map, from: P, to: P, samples: usize, rng: &mut ChaCha8Rng) -> Option<Vec<P>> {
+fn roadmap_path(
+    map: &Map,
+    from: P,
+    to: P,
+    samples: usize,
+    rng: &mut ChaCha8Rng,
+    deadline: &Deadline,
+) -> Result<Option<Vec<P>>, PlanError> {
     if map.segment_free(from, to) {
-        return Some(vec![from, to]);
+        return Ok(Some(vec![from, to]));
     }
     let b = map.bounds;
     let mut nodes = vec![from, to];
@@ -299,6 +394,7 @@ fn roadmap_path(map: &Map, from: P, to: P, samples: usize, rng: &mut ChaCha8Rng)
     let k = 12;
     let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nodes.len()];
     for i in 0..nodes.len() {
+        deadline.check()?;
         let mut near: Vec<(f64, usize)> = (0..nodes.len())
             .filter(|&j| j != i)
             .map(|j| (dist(nodes[i], nodes[j]), j))
@@ -336,7 +432,7 @@ fn roadmap_path(map: &Map, from: P, to: P, samples: usize, rng: &mut ChaCha8Rng)
         }
     }
     if !best[1].is_finite() {
-        return None;
+        return Ok(None);
     }
     let mut path = vec![nodes[1]];
     let mut at = 1;
@@ -345,22 +441,45 @@ fn roadmap_path(map: &Map, from: P, to: P, samples: usize, rng: &mut ChaCha8Rng)
         path.push(nodes[at]);
     }
     path.reverse();
-    Some(path)
+    Ok(Some(path))
 }
 
 /// Cuts every corner that the robot can drive past in a straight line.
-fn shorten(map: &Map, path: &[P]) -> Vec<P> {
+fn shorten(map: &Map, path: &[P], deadline: &Deadline) -> Result<Vec<P>, PlanError> {
     let mut out = vec![path[0]];
     let mut i = 0;
     while i < path.len() - 1 {
         let mut j = path.len() - 1;
         while j > i + 1 && !map.segment_free(path[i], path[j]) {
+            deadline.check()?;
             j -= 1;
         }
         out.push(path[j]);
         i = j;
     }
-    out
+    Ok(out)
+}
+
+/// When a query must give up.
+struct Deadline(Option<(std::time::Instant, std::time::Duration)>);
+
+impl Deadline {
+    fn check(&self) -> Result<(), PlanError> {
+        match self.0 {
+            Some((end, budget)) if std::time::Instant::now() > end => Err(PlanError::TooSlow {
+                budget_s: budget.as_secs_f64(),
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Waypoints [`resample`] gives for `path` at `spacing`, counted without making them.
+fn resampled_len(path: &[P], spacing: f64) -> f64 {
+    1.0 + path
+        .windows(2)
+        .map(|w| (dist(w[0], w[1]) / spacing).ceil().max(1.0))
+        .sum::<f64>()
 }
 
 fn resample(path: &[P], spacing: f64) -> Vec<P> {
@@ -380,7 +499,34 @@ fn resample(path: &[P], spacing: f64) -> Vec<P> {
 
 /// Plans a path from `query.from` to `query.to`.
 pub fn plan(arena: &Arena, query: &PlanQuery) -> Result<PlannedPath, PlanError> {
+    plan_inner(arena, query, Deadline(None))
+}
+
+/// Like [`plan`], but gives up with [`PlanError::TooSlow`] after `budget`.
+pub fn plan_within(
+    arena: &Arena,
+    query: &PlanQuery,
+    budget: std::time::Duration,
+) -> Result<PlannedPath, PlanError> {
+    plan_inner(
+        arena,
+        query,
+        Deadline(Some((std::time::Instant::now() + budget, budget))),
+    )
+}
+
+fn plan_inner(
+    arena: &Arena,
+    query: &PlanQuery,
+    deadline: Deadline,
+) -> Result<PlannedPath, PlanError> {
     let map = Map::new(arena)?;
+    if query.samples > MAX_SAMPLES {
+        return Err(PlanError::Arena(format!(
+            "{} samples is more than the {MAX_SAMPLES} the planner takes",
+            query.samples
+        )));
+    }
     for (which, p) in [("start", query.from), ("goal", query.to)] {
         if !(p.0.is_finite() && p.1.is_finite()) {
             return Err(PlanError::Arena(format!("the {which} must be finite")));
@@ -395,14 +541,16 @@ pub fn plan(arena: &Arena, query: &PlanQuery) -> Result<PlannedPath, PlanError> 
             });
         }
     }
-    if !(query.spacing_mm.is_finite() && query.spacing_mm >= 1.0) {
-        return Err(PlanError::Arena("spacing must be at least 1 mm".into()));
+    if !(query.spacing_mm.is_finite() && (1.0..=MAX_COORDINATE_MM).contains(&query.spacing_mm)) {
+        return Err(PlanError::Arena(format!(
+            "spacing must be from 1 to {MAX_COORDINATE_MM} mm"
+        )));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(query.seed);
     let mut samples = query.samples.max(10);
     let mut found = None;
     for _ in 0..3 {
-        if let Some(p) = roadmap_path(&map, query.from, query.to, samples, &mut rng) {
+        if let Some(p) = roadmap_path(&map, query.from, query.to, samples, &mut rng, &deadline)? {
             found = Some(p);
             break;
         }
@@ -412,8 +560,19 @@ pub fn plan(arena: &Arena, query: &PlanQuery) -> Result<PlannedPath, PlanError> 
         samples,
         radius: map.radius,
     })?;
-    let short = shorten(&map, &raw);
-    let length_mm = short.windows(2).map(|w| dist(w[0], w[1])).sum();
+    let short = shorten(&map, &raw, &deadline)?;
+    let length_mm: f64 = short.windows(2).map(|w| dist(w[0], w[1])).sum();
+    // Counted before any is made: a long path at a fine spacing must not allocate without bound.
+    let count = resampled_len(&short, query.spacing_mm);
+    if count > MAX_WAYPOINTS as f64 {
+        return Err(PlanError::TooManyWaypoints {
+            length_mm,
+            spacing_mm: query.spacing_mm,
+            count: count.min(usize::MAX as f64) as usize,
+            min_spacing_mm: (length_mm / MAX_WAYPOINTS.saturating_sub(short.len()).max(1) as f64)
+                .ceil(),
+        });
+    }
     let points = resample(&short, query.spacing_mm);
     Ok(PlannedPath {
         waypoints: points
@@ -479,6 +638,113 @@ mod tests {
             );
             assert_eq!(plan(&a, &query(seed)), Ok(p), "reproducible from the seed");
         }
+    }
+
+    /// Every output segment's exact clearance, to within the output's 0.1 mm rounding.
+    fn assert_clear(map: &Map, p: &PlannedPath, radius: f64) {
+        let pts: Vec<P> = p.waypoints.iter().map(|w| (w.x_mm, w.y_mm)).collect();
+        for w in pts.windows(2) {
+            let c = map.segment_clearance(w[0], w[1]);
+            assert!(c >= radius - 0.08, "{w:?} passes {c} mm from an obstacle");
+        }
+    }
+
+    #[test]
+    fn collision_checks_are_exact_geometry() {
+        // A sliver 0.5 mm thick, and a robot of no radius: 2 mm sampling stepped over it.
+        let a: Arena = serde_json::from_str(
+            r#"{"bounds": {"x_min_mm": 0, "y_min_mm": 0, "x_max_mm": 20, "y_max_mm": 20},
+                "robot_radius_mm": 0,
+                "obstacles": [{"polygon": [{"x_mm": 5, "y_mm": 0.5}, {"x_mm": 5.5, "y_mm": 0.5},
+                                           {"x_mm": 5.5, "y_mm": 19.5}, {"x_mm": 5, "y_mm": 19.5}]}]}"#,
+        )
+        .expect("arena");
+        let map = Map::new(&a).expect("valid");
+        assert!(
+            !map.segment_free((0.5, 5.0), (10.5, 5.0)),
+            "crosses the sliver"
+        );
+        assert!(
+            map.segment_free((0.5, 5.0), (4.5, 5.0)),
+            "stops short of it"
+        );
+        // A circle grazed: the segment's closest point lies between any samples.
+        let a: Arena = serde_json::from_str(
+            r#"{"bounds": {"x_min_mm": 0, "y_min_mm": 0, "x_max_mm": 1000, "y_max_mm": 1000},
+                "obstacles": [{"circle": {"x_mm": 500, "y_mm": 500, "r_mm": 10}}]}"#,
+        )
+        .expect("arena");
+        let map = Map::new(&a).expect("valid");
+        // 46.99 mm from the centre: 36.99 mm from the disc, inside the 37 mm radius.
+        assert!(!map.segment_free((100.0, 546.99), (900.0, 546.99)));
+        assert!(map.segment_free((100.0, 547.01), (900.0, 547.01)));
+        for seed in 1..4 {
+            let p = plan(&arena(), &query(seed)).expect("a path");
+            assert_clear(&Map::new(&arena()).expect("valid"), &p, EPUCK_RADIUS_MM);
+        }
+    }
+
+    #[test]
+    fn out_of_bounds_queries_are_refused_before_any_work() {
+        let big = |side: f64| -> Arena {
+            serde_json::from_str(&format!(
+                r#"{{"bounds": {{"x_min_mm": 0, "y_min_mm": 0, "x_max_mm": {side}, "y_max_mm": {side}}}}}"#
+            ))
+            .expect("arena")
+        };
+        let far = |side: f64| PlanQuery {
+            from: (100.0, 100.0),
+            to: (side - 100.0, side - 100.0),
+            ..query(1)
+        };
+        // A 1e9 mm arena once asked resample for 8 GiB.
+        let e = plan(&big(1e9), &far(1e9))
+            .map(|p| p.samples)
+            .expect_err("too big");
+        assert!(e.to_string().contains("within ±100000 mm"), "{e}");
+        // 100 m is allowed, but not at a spacing that gives more waypoints than a robot holds.
+        let fine = PlanQuery {
+            spacing_mm: 10.0,
+            ..far(100_000.0)
+        };
+        let e = plan(&big(100_000.0), &fine)
+            .map(|p| p.waypoints.len())
+            .expect_err("too many waypoints");
+        assert!(
+            matches!(e, PlanError::TooManyWaypoints { count, .. } if count > MAX_WAYPOINTS),
+            "{e}"
+        );
+        assert!(e.to_string().contains("spacing_mm of at least"), "{e}");
+        let ok = plan(&big(100_000.0), &far(100_000.0)).expect("fits at 70 mm");
+        assert!(ok.waypoints.len() <= MAX_WAYPOINTS);
+        let mut many = arena();
+        many.obstacles = vec![
+            Obstacle::Circle(Circle {
+                x_mm: 1.0,
+                y_mm: 1.0,
+                r_mm: 1.0
+            });
+            MAX_OBSTACLES + 1
+        ];
+        assert!(plan(&many, &query(1))
+            .map(|p| p.samples)
+            .expect_err("too many obstacles")
+            .to_string()
+            .contains("obstacles"));
+        let e = plan(
+            &arena(),
+            &PlanQuery {
+                samples: MAX_SAMPLES + 1,
+                ..query(1)
+            },
+        )
+        .map(|p| p.samples)
+        .expect_err("too many samples");
+        assert!(e.to_string().contains("samples"), "{e}");
+        let e = plan_within(&arena(), &query(1), std::time::Duration::ZERO)
+            .map(|p| p.samples)
+            .expect_err("no time");
+        assert!(matches!(e, PlanError::TooSlow { .. }), "{e}");
     }
 
     #[test]

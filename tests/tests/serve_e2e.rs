@@ -543,6 +543,37 @@ async fn bad_input_gets_clear_problems() {
         .await
         .expect("sent");
     assert!(problem(r, 422).await.contains("inside an obstacle"));
+    // Out-of-bounds planning is refused at once and the daemon carries on:
+    // a 1e9 mm arena once aborted it, a 1e7 mm one returned 14 M waypoints.
+    for (side, detail) in [(1e9, "within ±100000 mm"), (1e7, "within ±100000 mm")] {
+        let r = c
+            .post(server.url("/api/v1/plan"))
+            .json(&json!({"arena": {"bounds": {"x_min_mm": 0, "y_min_mm": 0, "x_max_mm": side, "y_max_mm": side}},
+                "from": {"x_mm": 100, "y_mm": 100}, "to": {"x_mm": side - 100.0, "y_mm": side - 100.0}}))
+            .send()
+            .await
+            .expect("sent");
+        let d = problem(r, 422).await;
+        assert!(d.contains(detail), "{d}");
+    }
+    let r = c
+        .post(server.url("/api/v1/plan"))
+        .json(&json!({"arena": {"bounds": {"x_min_mm": 0, "y_min_mm": 0, "x_max_mm": 100000, "y_max_mm": 100000}},
+            "from": {"x_mm": 100, "y_mm": 100}, "to": {"x_mm": 99900, "y_mm": 99900}, "spacing_mm": 1}))
+        .send()
+        .await
+        .expect("sent");
+    assert!(problem(r, 422)
+        .await
+        .contains("more than the 4096 a robot holds"));
+    assert_eq!(
+        c.get(server.url("/healthz"))
+            .send()
+            .await
+            .expect("alive")
+            .status(),
+        200
+    );
 
     let pose = server.url("/api/v1/robots/sim-1/pose");
     expect_problem(

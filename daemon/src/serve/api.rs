@@ -377,11 +377,17 @@ pub struct PlanPathRequest {
     pub to: WaypointJson,
     /// Seed of the road map (default 1).
     pub seed: Option<u64>,
-    /// Spacing of the waypoints (default 70 mm).
+    /// Spacing of the waypoints (default 70 mm, at least 1 mm; the path must fit in 4096 waypoints).
     pub spacing_mm: Option<f64>,
 }
 
+/// Longest a `POST /api/v1/plan` may plan for.
+const PLAN_TIME_BUDGET: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// Plans a path around obstacles (probabilistic road map); the waypoints can be PUT as a plan.
+///
+/// The arena must lie within ±100 m, with at most 256 obstacles (polygons of at most 64
+/// vertices); the path at most 4096 waypoints; planning at most 5 s. Beyond these: 422.
 #[utoipa::path(post, path = "/api/v1/plan", request_body = PlanPathRequest,
     responses((status = 200, body = crate::prm::PlannedPath), (status = 400, body = Problem), (status = 422, body = Problem)))]
 async fn plan_path(
@@ -395,16 +401,19 @@ async fn plan_path(
         samples: 400,
         spacing_mm: req.spacing_mm.unwrap_or(70.0),
     };
-    // Planning is CPU work of up to a second; keep it off the async workers.
+    // Planning is CPU work; keep it off the async workers, and bounded in time
+    // (the arena, obstacles, samples and output are bounded by the planner itself).
     let arena = req.arena;
-    let result = tokio::task::spawn_blocking(move || crate::prm::plan(&arena, &query))
-        .await
-        .map_err(|e| {
-            ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("the planner failed: {e}"),
-            )
-        })?;
+    let result = tokio::task::spawn_blocking(move || {
+        crate::prm::plan_within(&arena, &query, PLAN_TIME_BUDGET)
+    })
+    .await
+    .map_err(|e| {
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the planner failed: {e}"),
+        )
+    })?;
     result
         .map(Json)
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()))
