@@ -167,8 +167,12 @@ impl ParamsJson {
         if let Some(v) = self.final_approach {
             p.final_approach = v;
         }
-        p.validate()
-            .map_err(|e| PlanFileError::Params(e.to_string()))?;
+        p.validate().map_err(|e| match e {
+            hilare_protocol::ParamError::OutOfRange(which) => {
+                PlanFileError::Params(format!("{e} (given {})", which.value(&p)))
+            }
+            _ => PlanFileError::Params(e.to_string()),
+        })?;
         Ok(p)
     }
 }
@@ -278,6 +282,55 @@ mod tests {
             cur = c.source();
         }
         s
+    }
+
+    #[test]
+    fn harmful_parameters_are_refused_naming_the_parameter_and_its_range() {
+        let refuse = |json: &str| {
+            let p: ParamsJson = serde_json::from_str(json).expect("json");
+            p.apply(ControllerParams::PAPER)
+                .map(|p| p.v_max_mm_s)
+                .expect_err("refused")
+                .to_string()
+        };
+        // Each left a robot "running" at 0 mm/s, or ended a run far short of its goal.
+        let e = refuse(r#"{"v_max_mm_s": 0}"#);
+        assert!(
+            e.contains("v_max_mm_s must be from 1 to 1000 mm/s (given 0)"),
+            "{e}"
+        );
+        let e = refuse(r#"{"wheel_omega_max_rad_s": 1e-30}"#);
+        assert!(
+            e.contains("wheel_omega_max_rad_s must be from 0.5 to 30 rad/s"),
+            "{e}"
+        );
+        let e = refuse(r#"{"v_r_mm_s": 0}"#);
+        assert!(e.contains("v_r_mm_s must be from 1"), "{e}");
+        let e = refuse(r#"{"stop_tolerance_mm": 1e20}"#);
+        assert!(e.contains("stop_tolerance_mm"), "{e}");
+        let e = refuse(r#"{"stop_tolerance_mm": 30}"#);
+        assert!(e.contains("must not exceed d_t_mm"), "{e}");
+        let e = refuse(r#"{"k2": -1}"#);
+        assert!(e.contains("k2 must be from 0 to 100"), "{e}");
+        // The presets, and every corner of the tuner's search box, are accepted.
+        for base in [ControllerParams::PAPER, ControllerParams::PAPER_AS_PRINTED] {
+            assert_eq!(base.validate(), Ok(()));
+            for corner in 0..32u32 {
+                let pick = |d: usize| {
+                    let (lo, hi) = crate::tune::BOUNDS[d];
+                    (if corner >> d & 1 == 0 { lo } else { hi }) as f32
+                };
+                let p = ControllerParams {
+                    k1: pick(0),
+                    k2: pick(1),
+                    k3: pick(2),
+                    v_max_mm_s: pick(3),
+                    omega_max_rad_s: pick(4),
+                    ..base
+                };
+                assert_eq!(p.validate(), Ok(()), "{p:?}");
+            }
+        }
     }
 
     #[test]

@@ -173,45 +173,151 @@ impl ControllerParams {
         ..Self::PAPER
     };
 
-    /// Checks that every value is finite and the limits are consistent.
+    /// Checks that every value is within its range ([`Param::range`]) and the limits are consistent.
     pub fn validate(&self) -> Result<(), ParamError> {
-        let finite = [
-            self.k1,
-            self.k2,
-            self.k3,
-            self.v_r_mm_s,
-            self.omega_r_rad_s,
-            self.v_max_mm_s,
-            self.v_min_mm_s,
-            self.omega_max_rad_s,
-            self.omega_min_rad_s,
-            self.d_t_mm,
-            self.wheel_omega_max_rad_s,
-            self.stop_tolerance_mm,
-            self.lookahead_mm,
-        ];
-        if finite.iter().any(|v| !v.is_finite()) {
-            return Err(ParamError::NotFinite);
-        }
-        if self.k1 < 0.0 || self.k2 < 0.0 || self.k3 < 0.0 {
-            return Err(ParamError::NegativeGain);
+        for param in Param::ALL {
+            let (lo, hi) = param.range();
+            // NaN is in no range, so non-finite values are refused here too.
+            if !(lo..=hi).contains(&param.value(self)) {
+                return Err(ParamError::OutOfRange(param));
+            }
         }
         if self.v_min_mm_s > self.v_max_mm_s {
             return Err(ParamError::VelocityRange);
         }
-        if self.omega_min_rad_s < 0.0 || self.omega_min_rad_s > self.omega_max_rad_s {
+        if self.omega_min_rad_s > self.omega_max_rad_s {
             return Err(ParamError::AngularVelocityRange);
         }
-        if self.d_t_mm <= 0.0 || self.stop_tolerance_mm <= 0.0 || self.lookahead_mm <= 0.0 {
-            return Err(ParamError::Distance);
-        }
-        if self.wheel_omega_max_rad_s <= 0.0 {
-            return Err(ParamError::MotorLimit);
+        if self.stop_tolerance_mm > self.d_t_mm {
+            return Err(ParamError::StopToleranceAboveDt);
         }
         if self.control_period_ms == 0 || self.control_period_ms > 1000 {
             return Err(ParamError::ControlPeriod);
         }
         Ok(())
+    }
+}
+
+/// A numeric controller parameter, for naming it in a refusal.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Param {
+    /// `k1`.
+    K1,
+    /// `k2`.
+    K2,
+    /// `k3`.
+    K3,
+    /// `v_r_mm_s`.
+    VR,
+    /// `omega_r_rad_s`.
+    OmegaR,
+    /// `v_max_mm_s`.
+    VMax,
+    /// `v_min_mm_s`.
+    VMin,
+    /// `omega_max_rad_s`.
+    OmegaMax,
+    /// `omega_min_rad_s`.
+    OmegaMin,
+    /// `d_t_mm`.
+    DT,
+    /// `wheel_omega_max_rad_s`.
+    WheelOmegaMax,
+    /// `stop_tolerance_mm`.
+    StopTolerance,
+    /// `lookahead_mm`.
+    Lookahead,
+}
+
+impl Param {
+    /// Every numeric parameter, in the order they are checked.
+    pub const ALL: [Param; 13] = [
+        Param::K1,
+        Param::K2,
+        Param::K3,
+        Param::VR,
+        Param::OmegaR,
+        Param::VMax,
+        Param::VMin,
+        Param::OmegaMax,
+        Param::OmegaMin,
+        Param::DT,
+        Param::WheelOmegaMax,
+        Param::StopTolerance,
+        Param::Lookahead,
+    ];
+
+    /// Its name in JSON and TOML.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Param::K1 => "k1",
+            Param::K2 => "k2",
+            Param::K3 => "k3",
+            Param::VR => "v_r_mm_s",
+            Param::OmegaR => "omega_r_rad_s",
+            Param::VMax => "v_max_mm_s",
+            Param::VMin => "v_min_mm_s",
+            Param::OmegaMax => "omega_max_rad_s",
+            Param::OmegaMin => "omega_min_rad_s",
+            Param::DT => "d_t_mm",
+            Param::WheelOmegaMax => "wheel_omega_max_rad_s",
+            Param::StopTolerance => "stop_tolerance_mm",
+            Param::Lookahead => "lookahead_mm",
+        }
+    }
+
+    /// Allowed values, inclusive.
+    ///
+    /// Wide enough for the paper's Table 2 search ranges (k ∈ [0, 5],
+    /// v_max ∈ [40, 100] mm/s, ω_max ∈ [0, 0.75] rad/s) and for robots
+    /// faster than an e-puck; narrow enough that no value leaves a robot
+    /// "running" without moving (a zero speed, a motor limit of 1e-30) or
+    /// ends a run far from its goal (a stop tolerance of 1e20).
+    pub const fn range(self) -> (f32, f32) {
+        match self {
+            Param::K1 | Param::K2 | Param::K3 => (0.0, 100.0),
+            Param::VR | Param::VMax => (1.0, 1000.0),
+            Param::VMin => (-1000.0, 1000.0),
+            Param::OmegaR => (-20.0, 20.0),
+            Param::OmegaMax | Param::OmegaMin => (0.0, 20.0),
+            Param::DT | Param::Lookahead => (0.1, 1000.0),
+            // A stepper wheel of an e-puck-class robot turns at most a few
+            // turns a second (the e-puck's 1000 steps/s is 2π rad/s); below
+            // 0.5 rad/s it barely crawls.
+            Param::WheelOmegaMax => (0.5, 30.0),
+            Param::StopTolerance => (0.01, 1000.0),
+        }
+    }
+
+    /// Its unit, for messages.
+    pub const fn unit(self) -> &'static str {
+        match self {
+            Param::K1 => "1/s",
+            Param::K2 => "1/mm²",
+            Param::K3 => "1/mm",
+            Param::VR | Param::VMax | Param::VMin => "mm/s",
+            Param::OmegaR | Param::OmegaMax | Param::OmegaMin | Param::WheelOmegaMax => "rad/s",
+            Param::DT | Param::StopTolerance | Param::Lookahead => "mm",
+        }
+    }
+
+    /// Its value in `p`.
+    pub const fn value(self, p: &ControllerParams) -> f32 {
+        match self {
+            Param::K1 => p.k1,
+            Param::K2 => p.k2,
+            Param::K3 => p.k3,
+            Param::VR => p.v_r_mm_s,
+            Param::OmegaR => p.omega_r_rad_s,
+            Param::VMax => p.v_max_mm_s,
+            Param::VMin => p.v_min_mm_s,
+            Param::OmegaMax => p.omega_max_rad_s,
+            Param::OmegaMin => p.omega_min_rad_s,
+            Param::DT => p.d_t_mm,
+            Param::WheelOmegaMax => p.wheel_omega_max_rad_s,
+            Param::StopTolerance => p.stop_tolerance_mm,
+            Param::Lookahead => p.lookahead_mm,
+        }
     }
 }
 
@@ -224,20 +330,24 @@ impl Default for ControllerParams {
 /// Why a set of controller parameters was refused.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ParamError {
-    /// A value is NaN or infinite.
+    /// A value is NaN or infinite (firmware before [`ParamError::OutOfRange`]).
     NotFinite,
-    /// k1, k2 or k3 is negative.
+    /// k1, k2 or k3 is negative (likewise).
     NegativeGain,
     /// `v_min_mm_s` is above `v_max_mm_s`.
     VelocityRange,
     /// `ω_min` is negative or above `ω_max`.
     AngularVelocityRange,
-    /// `d_t_mm`, `stop_tolerance_mm` or `lookahead_mm` is not positive.
+    /// `d_t_mm`, `stop_tolerance_mm` or `lookahead_mm` is not positive (likewise).
     Distance,
-    /// `wheel_omega_max_rad_s` is not positive.
+    /// `wheel_omega_max_rad_s` is not positive (likewise).
     MotorLimit,
     /// `control_period_ms` is not in 1..=1000.
     ControlPeriod,
+    /// A value is outside its [`Param::range`] (or not finite).
+    OutOfRange(Param),
+    /// `stop_tolerance_mm` is above `d_t_mm`.
+    StopToleranceAboveDt,
 }
 
 impl core::fmt::Display for ParamError {
@@ -250,6 +360,13 @@ impl core::fmt::Display for ParamError {
             Self::Distance => "d_t_mm, stop_tolerance_mm and lookahead_mm must be positive",
             Self::MotorLimit => "wheel_omega_max_rad_s must be positive",
             Self::ControlPeriod => "control_period_ms must be between 1 and 1000",
+            Self::OutOfRange(p) => {
+                let (lo, hi) = p.range();
+                return write!(f, "{} must be from {lo} to {hi} {}", p.name(), p.unit());
+            }
+            Self::StopToleranceAboveDt => {
+                "stop_tolerance_mm must not exceed d_t_mm: the run would end farther from its goal than the waypoints are taken"
+            }
         })
     }
 }

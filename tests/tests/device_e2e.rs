@@ -299,3 +299,65 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
     assert_eq!(runs[0]["reached_final_waypoint"], false, "{runs}");
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_plans_params_override_the_robots_configured_ones_and_harmful_ones_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let cfg = dir.path().join("h.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[robots]]\nid = \"r\"\ndevice = {:?}\nparams = {{ v_r_mm_s = 30, v_max_mm_s = 31 }}\n",
+            dev.display().to_string()
+        ),
+    )
+    .expect("config");
+    let c = reqwest::Client::new();
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(
+        &["--config".into(), cfg.display().to_string()],
+        &dir.path().join("logs"),
+    )
+    .await;
+    let v = robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
+    let url = format!("{base}/api/v1/robots/r/plan");
+    let wps = json!([{"x_mm": 200, "y_mm": 200}, {"x_mm": 260, "y_mm": 200}]);
+    for (params, says) in [
+        (
+            json!({"v_max_mm_s": 0}),
+            "v_max_mm_s must be from 1 to 1000 mm/s (given 0)",
+        ),
+        (
+            json!({"wheel_omega_max_rad_s": 1e-30}),
+            "wheel_omega_max_rad_s must be from 0.5 to 30 rad/s",
+        ),
+        (
+            json!({"stop_tolerance_mm": 1e20}),
+            "stop_tolerance_mm must be from",
+        ),
+    ] {
+        let r = c
+            .put(&url)
+            .json(&json!({"waypoints": wps, "params": params}))
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(r.status(), 422, "{params}");
+        let body: Value = r.json().await.expect("problem");
+        let detail = body["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(says), "{params}: {detail}");
+    }
+    // Only k1 is given: v_r stays the configured 30 mm/s, not the paper's 40.
+    let r = c
+        .put(&url)
+        .json(&json!({"waypoints": wps, "params": {"k1": 0.03}}))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let v = robot_until(&c, &base, "the upload", |v| v["plan"]["state"] == "ready").await;
+    assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
+    stop(daemon, Signal::SIGINT).await;
+}

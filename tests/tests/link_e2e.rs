@@ -213,7 +213,8 @@ fn bad_requests_are_refused_with_typed_errors() {
     assert!(matches!(
         request(&mut h, HostMsg::SetParams(bad)),
         LinkEvent::Refused {
-            error: ErrorCode::InvalidParams(ParamError::NotFinite),
+            // NaN is in no range: the refusal names the parameter.
+            error: ErrorCode::InvalidParams(ParamError::OutOfRange(Param::K1)),
             ..
         }
     ));

@@ -13,7 +13,7 @@ use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
 use axum::{Json, Router};
-use hilare_protocol::{coordinate_ok, ControllerParams, HostMsg, Pose};
+use hilare_protocol::{coordinate_ok, HostMsg, Pose};
 use serde::{Deserialize, Serialize};
 use tokio_stream::wrappers::{BroadcastStream, WatchStream};
 use tokio_stream::{Stream, StreamExt};
@@ -155,7 +155,8 @@ async fn get_robot(
 pub struct PlanRequest {
     /// Waypoints, at least one, at most the robot's capacity, within ±100 m.
     pub waypoints: Vec<WaypointJson>,
-    /// Controller parameters for this plan.
+    /// Controller parameters for this plan, over the robot's parameters in force
+    /// (its configured ones, or the last upload's); each must be within its range, else 422.
     pub params: Option<ParamsJson>,
     /// Start the plan once it is committed.
     pub start: Option<bool>,
@@ -193,9 +194,11 @@ async fn put_plan(
         }
         other => ApiError::new(StatusCode::BAD_REQUEST, other.to_string()),
     })?;
+    // Overrides apply to the robot's parameters in force (a `preset` starts afresh),
+    // so a partial override keeps what its configuration set.
     let params = match &req.params {
         Some(p) => Some(
-            p.apply(ControllerParams::PAPER)
+            p.apply(r.params())
                 .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()))?,
         ),
         None => None,

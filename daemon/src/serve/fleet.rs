@@ -809,6 +809,11 @@ impl Robot {
         }
     }
 
+    /// The controller parameters in force: configured, or as the last upload set them.
+    pub fn params(&self) -> ControllerParams {
+        self.lock().params
+    }
+
     /// The plan, if any.
     pub fn plan(&self) -> Option<PlanView> {
         self.lock().plan.as_ref().map(|p| p.view.clone())
