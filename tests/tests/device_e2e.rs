@@ -361,3 +361,67 @@ async fn a_plans_params_override_the_robots_configured_ones_and_harmful_ones_are
     assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
+    let c = reqwest::Client::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let cfg = dir.path().join("h.toml");
+    // With `continue`, a lost link leaves the run going: only the new boot ends it.
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[robots]]\nid = \"r\"\ndevice = {:?}\non_link_loss = \"continue\"\n",
+            dev.display().to_string()
+        ),
+    )
+    .expect("config");
+    let emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(
+        &["--config".into(), cfg.display().to_string()],
+        &dir.path().join("logs"),
+    )
+    .await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/r/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    robot_until(&c, &base, "a second of the run", |v| {
+        v["telemetry"]["state"] == "running"
+            && v["telemetry"]["pose"]["x_mm"].as_f64() > Some(240.0)
+    })
+    .await;
+    stop(emu, Signal::SIGKILL).await;
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let t0 = Instant::now();
+    let runs = loop {
+        let runs: Value = c
+            .get(format!("{base}/api/v1/robots/r/runs"))
+            .send()
+            .await
+            .expect("sent")
+            .json()
+            .await
+            .expect("json");
+        if runs[0]["active"] == false {
+            break runs;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the run never ended: {runs}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(runs.as_array().map(Vec::len), Some(1), "ended once: {runs}");
+    assert_eq!(runs[0]["end_state"], "robot_restarted", "{runs}");
+    let d = runs[0]["duration_s"].as_f64().expect("duration");
+    // About a second and a half was driven, on the old boot's clock.
+    assert!((0.5..30.0).contains(&d), "{runs}");
+    stop(daemon, Signal::SIGINT).await;
+}

@@ -159,11 +159,12 @@ pub struct RunView {
     pub avg_linear_velocity_error_mm_s: f64,
     /// Largest cross-track error.
     pub max_cross_track_error_mm: f64,
-    /// Robot time from start to end.
+    /// Robot time from start to its last sample, on the clock of one boot.
     pub duration_s: f64,
     /// Whether it ended at the final waypoint.
     pub reached_final_waypoint: bool,
-    /// How it ended (`completed`, `stopped`, `faulted`, `link_lost`), if it has.
+    /// How it ended, once it has: `completed`, `stopped`, `faulted`,
+    /// `robot_restarted` (a new boot, or the robot's clock went back) or `link_lost`.
     pub end_state: Option<String>,
     /// MCAP file its telemetry is in.
     pub log_file: String,
@@ -229,6 +230,8 @@ struct ActiveRun {
     waypoints: Arc<Vec<Waypoint>>,
     start: Waypoint,
     start_time_ms: u32,
+    /// Robot clock of the run's last sample.
+    last_time_ms: u32,
     metrics: RunMetrics,
     v_r: f32,
 }
@@ -253,6 +256,8 @@ pub struct RobotState {
     pose_set: bool,
     /// The active run was ended by a link loss: the next running sample starts a new one.
     run_ended_by_link_loss: bool,
+    /// Boot id of the robot's last hello: a new one means it restarted.
+    boot_id: Option<u32>,
 }
 
 /// A stream event with its place in the robot's stream, the SSE `id`.
@@ -377,6 +382,7 @@ impl Robot {
                 params: config.params,
                 pose_set: false,
                 run_ended_by_link_loss: false,
+                boot_id: None,
             }),
             config,
             stream,
@@ -526,13 +532,11 @@ impl Robot {
         }
         let ended = {
             let mut s = self.lock();
-            s.active.take().map(|mut run| {
-                run.view.active = false;
-                run.view.end_state = Some("link_lost".into());
-                s.runs.push(run.view.clone());
+            let ended = end_active(&mut s, "link_lost");
+            if ended.is_some() {
                 s.run_ended_by_link_loss = true;
-                run.view
-            })
+            }
+            ended
         };
         if let Some(run) = ended {
             self.event_line(
@@ -546,7 +550,32 @@ impl Robot {
         }
     }
 
+    /// A new boot id: the robot restarted, its run (and plan) are gone. The
+    /// run ends here, with the duration its old boot's clock measured.
+    fn on_restart(&self) {
+        let ended = end_active(&mut self.lock(), "robot_restarted");
+        if let Some(run) = ended {
+            self.event_line(
+                Level::Warning,
+                format!(
+                    "run {} ended: the robot restarted after {:.1} s of it",
+                    run.run_id, run.duration_s
+                ),
+            );
+            self.publish(StreamEvent::Run(run));
+        }
+    }
+
     fn on_up(self: &Arc<Self>, info: RobotInfo) {
+        // Stock robots have no boot id (0): a restart shows as a clock gone back instead.
+        let restarted = {
+            let mut s = self.lock();
+            let before = s.boot_id.replace(info.boot_id);
+            info.boot_id != 0 && before.is_some_and(|b| b != info.boot_id)
+        };
+        if restarted {
+            self.on_restart();
+        }
         let first = {
             let mut s = self.lock();
             s.link_state = LinkStateView::Up;
@@ -732,12 +761,23 @@ impl Robot {
                         waypoints: plan_waypoints,
                         start: Waypoint::new(t.pose.x_mm, t.pose.y_mm),
                         start_time_ms: t.time_ms,
+                        last_time_ms: t.time_ms,
                         metrics: RunMetrics::new(),
                         v_r: s.params.v_r_mm_s,
                     });
                 }
             }
+            // Within one boot the robot's clock only moves on (wrapping after
+            // 49 days); one that went back belongs to a new boot.
+            let clock_went_back = s
+                .active
+                .as_ref()
+                .is_some_and(|run| t.time_ms.wrapping_sub(run.last_time_ms) > u32::MAX / 2);
+            if clock_went_back {
+                finished = end_active(&mut s, "robot_restarted");
+            }
             if let Some(run) = s.active.as_mut() {
+                run.last_time_ms = t.time_ms;
                 if running {
                     let i = (t.waypoint_index as usize).min(run.waypoints.len().saturating_sub(1));
                     let target = run.waypoints.get(i).copied().unwrap_or(run.start);
@@ -755,16 +795,18 @@ impl Robot {
                     run.metrics.avg_linear_velocity_error_mm_s();
                 run.view.max_cross_track_error_mm = run.metrics.max_cross_track_error_mm() as f64;
                 run.view.duration_s = t.time_ms.wrapping_sub(run.start_time_ms) as f64 / 1000.0;
-                if !matches!(t.state, RunState::Running | RunState::Paused) {
-                    run.view.active = false;
+                let end = match t.state {
+                    RunState::Running | RunState::Paused => None,
+                    RunState::Completed => Some("completed"),
+                    RunState::Stopped | RunState::Ready => Some("stopped"),
+                    RunState::Faulted => Some("faulted"),
+                    // Only a restarted robot has no plan mid-run.
+                    RunState::NoPlan => Some("robot_restarted"),
+                };
+                if let Some(end) = end {
                     run.view.reached_final_waypoint = t.state == RunState::Completed;
-                    run.view.end_state = Some(run_state_name(t.state).to_string());
-                    finished = Some(run.view.clone());
+                    finished = end_active(&mut s, end);
                 }
-            }
-            if let Some(done) = &finished {
-                s.active = None;
-                s.runs.push(done.clone());
             }
         }
         self.publish(StreamEvent::Telemetry((&t).into()));
@@ -1011,6 +1053,15 @@ impl Robot {
             Err(e) => fail(&self, e.to_string()),
         }
     }
+}
+
+/// Ends the active run, if any, as `end`, and keeps its record: the one place a run ends.
+fn end_active(s: &mut RobotState, end: &str) -> Option<RunView> {
+    let mut run = s.active.take()?;
+    run.view.active = false;
+    run.view.end_state = Some(end.to_string());
+    s.runs.push(run.view.clone());
+    Some(run.view)
 }
 
 /// All robots, by id.
