@@ -90,6 +90,8 @@ pub fn now_ns() -> u64 {
 
 /// Handle to the logging thread.
 pub struct McapLogger {
+    /// Held while this daemon writes the directory, so a second one refuses it.
+    _lock: nix::fcntl::Flock<File>,
     tx: Option<SyncSender<Msg>>,
     thread: Option<JoinHandle<anyhow::Result<()>>>,
     current: Arc<Mutex<String>>,
@@ -110,6 +112,7 @@ impl McapLogger {
         std::fs::create_dir_all(dir).map_err(|e| {
             anyhow::anyhow!("cannot create the log directory {}: {e}", dir.display())
         })?;
+        let lock = lock_dir(dir)?;
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
         let mut state = Files::new(dir.to_path_buf(), current.clone(), live)?;
@@ -136,6 +139,7 @@ impl McapLogger {
                 state.finish()
             })?;
         Ok(Self {
+            _lock: lock,
             tx: Some(tx),
             thread: Some(thread),
             current,
@@ -234,6 +238,37 @@ struct Files {
     live: Option<Arc<super::live::LiveView>>,
 }
 
+/// Name of the lock file in a log directory.
+pub const LOCK_FILE: &str = ".hilare.lock";
+
+/// Takes the log directory's advisory lock, or says which daemon holds it.
+fn lock_dir(dir: &Path) -> anyhow::Result<nix::fcntl::Flock<File>> {
+    let path = dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))?;
+    let mut lock = nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock)
+        .map_err(|(f, e)| {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            drop(f);
+            anyhow::anyhow!(
+                "the log directory {} is in use by another hilare serve (pid {}; {e}): give this one its own --log-dir",
+                dir.display(),
+                holder.trim()
+            )
+        })?;
+    use std::io::{Seek, Write};
+    // The pid is only for the message above; the lock is what counts.
+    let _ = lock.set_len(0);
+    let _ = lock.rewind();
+    let _ = write!(lock, "{}", std::process::id());
+    Ok(lock)
+}
+
 fn file_name(index: u32) -> String {
     let stamp = humantime::format_rfc3339_seconds(SystemTime::now())
         .to_string()
@@ -265,11 +300,26 @@ impl Files {
     }
 
     fn open(&mut self) -> anyhow::Result<()> {
-        let name = file_name(self.index);
+        let base = file_name(self.index);
         self.index += 1;
-        let path = self.dir.join(&name);
-        let file = File::create(&path)
-            .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
+        // Never over an existing file: a daemon restarted within the same second gets `-1`, `-2`, ….
+        let mut name = base.clone();
+        let mut n = 0u32;
+        let (path, file) = loop {
+            let path = self.dir.join(&name);
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (path, f),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1000 => {
+                    n += 1;
+                    name = format!("{}-{n}.mcap", base.trim_end_matches(".mcap"));
+                }
+                Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
+            }
+        };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
@@ -498,6 +548,33 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_restart_never_overwrites_and_a_second_daemon_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("starts");
+        let e = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .map(|l| l.current_file())
+            .expect_err("the directory is taken");
+        assert!(
+            e.to_string().contains("in use by another hilare serve"),
+            "{e}"
+        );
+        let name = first.current_file();
+        first.finish().expect("finishes");
+        // Within the same second, as a quick restart is.
+        let second = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("the lock went with the first");
+        assert_ne!(second.current_file(), name);
+        second.finish().expect("finishes");
+        let files = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".mcap"))
+            .count();
+        assert_eq!(files, 2);
+    }
+
+    #[test]
     fn rotates_and_repeats_the_plan_in_each_file() {
         let dir = tempfile::tempdir().expect("tempdir");
         let log =
@@ -526,6 +603,7 @@ mod tests {
             .expect("dir")
             .filter_map(Result::ok)
             .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
             .collect();
         files.sort();
         assert!(files.len() >= 2, "{files:?}");

@@ -49,6 +49,7 @@ pub async fn run_until(
     };
     let logger = McapLogger::start(&cfg.log_dir, cfg.rotate_bytes, cfg.rotate_age, live.clone())?;
     tracing::info!(file = %logger.current_file(), dir = %cfg.log_dir.display(), "logging to MCAP");
+    clean_stale_runtime_dirs(&std::env::temp_dir());
     let runtime_dir = std::env::temp_dir().join(format!("hilare-{}", std::process::id()));
     std::fs::create_dir_all(&runtime_dir)
         .with_context(|| format!("cannot create {}", runtime_dir.display()))?;
@@ -107,6 +108,41 @@ pub async fn run_until(
     Ok(())
 }
 
+/// Removes the `hilare-PID` runtime directories that daemons killed outright left in `tmp`.
+///
+/// Only those whose process is gone: a live one (another daemon, or a pid
+/// reused since) is left alone.
+pub fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return;
+    };
+    for e in entries.filter_map(Result::ok) {
+        let name = e.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("hilare-"))
+            .and_then(|p| p.parse::<i32>().ok())
+            .filter(|&p| p > 0)
+        else {
+            continue;
+        };
+        let gone = matches!(
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None),
+            Err(nix::errno::Errno::ESRCH)
+        );
+        if gone && e.file_type().is_ok_and(|t| t.is_dir()) {
+            match std::fs::remove_dir_all(e.path()) {
+                Ok(()) => {
+                    tracing::info!(dir = %e.path().display(), "removed the runtime directory of a daemon that is gone")
+                }
+                Err(err) => {
+                    tracing::warn!(dir = %e.path().display(), "cannot remove a stale runtime directory: {err}")
+                }
+            }
+        }
+    }
+}
+
 async fn shutdown() {
     let term = async {
         match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
@@ -119,5 +155,24 @@ async fn shutdown() {
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn only_the_runtime_dirs_of_dead_daemons_are_removed() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dead = tmp.path().join("hilare-999999999");
+        let alive = tmp.path().join(format!("hilare-{}", std::process::id()));
+        let other = tmp.path().join("hilare-notes");
+        for d in [&dead, &alive, &other] {
+            std::fs::create_dir(d).expect("mkdir");
+            std::fs::write(d.join("sim-1"), "").expect("a pty link");
+        }
+        super::clean_stale_runtime_dirs(tmp.path());
+        assert!(!dead.exists(), "a killed daemon's directory is removed");
+        assert!(alive.exists(), "a running daemon's directory is kept");
+        assert!(other.exists(), "what is not ours is kept");
     }
 }
