@@ -405,12 +405,16 @@ function showRobot(r) {
   $("link").className = r.link_state === "up" ? "" : "bad";
   $("firmware").textContent = r.firmware ? `${r.firmware} (protocol ${r.protocol_version}, capacity ${r.plan_capacity})` : "–";
   const p = r.plan;
-  $("plan-state").textContent = p ? `${p.state}${p.error ? ` — ${p.error}` : ""} (${p.waypoints_acked}/${p.waypoints_total})` : "none";
+  // A failed upload leaves the robot's previous plan in place: say so beside it.
+  const lu = p && p.last_upload;
+  const lastFailed = lu && lu.state === "failed" && lu.plan_id !== p.plan_id ? `; the last upload (plan ${lu.plan_id}) failed — ${lu.error}` : "";
+  $("plan-state").textContent = p ? `${p.state}${p.error ? ` — ${p.error}` : ""} (${p.waypoints_acked}/${p.waypoints_total})${lastFailed}` : "none";
   if (p) {
     $("progress").max = Math.max(1, p.waypoints_total);
     $("progress").value = p.waypoints_acked;
     $("progress").hidden = p.state !== "uploading" && p.waypoints_acked === p.waypoints_total;
     if (p.state === "failed") showError(`upload failed: ${p.error}`);
+    else if (lastFailed) showError(`upload of plan ${lu.plan_id} failed: ${lu.error}; the robot kept plan ${p.plan_id}`);
   }
   if (r.link_state !== "up") showError(`robot ${r.id}: link ${r.link_state}${r.link_error ? ` — ${r.link_error}` : ""}`);
 }

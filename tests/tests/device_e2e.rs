@@ -425,3 +425,58 @@ async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
     assert!((0.5..30.0).contains(&d), "{runs}");
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_upload_says_so_beside_the_plan_the_robot_kept() {
+    let c = reqwest::Client::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    let url = format!("{base}/api/v1/robots/r/plan");
+    let r = c
+        .put(&url)
+        .json(&json!({"waypoints": [{"x_mm": 300, "y_mm": 200}, {"x_mm": 300, "y_mm": 260}]}))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let kept: Value = r.json().await.expect("json");
+    robot_until(&c, &base, "the first plan", |v| {
+        v["plan"]["state"] == "ready"
+    })
+    .await;
+    // A long plan, cut off mid-upload by the device going away.
+    let long: Vec<Value> = (0..4000)
+        .map(|i| json!({"x_mm": 200 + (i % 100) * 5, "y_mm": 200 + (i / 100) * 5}))
+        .collect();
+    let r = c
+        .put(&url)
+        .json(&json!({ "waypoints": long }))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let failed: Value = r.json().await.expect("json");
+    robot_until(&c, &base, "the upload under way", |v| {
+        v["plan"]["state"] == "uploading"
+    })
+    .await;
+    stop(emu, Signal::SIGKILL).await;
+    let v = robot_until(&c, &base, "the upload's failure", |v| {
+        v["plan"]["last_upload"]["state"] == "failed"
+    })
+    .await;
+    let plan = &v["plan"];
+    assert_eq!(plan["plan_id"], kept["plan_id"], "the robot's plan: {v}");
+    assert_eq!(plan["state"], "ready", "{v}");
+    assert_eq!(plan["last_upload"]["plan_id"], failed["plan_id"], "{v}");
+    assert!(
+        plan["last_upload"]["error"]
+            .as_str()
+            .is_some_and(|e| !e.is_empty()),
+        "and why: {v}"
+    );
+    stop(daemon, Signal::SIGINT).await;
+}

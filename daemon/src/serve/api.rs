@@ -561,6 +561,8 @@ async fn get_log(
         PlanRequest,
         PlanAccepted,
         PlanView,
+        super::fleet::UploadView,
+        super::fleet::UploadStateView,
         Done,
         PoseView,
         RunView,

@@ -142,6 +142,32 @@ pub struct PlanView {
     pub current_waypoint: Option<u16>,
     /// Why it failed.
     pub error: Option<String>,
+    /// The last upload this daemon made, whether or not it became this plan:
+    /// a failed one stays here, with why, until the next upload.
+    pub last_upload: Option<UploadView>,
+}
+
+/// Where the last upload to a robot got.
+#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum UploadStateView {
+    /// Under way.
+    Uploading,
+    /// Committed: it is the robot's plan.
+    Committed,
+    /// It failed; the robot kept the plan it held before.
+    Failed,
+}
+
+/// The last upload to a robot.
+#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
+pub struct UploadView {
+    /// Id of the plan uploaded.
+    pub plan_id: u32,
+    /// Where it got.
+    pub state: UploadStateView,
+    /// Why it failed.
+    pub error: Option<String>,
 }
 
 /// One executed plan and the paper's metrics for it (Table 3).
@@ -236,6 +262,7 @@ struct ActiveRun {
     v_r: f32,
 }
 
+#[derive(Clone)]
 struct PlanState {
     view: PlanView,
     waypoints: Arc<Vec<Waypoint>>,
@@ -258,6 +285,10 @@ pub struct RobotState {
     run_ended_by_link_loss: bool,
     /// Boot id of the robot's last hello: a new one means it restarted.
     boot_id: Option<u32>,
+    /// The last upload.
+    last_upload: Option<UploadView>,
+    /// The plan shown before the upload under way, shown again if it fails.
+    held_before_upload: Option<PlanState>,
 }
 
 /// A stream event with its place in the robot's stream, the SSE `id`.
@@ -383,6 +414,8 @@ impl Robot {
                 pose_set: false,
                 run_ended_by_link_loss: false,
                 boot_id: None,
+                last_upload: None,
+                held_before_upload: None,
             }),
             config,
             stream,
@@ -423,7 +456,10 @@ impl Robot {
         (missed, rx)
     }
 
-    fn publish(&self, event: StreamEvent) {
+    fn publish(&self, mut event: StreamEvent) {
+        if let StreamEvent::Plan(v) = &mut event {
+            v.last_upload = self.lock().last_upload.clone();
+        }
         let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
         let p = Published {
             id: h.next_id,
@@ -650,6 +686,7 @@ impl Robot {
                         waypoints_total: waypoints.len(),
                         current_waypoint: None,
                         error: None,
+                        last_upload: None,
                     };
                     let waypoints = Arc::new(waypoints);
                     self.lock().plan = Some(PlanState {
@@ -847,7 +884,7 @@ impl Robot {
             v_r_mm_s: s.params.v_r_mm_s,
             pose: s.telemetry.map(|t| t.pose.into()),
             telemetry: s.telemetry.as_ref().map(Into::into),
-            plan: s.plan.as_ref().map(|p| p.view.clone()),
+            plan: plan_view(&s),
         }
     }
 
@@ -858,7 +895,7 @@ impl Robot {
 
     /// The plan, if any.
     pub fn plan(&self) -> Option<PlanView> {
-        self.lock().plan.as_ref().map(|p| p.view.clone())
+        plan_view(&self.lock())
     }
 
     /// Runs, oldest first, the active one last.
@@ -919,6 +956,15 @@ impl Robot {
                     self.config.id
                 )));
             }
+            s.held_before_upload = s
+                .plan
+                .take()
+                .filter(|p| p.view.state != PlanStateView::Failed);
+            s.last_upload = Some(UploadView {
+                plan_id,
+                state: UploadStateView::Uploading,
+                error: None,
+            });
             s.plan = Some(PlanState {
                 view: PlanView {
                     plan_id,
@@ -927,6 +973,7 @@ impl Robot {
                     waypoints_total: waypoints.len(),
                     current_waypoint: None,
                     error: None,
+                    last_upload: None,
                 },
                 waypoints: waypoints.clone(),
             });
@@ -946,10 +993,22 @@ impl Robot {
         let fail = |me: &Arc<Self>, error: String| {
             let view = {
                 let mut s = me.lock();
+                s.last_upload = Some(UploadView {
+                    plan_id,
+                    state: UploadStateView::Failed,
+                    error: Some(error.clone()),
+                });
+                let held = s.held_before_upload.take();
                 match s.plan.as_mut() {
                     Some(p) if p.view.plan_id == plan_id => {
-                        p.view.state = PlanStateView::Failed;
-                        p.view.error = Some(error.clone());
+                        match held {
+                            // The robot still holds its previous plan: show it (runs are measured against it).
+                            Some(h) => *p = h,
+                            None => {
+                                p.view.state = PlanStateView::Failed;
+                                p.view.error = Some(error.clone());
+                            }
+                        }
                         Some(p.view.clone())
                     }
                     _ => None,
@@ -1016,6 +1075,12 @@ impl Robot {
                 }
                 let view = {
                     let mut s = self.lock();
+                    s.held_before_upload = None;
+                    s.last_upload = Some(UploadView {
+                        plan_id,
+                        state: UploadStateView::Committed,
+                        error: None,
+                    });
                     s.plan
                         .as_mut()
                         .filter(|p| p.view.plan_id == plan_id)
@@ -1053,6 +1118,14 @@ impl Robot {
             Err(e) => fail(&self, e.to_string()),
         }
     }
+}
+
+/// The plan as the API shows it, with the last upload beside it.
+fn plan_view(s: &RobotState) -> Option<PlanView> {
+    s.plan.as_ref().map(|p| PlanView {
+        last_upload: s.last_upload.clone(),
+        ..p.view.clone()
+    })
 }
 
 /// Ends the active run, if any, as `end`, and keeps its record: the one place a run ends.
