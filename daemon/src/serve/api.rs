@@ -35,6 +35,8 @@ pub struct AppState {
     pub token: Option<String>,
     /// Log items dropped because the disk could not keep up.
     pub log_dropped: Arc<std::sync::atomic::AtomicU64>,
+    /// Why the MCAP log is not being written, while it is not.
+    pub log_error: tokio::sync::watch::Receiver<Option<String>>,
     /// Turns true when the daemon stops, so open SSE streams end and the
     /// graceful shutdown does not wait on them forever.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
@@ -123,14 +125,24 @@ fn robot<'a>(s: &'a AppState, id: &str) -> Result<&'a Arc<Robot>, ApiError> {
 /// `GET /healthz` answer.
 #[derive(Serialize, ToSchema)]
 pub struct Health {
-    /// `ok`.
+    /// `ok`, or `degraded` while the MCAP log cannot be written.
     pub status: &'static str,
+    /// Why the MCAP log is not being written (e.g. the disk is full), while it is not.
+    pub log_error: Option<String>,
 }
 
-/// Liveness.
+/// Liveness, and whether the log is being written.
 #[utoipa::path(get, path = "/healthz", responses((status = 200, body = Health)))]
-async fn healthz() -> Json<Health> {
-    Json(Health { status: "ok" })
+async fn healthz(State(s): State<Arc<AppState>>) -> Json<Health> {
+    let log_error = s.log_error.borrow().clone();
+    Json(Health {
+        status: if log_error.is_some() {
+            "degraded"
+        } else {
+            "ok"
+        },
+        log_error,
+    })
 }
 
 /// Every robot.

@@ -225,6 +225,8 @@ pub struct RobotView {
     pub telemetry: Option<TelemetryView>,
     /// The plan.
     pub plan: Option<PlanView>,
+    /// Why the daemon's MCAP log is not being written, while it is not (this robot's telemetry is then lost).
+    pub log_error: Option<String>,
 }
 
 /// Something sent on a robot's SSE stream.
@@ -885,7 +887,13 @@ impl Robot {
             pose: s.telemetry.map(|t| t.pose.into()),
             telemetry: s.telemetry.as_ref().map(Into::into),
             plan: plan_view(&s),
+            log_error: self.log.error(),
         }
+    }
+
+    /// Puts a daemon event (not the robot's) on this robot's event stream and log.
+    pub fn daemon_event(&self, level: Level, message: String) {
+        self.event_line(level, message);
     }
 
     /// The controller parameters in force: configured, or as the last upload set them.

@@ -9,8 +9,9 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -96,10 +97,40 @@ pub struct McapLogger {
     thread: Option<JoinHandle<anyhow::Result<()>>>,
     current: Arc<Mutex<String>>,
     dropped: Arc<AtomicU64>,
+    error: tokio::sync::watch::Receiver<Option<String>>,
     dir: PathBuf,
 }
 
 const QUEUE: usize = 16_384;
+
+/// The file under the MCAP writer; tests make its writes fail as a full disk does.
+struct LogFile {
+    file: File,
+    fault: Option<Arc<AtomicBool>>,
+}
+
+impl Write for LogFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self
+            .fault
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::Relaxed))
+        {
+            return Err(std::io::Error::from_raw_os_error(nix::libc::ENOSPC));
+        }
+        self.file.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl Seek for LogFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        self.file.seek(pos)
+    }
+}
 
 impl McapLogger {
     /// Starts logging into a new file in `dir`.
@@ -109,13 +140,24 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
     ) -> anyhow::Result<Self> {
+        Self::start_inner(dir, rotate_bytes, rotate_age, live, None)
+    }
+
+    fn start_inner(
+        dir: &Path,
+        rotate_bytes: u64,
+        rotate_age: Duration,
+        live: Option<Arc<super::live::LiveView>>,
+        fault: Option<Arc<AtomicBool>>,
+    ) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| {
             anyhow::anyhow!("cannot create the log directory {}: {e}", dir.display())
         })?;
         let lock = lock_dir(dir)?;
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
-        let mut state = Files::new(dir.to_path_buf(), current.clone(), live)?;
+        let (error_tx, error) = tokio::sync::watch::channel(None);
+        let mut state = Files::new(dir.to_path_buf(), current.clone(), live, fault)?;
         let thread = std::thread::Builder::new()
             .name("hilare-mcap".into())
             .spawn(move || -> anyhow::Result<()> {
@@ -123,16 +165,35 @@ impl McapLogger {
                 loop {
                     let wait = Duration::from_secs(1).saturating_sub(last_flush.elapsed());
                     match rx.recv_timeout(wait) {
-                        Ok(Msg::Item(item)) => state.write(&item)?,
+                        Ok(Msg::Item(item)) => {
+                            if state.writer.is_some() {
+                                if let Err(e) = state.write(&item) {
+                                    state.fail(&e, &error_tx);
+                                }
+                            } else {
+                                // Lost while the disk refuses; a plan is kept for the next file.
+                                state.remember(&item);
+                            }
+                        }
                         Ok(Msg::Finish) => break,
                         Err(RecvTimeoutError::Timeout) => {}
                         Err(RecvTimeoutError::Disconnected) => break,
                     }
                     if last_flush.elapsed() >= Duration::from_secs(1) {
-                        state.flush()?;
                         last_flush = Instant::now();
-                        if state.bytes() >= rotate_bytes || state.age() >= rotate_age {
-                            state.rotate()?;
+                        if state.writer.is_some() {
+                            let r = state.flush().and_then(|()| {
+                                if state.bytes() >= rotate_bytes || state.age() >= rotate_age {
+                                    state.rotate()
+                                } else {
+                                    Ok(())
+                                }
+                            });
+                            if let Err(e) = r {
+                                state.fail(&e, &error_tx);
+                            }
+                        } else {
+                            state.retry(&error_tx);
                         }
                     }
                 }
@@ -144,8 +205,14 @@ impl McapLogger {
             thread: Some(thread),
             current,
             dropped: Arc::new(AtomicU64::new(0)),
+            error,
             dir: dir.to_path_buf(),
         })
+    }
+
+    /// Why the log is not being written, while it is not; `None` when all is well.
+    pub fn error_watch(&self) -> tokio::sync::watch::Receiver<Option<String>> {
+        self.error.clone()
     }
 
     /// Queues an item; if the disk cannot keep up it is dropped and counted.
@@ -162,6 +229,7 @@ impl McapLogger {
         LogSender {
             tx: self.tx.clone(),
             dropped: self.dropped.clone(),
+            error: self.error.clone(),
         }
     }
 
@@ -210,9 +278,15 @@ impl McapLogger {
 pub struct LogSender {
     tx: Option<SyncSender<Msg>>,
     dropped: Arc<AtomicU64>,
+    error: tokio::sync::watch::Receiver<Option<String>>,
 }
 
 impl LogSender {
+    /// Why the log is not being written, while it is not.
+    pub fn error(&self) -> Option<String> {
+        self.error.borrow().clone()
+    }
+
     /// Queues an item; dropped and counted if the queue is full.
     pub fn log(&self, item: LogItem) {
         if let Some(tx) = &self.tx {
@@ -226,7 +300,11 @@ impl LogSender {
 struct Files {
     dir: PathBuf,
     current: Arc<Mutex<String>>,
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    /// `None` while writes fail: the thread carries on and retries with a new file.
+    writer: Option<mcap::Writer<BufWriter<LogFile>>>,
+    fault: Option<Arc<AtomicBool>>,
+    /// Items lost since writes began to fail.
+    lost: u64,
     path: PathBuf,
     opened: Instant,
     schemas: HashMap<&'static str, u16>,
@@ -281,11 +359,14 @@ impl Files {
         dir: PathBuf,
         current: Arc<Mutex<String>>,
         live: Option<Arc<super::live::LiveView>>,
+        fault: Option<Arc<AtomicBool>>,
     ) -> anyhow::Result<Self> {
         let mut f = Self {
             dir,
             current,
             writer: None,
+            fault,
+            lost: 0,
             path: PathBuf::new(),
             opened: Instant::now(),
             schemas: HashMap::new(),
@@ -326,7 +407,10 @@ impl Files {
             .library(concat!("hilare ", env!("CARGO_PKG_VERSION")))
             // Chunks close on the 1 s timer, not by size.
             .chunk_size(Some(64 * 1024 * 1024))
-            .create(BufWriter::new(file))?;
+            .create(BufWriter::new(LogFile {
+                file,
+                fault: self.fault.clone(),
+            }))?;
         self.writer = Some(writer);
         self.path = path;
         self.opened = Instant::now();
@@ -340,6 +424,50 @@ impl Files {
             self.write(&p)?;
         }
         Ok(())
+    }
+
+    /// Writes failed: say so at once (log, robots' views, `/healthz`), drop the
+    /// file (what reached the disk stays recoverable) and carry on without one.
+    fn fail(&mut self, e: &anyhow::Error, error: &tokio::sync::watch::Sender<Option<String>>) {
+        // Dropping it tries to finish it, which may fail too: nothing more to do then.
+        self.writer = None;
+        self.lost = 1;
+        let msg = format!(
+            "cannot write the MCAP log {}: {e:#}; log items are lost until writes succeed again (retrying every second with a new file)",
+            self.path.display()
+        );
+        tracing::error!("{msg}");
+        error.send_replace(Some(msg));
+    }
+
+    /// Keeps what a new file needs from an item that cannot be written now.
+    fn remember(&mut self, item: &LogItem) {
+        self.lost += 1;
+        if let LogItem::Plan { robot, .. } = item {
+            self.plans.insert(robot.clone(), item.clone());
+        }
+    }
+
+    /// Tries a new file; keeps it only if its first bytes reach the disk.
+    fn retry(&mut self, error: &tokio::sync::watch::Sender<Option<String>>) {
+        if let Err(e) = self.open() {
+            self.writer = None;
+            tracing::debug!("the MCAP log still cannot be written: {e:#}");
+            return;
+        }
+        match self.flush() {
+            Ok(()) => {
+                tracing::info!(file = %self.path.display(), lost = self.lost, "the MCAP log is written again");
+                self.lost = 0;
+                error.send_replace(None);
+            }
+            Err(e) => {
+                tracing::debug!("the MCAP log still cannot be written: {e:#}");
+                self.writer = None;
+                // The file just made, not one with data: no file per second of outage.
+                let _ = std::fs::remove_file(&self.path);
+            }
+        }
     }
 
     fn bytes(&self) -> u64 {
@@ -546,6 +674,64 @@ pub fn schema_json(name: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_full_disk_is_reported_at_once_and_logging_resumes_when_writes_succeed() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let full = Arc::new(AtomicBool::new(false));
+        let log = McapLogger::start_inner(
+            dir.path(),
+            u64::MAX,
+            Duration::from_secs(3600),
+            None,
+            Some(full.clone()),
+        )
+        .expect("starts");
+        let errors = log.error_watch();
+        let sender = log.sender();
+        let sample = |k: u32| LogItem::Telemetry {
+            robot: "r".into(),
+            log_ns: now_ns(),
+            telemetry: Telemetry {
+                time_ms: k,
+                ..Telemetry::default()
+            },
+            v_r_mm_s: 40.0,
+        };
+        let until = |what: &str, done: &dyn Fn() -> bool| {
+            let t0 = Instant::now();
+            let mut k = 0;
+            while !done() {
+                assert!(t0.elapsed() < Duration::from_secs(20), "timed out: {what}");
+                log.log(sample(k));
+                k += 1;
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        };
+        until("a first file", &|| log.current_file().ends_with(".mcap"));
+        let first = log.current_file();
+        full.store(true, Ordering::Relaxed);
+        until("the error", &|| errors.borrow().is_some());
+        let e = errors.borrow().clone().unwrap_or_default();
+        assert!(e.contains("No space left on device"), "{e}");
+        assert_eq!(sender.error(), Some(e), "the robots' views see it");
+        full.store(false, Ordering::Relaxed);
+        until("recovery", &|| errors.borrow().is_none());
+        let second = log.current_file();
+        assert_ne!(second, first, "a new file after the outage");
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(300) {
+            log.log(sample(7));
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        log.finish().expect("finishes");
+        let bytes = std::fs::read(dir.path().join(&second)).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("valid")
+            .expect("summary written");
+        let samples: u64 = summary.stats.map(|s| s.message_count).unwrap_or_default();
+        assert!(samples > 0, "written after recovery");
+    }
 
     #[test]
     fn a_restart_never_overwrites_and_a_second_daemon_is_refused() {

@@ -69,7 +69,27 @@ pub async fn run_until(
         log_dir: cfg.log_dir.clone(),
         token: cfg.token.clone(),
         log_dropped: logger.dropped_handle(),
+        log_error: logger.error_watch(),
         shutdown,
+    });
+    // A log that stops (or starts again) being written is news on every robot's stream.
+    let mut log_error = logger.error_watch();
+    let weak = Arc::downgrade(&state);
+    tokio::spawn(async move {
+        while log_error.changed().await.is_ok() {
+            let now = log_error.borrow_and_update().clone();
+            let Some(state) = weak.upgrade() else { break };
+            let (level, message) = match now {
+                Some(e) => (mcap_log::Level::Error, e),
+                None => (
+                    mcap_log::Level::Info,
+                    "the MCAP log is written again, in a new file".to_string(),
+                ),
+            };
+            for r in state.fleet.robots.values() {
+                r.daemon_event(level, message.clone());
+            }
+        }
     });
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
