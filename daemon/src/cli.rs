@@ -31,9 +31,18 @@ pub enum Command {
     Plan(PlanCmd),
     /// The paper's metrics and SVG figures for every run in an MCAP log.
     Report(ReportCmd),
+    /// Finish an MCAP log left unfinished by a daemon killed outright (summary and index).
+    Recover(RecoverCmd),
     /// Measure performance.
     #[command(subcommand)]
     Bench(BenchCmd),
+}
+
+/// `hilare recover`.
+#[derive(Debug, clap::Args)]
+pub struct RecoverCmd {
+    /// The MCAP file, rewritten in place.
+    pub file: PathBuf,
 }
 
 /// `hilare emulate`.

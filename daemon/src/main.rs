@@ -77,6 +77,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Upload(cmd) => runtime()?.block_on(upload(cmd))?,
         Command::Tune(cmd) => tune(cmd)?,
+        Command::Recover(cmd) => println!(
+            "{}: {}",
+            cmd.file.display(),
+            hilare_daemon::serve::mcap_log::recover(&cmd.file)?
+        ),
         Command::Report(cmd) => {
             let bytes = std::fs::read(&cmd.file)
                 .with_context(|| format!("cannot read {}", cmd.file.display()))?;

@@ -760,6 +760,34 @@ async fn sigkill_loses_about_a_second_of_log() {
         span > uptime - 2.5,
         "recovered {span:.1} s of {uptime:.1} s"
     );
+    // `hilare recover` finishes it: an indexed reader (as Foxglove's) opens it, nothing lost.
+    let out = std::process::Command::new(hilare_bin())
+        .arg("recover")
+        .arg(file.path())
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("messages kept"));
+    let bytes = std::fs::read(file.path()).expect("read");
+    let summary = mcap::Summary::read(&bytes)
+        .expect("valid")
+        .expect("summary written");
+    let odom_channel = summary
+        .channels
+        .values()
+        .find(|c| c.topic == "/sim-1/odom")
+        .expect("odom")
+        .id;
+    let kept = summary
+        .stats
+        .as_ref()
+        .and_then(|s| s.channel_message_counts.get(&odom_channel).copied())
+        .unwrap_or(0);
+    assert_eq!(kept, odom.len() as u64, "every message read before is kept");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -154,6 +154,8 @@ impl McapLogger {
             anyhow::anyhow!("cannot create the log directory {}: {e}", dir.display())
         })?;
         let lock = lock_dir(dir)?;
+        // Under the lock: no other daemon is writing any of these.
+        recover_dir(dir);
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
         let (error_tx, error) = tokio::sync::watch::channel(None);
@@ -314,6 +316,147 @@ struct Files {
     plans: BTreeMap<String, LogItem>,
     index: u32,
     live: Option<Arc<super::live::LiveView>>,
+}
+
+/// The magic an MCAP file starts and, once finished, ends with.
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// Whether an MCAP file was finished: it ends with its magic, after its summary and footer.
+pub fn is_finished(path: &Path) -> std::io::Result<bool> {
+    let mut f = File::open(path)?;
+    let len = f.metadata()?.len();
+    if len < MAGIC.len() as u64 * 2 {
+        return Ok(false);
+    }
+    f.seek(SeekFrom::End(-(MAGIC.len() as i64)))?;
+    let mut tail = [0u8; 8];
+    std::io::Read::read_exact(&mut f, &mut tail)?;
+    Ok(tail == MAGIC)
+}
+
+/// What [`recover`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Recovered {
+    /// Messages kept.
+    pub messages: u64,
+    /// The file was already finished and was left as it was.
+    pub already_finished: bool,
+}
+
+impl std::fmt::Display for Recovered {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.already_finished {
+            f.write_str("the file is already finished; left as it was")
+        } else {
+            write!(
+                f,
+                "finished: {} messages kept, with summary and index",
+                self.messages
+            )
+        }
+    }
+}
+
+/// Finishes an MCAP file left unfinished by a daemon killed outright: every
+/// message up to the first damaged record (the chunk being written) is kept,
+/// and the file is rewritten with its summary and index, then put in place.
+pub fn recover(path: &Path) -> anyhow::Result<Recovered> {
+    if is_finished(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))? {
+        return Ok(Recovered {
+            messages: 0,
+            already_finished: true,
+        });
+    }
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    if !bytes.starts_with(MAGIC) {
+        anyhow::bail!("{} is not an MCAP file", path.display());
+    }
+    let tmp = path.with_extension("mcap.recovering");
+    let out =
+        File::create(&tmp).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", tmp.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("")
+        .library(concat!(
+            "hilare ",
+            env!("CARGO_PKG_VERSION"),
+            " (recovered)"
+        ))
+        .create(BufWriter::new(out))?;
+    let mut schemas: HashMap<u16, u16> = HashMap::new();
+    let mut channels: HashMap<u16, u16> = HashMap::new();
+    let mut messages = 0u64;
+    for m in mcap::MessageStream::new(&bytes)? {
+        // The chunk being written when the daemon died ends the readable part.
+        let Ok(m) = m else { break };
+        let channel_id = match channels.get(&m.channel.id) {
+            Some(&id) => id,
+            None => {
+                let schema_id = match &m.channel.schema {
+                    Some(sc) => match schemas.get(&sc.id) {
+                        Some(&id) => id,
+                        None => {
+                            let id = w.add_schema(&sc.name, &sc.encoding, &sc.data)?;
+                            schemas.insert(sc.id, id);
+                            id
+                        }
+                    },
+                    None => 0,
+                };
+                let id = w.add_channel(
+                    schema_id,
+                    &m.channel.topic,
+                    &m.channel.message_encoding,
+                    &m.channel.metadata,
+                )?;
+                channels.insert(m.channel.id, id);
+                id
+            }
+        };
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            },
+            &m.data,
+        )?;
+        messages += 1;
+    }
+    w.finish()?;
+    let mut out = w.into_inner();
+    out.flush()?;
+    out.get_ref().sync_all()?;
+    drop(out);
+    std::fs::rename(&tmp, path)
+        .map_err(|e| anyhow::anyhow!("cannot replace {}: {e}", path.display()))?;
+    Ok(Recovered {
+        messages,
+        already_finished: false,
+    })
+}
+
+/// Finishes every unfinished MCAP file in `dir`; a file it cannot finish is left as it is.
+fn recover_dir(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.filter_map(Result::ok) {
+        let path = e.path();
+        if path.extension().is_none_or(|x| x != "mcap") || is_finished(&path).unwrap_or(true) {
+            continue;
+        }
+        match recover(&path) {
+            Ok(r) => {
+                tracing::warn!(file = %path.display(), "a log left unfinished by a daemon that was killed: {r}")
+            }
+            Err(err) => {
+                tracing::warn!(file = %path.display(), "cannot finish a log left unfinished: {err:#}")
+            }
+        }
+    }
 }
 
 /// Name of the lock file in a log directory.
@@ -731,6 +874,66 @@ mod tests {
             .expect("summary written");
         let samples: u64 = summary.stats.map(|s| s.message_count).unwrap_or_default();
         assert!(samples > 0, "written after recovery");
+    }
+
+    /// A log as a daemon killed outright leaves it: complete chunks, then half of one.
+    fn killed_log(dir: &Path) -> PathBuf {
+        let log =
+            McapLogger::start(dir, u64::MAX, Duration::from_secs(3600), None).expect("starts");
+        let live = dir.join(log.current_file());
+        let t0 = Instant::now();
+        // Past the first 1 s flush, so at least one chunk is on disk.
+        while t0.elapsed() < Duration::from_millis(1_500) {
+            log.log(LogItem::Telemetry {
+                robot: "r".into(),
+                log_ns: now_ns(),
+                telemetry: Telemetry::default(),
+                v_r_mm_s: 40.0,
+            });
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let killed = dir.join("killed.mcap");
+        let mut bytes = std::fs::read(&live).expect("read");
+        // A chunk record (opcode 6) announcing 4096 bytes, of which 10 made it.
+        bytes.push(0x06);
+        bytes.extend_from_slice(&4096u64.to_le_bytes());
+        bytes.extend_from_slice(&[0u8; 10]);
+        std::fs::write(&killed, bytes).expect("write");
+        log.finish().expect("finishes");
+        killed
+    }
+
+    #[test]
+    fn a_killed_daemons_file_is_finished_by_recover_and_at_start() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let killed = killed_log(dir.path());
+        let bytes = std::fs::read(&killed).expect("read");
+        assert!(
+            !matches!(mcap::Summary::read(&bytes), Ok(Some(_))),
+            "an indexed reader opens nothing"
+        );
+        let r = recover(&killed).expect("recovers");
+        assert!(r.messages > 0 && !r.already_finished, "{r:?}");
+        let bytes = std::fs::read(&killed).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("valid")
+            .expect("summary written");
+        assert!(!summary.chunk_indexes.is_empty(), "indexed");
+        assert_eq!(
+            summary.stats.map(|s| s.message_count),
+            Some(r.messages),
+            "every message of the complete chunks"
+        );
+        assert!(recover(&killed).expect("again").already_finished);
+        // At start, under the directory's lock, the daemon does the same.
+        let other = tempfile::tempdir().expect("tempdir");
+        let killed = killed_log(other.path());
+        assert!(!is_finished(&killed).expect("readable"));
+        McapLogger::start(other.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("starts")
+            .finish()
+            .expect("finishes");
+        assert!(is_finished(&killed).expect("readable"), "finished at start");
     }
 
     #[test]
