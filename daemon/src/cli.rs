@@ -208,9 +208,9 @@ pub struct ServeCmd {
     /// Directory for MCAP files.
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
-    /// A robot on a serial device, e.g. epuck-4711=/dev/rfcomm0@115200 (repeatable).
-    #[arg(long = "robot", value_name = "ID=DEVICE[@BAUD]", value_parser = crate::serve::config::parse_robot_flag)]
-    pub robots: Vec<(String, String, Option<u32>)>,
+    /// A robot on a serial device, e.g. epuck-4711=/dev/rfcomm0@115200, `:asercom` for a stock one (repeatable).
+    #[arg(long = "robot", value_name = "ID=DEVICE[@BAUD][:asercom]", value_parser = crate::serve::config::parse_robot_flag)]
+    pub robots: Vec<crate::serve::config::RobotFlag>,
     /// Emulated robots to start, named sim-1, sim-2, … (default 1 when no robot is configured).
     #[arg(long, value_name = "N")]
     pub emulated: Option<u32>,

@@ -15,7 +15,7 @@ use tokio_serial::{SerialPortBuilderExt, SerialStream};
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     /// The device could not be opened.
-    #[error("cannot open {device} (is the robot paired and bound, and may this user open the device? see docs/robots.md)")]
+    #[error("cannot open {device}: {source} (is the robot paired and bound, and may this user open the device? see docs/robots.md)")]
     Open {
         /// Device path.
         device: String,

@@ -107,3 +107,62 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     assert!(stop(daemon, Signal::SIGINT).await.success());
     drop(emu);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let _emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let c = reqwest::Client::new();
+    let logs = dir.path().join("logs").display().to_string();
+    let robot_until = |base: String, pred: fn(&Value) -> bool| {
+        let c = c.clone();
+        async move {
+            let t0 = Instant::now();
+            loop {
+                let v: Value = c
+                    .get(format!("{base}/api/v1/robots/stock"))
+                    .send()
+                    .await
+                    .expect("get")
+                    .json()
+                    .await
+                    .expect("json");
+                if pred(&v) {
+                    return v;
+                }
+                assert!(t0.elapsed() < Duration::from_secs(30), "timed out: {v}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    };
+    // hilare's protocol to a stock robot: the unanswered hello is explained.
+    let flag = format!("stock={}", dev.display());
+    let (daemon, base) = serve(&[
+        "--robot".into(),
+        flag.clone(),
+        "--log-dir".into(),
+        logs.clone(),
+    ])
+    .await;
+    let v = robot_until(base, |v| {
+        v["link_error"]
+            .as_str()
+            .is_some_and(|e| e.contains("no answer to hello"))
+    })
+    .await;
+    assert_eq!(v["link_state"], "connecting", "{v}");
+    let e = v["link_error"].as_str().unwrap_or_default();
+    assert!(e.contains(&format!("{flag}:asercom")), "{e}");
+    stop(daemon, Signal::SIGINT).await;
+    // As told: the stock protocol from the command line.
+    let (daemon, base) = serve(&[
+        "--robot".into(),
+        format!("{flag}:asercom"),
+        "--log-dir".into(),
+        logs,
+    ])
+    .await;
+    robot_until(base, |v| v["link_state"] == "up").await;
+    stop(daemon, Signal::SIGINT).await;
+}

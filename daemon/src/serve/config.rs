@@ -197,8 +197,8 @@ pub struct ServeFlags {
     pub listen: Option<SocketAddr>,
     /// `--log-dir`.
     pub log_dir: Option<PathBuf>,
-    /// `--robot ID=DEVICE[@BAUD]`.
-    pub robots: Vec<(String, String, Option<u32>)>,
+    /// `--robot ID=DEVICE[@BAUD][:asercom]`.
+    pub robots: Vec<RobotFlag>,
     /// `--emulated N`.
     pub emulated: Option<u32>,
     /// `--token-file`.
@@ -211,11 +211,30 @@ pub struct ServeFlags {
     pub no_foxglove: bool,
 }
 
-/// Parses `ID=DEVICE[@BAUD]`.
-pub fn parse_robot_flag(s: &str) -> Result<(String, String, Option<u32>), String> {
+/// A `--robot` flag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RobotFlag {
+    /// Robot id.
+    pub id: String,
+    /// Serial device.
+    pub device: String,
+    /// Serial speed, if given.
+    pub baud: Option<u32>,
+    /// Firmware, if given (`:asercom` for a stock robot).
+    pub protocol: Option<crate::emulate::RobotProtocol>,
+}
+
+/// Parses `ID=DEVICE[@BAUD][:asercom|:hilare]`.
+pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
     let (id, rest) = s
         .split_once('=')
-        .ok_or_else(|| format!("expected ID=DEVICE[@BAUD], got {s:?}"))?;
+        .ok_or_else(|| format!("expected ID=DEVICE[@BAUD][:asercom], got {s:?}"))?;
+    // Only a known firmware name after the last ':' is one; a device path may hold ':' (COM ports do not, URLs might).
+    let (rest, protocol) = match rest.rsplit_once(':') {
+        Some((r, "asercom")) => (r, Some(crate::emulate::RobotProtocol::Asercom)),
+        Some((r, "hilare")) => (r, Some(crate::emulate::RobotProtocol::Hilare)),
+        _ => (rest, None),
+    };
     let (device, baud) = match rest.rsplit_once('@') {
         Some((d, b)) => (
             d,
@@ -230,7 +249,12 @@ pub fn parse_robot_flag(s: &str) -> Result<(String, String, Option<u32>), String
     if device.is_empty() {
         return Err(format!("no device given for robot {id}"));
     }
-    Ok((id.to_string(), device.to_string(), baud))
+    Ok(RobotFlag {
+        id: id.to_string(),
+        device: device.to_string(),
+        baud,
+        protocol,
+    })
 }
 
 /// Robot ids appear in URLs and MCAP topics: letters, digits, `-` and `_`, at most 32.
@@ -332,19 +356,24 @@ impl ServeConfig {
                 on_shutdown: r.on_shutdown,
             });
         }
-        for (id, device, baud) in &flags.robots {
+        for f in &flags.robots {
             let kind = RobotKind::Serial {
-                device: device.clone(),
-                baud: baud.unwrap_or(115_200),
+                device: f.device.clone(),
+                baud: f.baud.unwrap_or(115_200),
             };
-            match robots.iter_mut().find(|r| &r.id == id) {
-                Some(r) => r.kind = kind,
+            match robots.iter_mut().find(|r| r.id == f.id) {
+                Some(r) => {
+                    r.kind = kind;
+                    if let Some(p) = f.protocol {
+                        r.protocol = p;
+                    }
+                }
                 None => robots.push(RobotConfig {
-                    id: id.clone(),
+                    id: f.id.clone(),
                     kind,
                     start: None,
                     params: ControllerParams::PAPER,
-                    protocol: crate::emulate::RobotProtocol::Hilare,
+                    protocol: f.protocol.unwrap_or_default(),
                     geometry: None,
                     on_link_loss: LinkLossPolicy::Stop,
                     on_shutdown: ShutdownPolicy::Stop,
@@ -560,6 +589,23 @@ params = { k1 = 0.5 }
         .expect_err("bad");
         assert!(e.to_string().contains("not a valid hilare config"), "{e}");
         assert!(parse_robot_flag("bad id=/dev/x").is_err());
+        let f = parse_robot_flag("s=/dev/rfcomm1@57600:asercom").expect("stock");
+        assert_eq!(
+            (f.device.as_str(), f.baud, f.protocol),
+            (
+                "/dev/rfcomm1",
+                Some(57_600),
+                Some(crate::emulate::RobotProtocol::Asercom)
+            )
+        );
+        let f = parse_robot_flag("s=/dev/rfcomm1:asercom").expect("stock, default baud");
+        assert_eq!((f.device.as_str(), f.baud), ("/dev/rfcomm1", None));
+        let c = ServeConfig::resolve(&ServeFlags {
+            robots: vec![f],
+            ..ServeFlags::default()
+        })
+        .expect("valid");
+        assert_eq!(c.robots[0].protocol, crate::emulate::RobotProtocol::Asercom);
         assert!(parse_robot_flag("x=/dev/y@fast").is_err());
     }
 }

@@ -432,7 +432,37 @@ impl Robot {
         });
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
+        if robot.config.protocol == crate::emulate::RobotProtocol::Hilare {
+            tokio::spawn(watch_hello(Arc::downgrade(&robot)));
+        }
         Ok(robot)
+    }
+
+    /// The link has stayed `connecting` (device open, hello unanswered) for `waited`: say why it may be.
+    fn hello_unanswered(&self, waited: Duration) {
+        let device = match &self.config.kind {
+            RobotKind::Serial { device, .. } => device.as_str(),
+            RobotKind::Emulated => "the emulated robot",
+        };
+        let message = {
+            let mut s = self.lock();
+            let m = if s.info.is_none() {
+                format!(
+                    "no answer to hello from {device} for {} s — is it a stock robot? try --robot {}={device}:asercom (or protocol = \"asercom\" in the config)",
+                    waited.as_secs(),
+                    self.config.id
+                )
+            } else {
+                format!(
+                    "no answer to hello from {device} for {} s — is the robot on and in range?",
+                    waited.as_secs()
+                )
+            };
+            s.link_error = Some(m.clone());
+            m
+        };
+        tracing::warn!(robot = %self.config.id, "{message}");
+        self.event_line(Level::Warning, message);
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, RobotState> {
@@ -1124,6 +1154,31 @@ impl Robot {
                 }
             }
             Err(e) => fail(&self, e.to_string()),
+        }
+    }
+}
+
+/// How long a hello may go unanswered before the daemon says so.
+pub const HELLO_PATIENCE: Duration = Duration::from_secs(5);
+
+/// Says once per spell when a robot's link stays `connecting` for [`HELLO_PATIENCE`].
+async fn watch_hello(robot: std::sync::Weak<Robot>) {
+    let mut since: Option<tokio::time::Instant> = None;
+    let mut told = false;
+    loop {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let Some(r) = robot.upgrade() else { return };
+        let connecting = r.lock().link_state == LinkStateView::Connecting;
+        if !connecting {
+            (since, told) = (None, false);
+            continue;
+        }
+        let waited = since
+            .get_or_insert_with(tokio::time::Instant::now)
+            .elapsed();
+        if !told && waited >= HELLO_PATIENCE {
+            told = true;
+            r.hello_unanswered(waited);
         }
     }
 }
