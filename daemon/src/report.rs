@@ -1,8 +1,10 @@
 //! `hilare report`: the paper's metrics and figures (10–12) for every run in an MCAP log.
 //!
 //! Runs are found in `/ROBOT/telemetry` (from the first `running` sample to
-//! the first sample that is neither running nor paused); the plan is the last
-//! `/ROBOT/plan` message before the run starts. Metrics are computed as the
+//! the first sample that is neither running nor paused); the plan is the one
+//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan` messages
+//! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
+//! message before the run starts. Metrics are computed as the
 //! daemon computes them live, over telemetry samples.
 
 use std::collections::BTreeSet;
@@ -90,6 +92,19 @@ fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>) {
 /// before it was recorded) against the paper's 40 mm/s.
 pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<Vec<ReportRun>> {
     let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
+    // Every plan by id first: a run's first sample may come before its plan's message.
+    let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
+    for m in mcap::MessageStream::new(bytes)? {
+        let Ok(m) = m else { break };
+        if m.channel.topic != plan_topic {
+            continue;
+        }
+        if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
+            if let Some(id) = v["plan_id"].as_u64() {
+                by_id.insert(id, plan_waypoints(&v));
+            }
+        }
+    }
     let mut plan: Vec<Waypoint> = Vec::new();
     let mut open: Option<Open> = None;
     let mut out = Vec::new();
@@ -104,18 +119,7 @@ pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<
             continue;
         };
         if topic == plan_topic {
-            plan = v["poses"]
-                .as_array()
-                .map(|ps| {
-                    ps.iter()
-                        .filter_map(|p| {
-                            let x = p["position"]["x"].as_f64()? * 1000.0;
-                            let y = p["position"]["y"].as_f64()? * 1000.0;
-                            Some(Waypoint::new(x as f32, y as f32))
-                        })
-                        .collect()
-                })
-                .unwrap_or_default();
+            plan = plan_waypoints(&v);
             continue;
         }
         let state = v["state"].as_str().unwrap_or("");
@@ -130,7 +134,13 @@ pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<
         let v_r = v_r_mm_s
             .or_else(|| v["v_r_mm_s"].as_f64())
             .unwrap_or(PAPER_V_R_MM_S);
-        if state == "running" && open.is_none() && !plan.is_empty() {
+        // The run's own plan when the log says which (logs from before it: the last plan message).
+        let run_plan = v["plan_id"]
+            .as_u64()
+            .and_then(|id| by_id.get(&id))
+            .unwrap_or(&plan);
+        if state == "running" && open.is_none() && !run_plan.is_empty() {
+            let plan = run_plan.clone();
             count += 1;
             open = Some(Open {
                 run: ReportRun {
@@ -177,6 +187,21 @@ pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<
         finish(o, "unfinished", &mut out);
     }
     Ok(out)
+}
+
+fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
+    v["poses"]
+        .as_array()
+        .map(|ps| {
+            ps.iter()
+                .filter_map(|p| {
+                    let x = p["position"]["x"].as_f64()? * 1000.0;
+                    let y = p["position"]["y"].as_f64()? * 1000.0;
+                    Some(Waypoint::new(x as f32, y as f32))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).
@@ -283,11 +308,56 @@ mod tests {
                     ..Telemetry::default()
                 },
                 v_r_mm_s,
+                plan_id: Some(1),
             });
         }
         let file = dir.path().join(log.current_file());
         log.finish().expect("finishes");
         std::fs::read(file).expect("log file")
+    }
+
+    #[test]
+    fn a_run_is_matched_to_its_own_plan_even_when_its_message_comes_late() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
+            .expect("starts");
+        let plan = |log_ns, plan_id, n: usize| LogItem::Plan {
+            robot: "r".into(),
+            log_ns,
+            plan_id,
+            waypoints: Arc::new(
+                (0..n)
+                    .map(|i| Waypoint::new(i as f32 * 10.0, 0.0))
+                    .collect(),
+            ),
+        };
+        let sample = |k: u64, state| LogItem::Telemetry {
+            robot: "r".into(),
+            log_ns: 1_000 + k * 20_000_000,
+            telemetry: Telemetry {
+                time_ms: k as u32 * 20,
+                state,
+                ..Telemetry::default()
+            },
+            v_r_mm_s: 40.0,
+            plan_id: Some(22),
+        };
+        log.log(plan(1, 11, 2));
+        // Plan 22 started at once: its first sample 40 ms before its plan message.
+        log.log(sample(0, RunState::Running));
+        log.log(sample(1, RunState::Running));
+        log.log(plan(1_000 + 40_000_000, 22, 5));
+        log.log(sample(2, RunState::Running));
+        log.log(sample(3, RunState::Completed));
+        let file = dir.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let bytes = std::fs::read(file).expect("log file");
+        let found = runs(&bytes, "r", None).expect("report");
+        assert_eq!(found.len(), 1);
+        assert_eq!(
+            found[0].waypoints, 5,
+            "plan 22's five waypoints, not plan 11's two"
+        );
     }
 
     #[test]

@@ -765,11 +765,16 @@ impl Robot {
         let mut plan_changed = None;
         {
             let mut s = self.lock();
+            let plan_id = match &s.active {
+                Some(run) => Some(run.view.plan_id),
+                None => s.plan.as_ref().map(|p| p.view.plan_id),
+            };
             self.log.log(LogItem::Telemetry {
                 robot: self.config.id.clone(),
                 log_ns,
                 telemetry: t,
                 v_r_mm_s: s.params.v_r_mm_s,
+                plan_id,
             });
             let prev = s.telemetry.map(|p| p.state);
             s.telemetry = Some(t);

@@ -49,6 +49,9 @@ pub enum LogItem {
         /// Reference velocity of the parameters in force, so a report made
         /// from the log later measures velocity error against the right one.
         v_r_mm_s: f32,
+        /// The plan the daemon knows the robot to run, so a report matches
+        /// runs to plans by id and not by which plan message came last.
+        plan_id: Option<u32>,
     },
     /// A committed plan: `/ROBOT/plan`.
     Plan {
@@ -694,6 +697,7 @@ impl Files {
                 log_ns,
                 telemetry: t,
                 v_r_mm_s,
+                plan_id,
             } => {
                 let half = t.pose.theta_rad as f64 / 2.0;
                 let odom = json!({
@@ -723,6 +727,7 @@ impl Files {
                     "waypoint_index": t.waypoint_index,
                     "state": t.state,
                     "v_r_mm_s": v_r_mm_s,
+                    "plan_id": plan_id,
                 });
                 self.put(
                     format!("/{robot}/telemetry"),
@@ -734,7 +739,7 @@ impl Files {
             LogItem::Plan {
                 robot,
                 log_ns,
-                plan_id: _,
+                plan_id,
                 waypoints,
             } => {
                 self.plans.insert(robot.clone(), item.clone());
@@ -754,10 +759,12 @@ impl Files {
                         "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}
                     }));
                 }
+                // `plan_id` is hilare's, beside Foxglove's fields (which Foxglove ignores).
                 let plan = json!({
                     "timestamp": stamp(*log_ns),
                     "frame_id": FRAME_ID,
                     "poses": poses,
+                    "plan_id": plan_id,
                 });
                 self.put(
                     format!("/{robot}/plan"),
@@ -809,7 +816,7 @@ pub fn schema_json(name: &str) -> String {
             r#"{{"title":"foxglove.Log","description":"A log message","type":"object","properties":{{"timestamp":{TIME},"level":{{"type":"integer","description":"Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal","oneOf":[{{"const":0}},{{"const":1}},{{"const":2}},{{"const":3}},{{"const":4}},{{"const":5}}]}},"message":{{"type":"string"}},"name":{{"type":"string"}},"file":{{"type":"string"}},"line":{{"type":"integer","minimum":0}}}}}}"#
         ),
         _ => format!(
-            r#"{{"title":"hilare.Telemetry","description":"Full telemetry of a hilare robot; timestamp is the daemon's receive time, robot_time_ms the robot's own clock","type":"object","properties":{{"timestamp":{TIME},"robot_time_ms":{{"type":"integer"}},"x_mm":{{"type":"number"}},"y_mm":{{"type":"number"}},"theta_rad":{{"type":"number"}},"steps_left":{{"type":"integer"}},"steps_right":{{"type":"integer"}},"v_mm_s":{{"type":"number"}},"omega_rad_s":{{"type":"number"}},"waypoint_index":{{"type":"integer"}},"state":{{"type":"string","enum":["no_plan","ready","running","paused","completed","stopped","faulted"]}},"v_r_mm_s":{{"type":"number","description":"reference velocity of the controller parameters in force"}}}}}}"#
+            r#"{{"title":"hilare.Telemetry","description":"Full telemetry of a hilare robot; timestamp is the daemon's receive time, robot_time_ms the robot's own clock","type":"object","properties":{{"timestamp":{TIME},"robot_time_ms":{{"type":"integer"}},"x_mm":{{"type":"number"}},"y_mm":{{"type":"number"}},"theta_rad":{{"type":"number"}},"steps_left":{{"type":"integer"}},"steps_right":{{"type":"integer"}},"v_mm_s":{{"type":"number"}},"omega_rad_s":{{"type":"number"}},"waypoint_index":{{"type":"integer"}},"state":{{"type":"string","enum":["no_plan","ready","running","paused","completed","stopped","faulted"]}},"v_r_mm_s":{{"type":"number","description":"reference velocity of the controller parameters in force"}},"plan_id":{{"type":["integer","null"],"description":"the plan the robot runs, as in /ROBOT/plan"}}}}}}"#
         ),
     }
 }
@@ -840,6 +847,7 @@ mod tests {
                 ..Telemetry::default()
             },
             v_r_mm_s: 40.0,
+            plan_id: None,
         };
         let until = |what: &str, done: &dyn Fn() -> bool| {
             let t0 = Instant::now();
@@ -889,6 +897,7 @@ mod tests {
                 log_ns: now_ns(),
                 telemetry: Telemetry::default(),
                 v_r_mm_s: 40.0,
+                plan_id: None,
             });
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -983,6 +992,7 @@ mod tests {
                 log_ns: now_ns(),
                 telemetry: Telemetry::default(),
                 v_r_mm_s: 40.0,
+                plan_id: None,
             });
             std::thread::sleep(Duration::from_millis(20));
         }
