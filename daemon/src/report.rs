@@ -91,11 +91,60 @@ fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>) {
 /// reference velocity the log recorded with each sample, else (logs from
 /// before it was recorded) against the paper's 40 mm/s.
 pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<Vec<ReportRun>> {
+    runs_from(
+        || Ok(mcap::MessageStream::new(bytes)?),
+        robot,
+        v_r_mm_s,
+        None,
+    )
+}
+
+/// The run of `robot` whose first sample was logged nearest `start_log_ns` (within 1 s),
+/// streamed from the file (memory: about a chunk, not the file) and read no further than its end.
+pub fn run_in_file(
+    path: &std::path::Path,
+    robot: &str,
+    start_log_ns: u64,
+) -> anyhow::Result<Option<ReportRun>> {
+    let open = || -> anyhow::Result<_> {
+        let f = std::fs::File::open(path)
+            .map_err(|e| anyhow::anyhow!("cannot read the run's log {}: {e}", path.display()))?;
+        Ok(mcap::io::MessageReader::new(std::io::BufReader::new(f)))
+    };
+    let window = Window {
+        from_ns: start_log_ns.saturating_sub(1_000_000_000),
+        to_ns: start_log_ns.saturating_add(1_000_000_000),
+    };
+    let found = runs_from(open, robot, None, Some(window))?;
+    Ok(found
+        .into_iter()
+        .min_by_key(|r| r.start_log_ns.abs_diff(start_log_ns))
+        .filter(|r| r.start_log_ns.abs_diff(start_log_ns) < 1_000_000_000))
+}
+
+/// Runs starting in this span of log time are wanted; reading stops after the first ends.
+#[derive(Clone, Copy)]
+struct Window {
+    from_ns: u64,
+    to_ns: u64,
+}
+
+fn runs_from<'a, I, M>(
+    messages: impl Fn() -> anyhow::Result<I>,
+    robot: &str,
+    v_r_mm_s: Option<f64>,
+    window: Option<Window>,
+) -> anyhow::Result<Vec<ReportRun>>
+where
+    I: Iterator<Item = mcap::McapResult<M>>,
+    M: std::borrow::Borrow<mcap::Message<'a>>,
+{
     let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
     // Every plan by id first: a run's first sample may come before its plan's message.
     let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
-    for m in mcap::MessageStream::new(bytes)? {
+    for m in messages()? {
         let Ok(m) = m else { break };
+        let m = m.borrow();
         if m.channel.topic != plan_topic {
             continue;
         }
@@ -109,9 +158,16 @@ pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<
     let mut open: Option<Open> = None;
     let mut out = Vec::new();
     let mut count = 0;
-    for m in mcap::MessageStream::new(bytes)? {
+    let mut skipping = false;
+    for m in messages()? {
         let Ok(m) = m else { break };
+        let m = m.borrow();
         let topic = m.channel.topic.as_str();
+        if let Some(w) = window {
+            if m.log_time > w.to_ns && open.is_none() {
+                break;
+            }
+        }
         if topic != plan_topic && topic != tel_topic {
             continue;
         }
@@ -139,6 +195,17 @@ pub fn runs(bytes: &[u8], robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<
             .as_u64()
             .and_then(|id| by_id.get(&id))
             .unwrap_or(&plan);
+        let in_window = window.is_none_or(|w| m.log_time >= w.from_ns);
+        if skipping {
+            // A run before the window: counted, so later runs keep their numbers, not measured.
+            skipping = matches!(state, "running" | "paused");
+            continue;
+        }
+        if state == "running" && open.is_none() && !run_plan.is_empty() && !in_window {
+            count += 1;
+            skipping = true;
+            continue;
+        }
         if state == "running" && open.is_none() && !run_plan.is_empty() {
             let plan = run_plan.clone();
             count += 1;
@@ -357,6 +424,55 @@ mod tests {
         assert_eq!(
             found[0].waypoints, 5,
             "plan 22's five waypoints, not plan 11's two"
+        );
+    }
+
+    #[test]
+    fn a_run_is_streamed_from_its_file_and_only_its_run() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
+            .expect("starts");
+        log.log(LogItem::Plan {
+            robot: "r".into(),
+            log_ns: 1,
+            plan_id: 1,
+            waypoints: Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(300.0, 0.0)]),
+        });
+        // Two runs, 10 s apart in log time, of 20 and 40 samples.
+        for (t0, n) in [(10_000_000_000u64, 20u32), (20_000_000_000, 40)] {
+            for k in 0..=n {
+                log.log(LogItem::Telemetry {
+                    robot: "r".into(),
+                    log_ns: t0 + k as u64 * 20_000_000,
+                    telemetry: Telemetry {
+                        time_ms: k * 20,
+                        state: if k < n {
+                            RunState::Running
+                        } else {
+                            RunState::Completed
+                        },
+                        waypoint_index: 1,
+                        ..Telemetry::default()
+                    },
+                    v_r_mm_s: 40.0,
+                    plan_id: Some(1),
+                });
+            }
+        }
+        let file = dir.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let all = runs(&std::fs::read(&file).expect("read"), "r", None).expect("report");
+        assert_eq!(all.len(), 2);
+        let second = run_in_file(&file, "r", 20_000_000_000)
+            .expect("reads")
+            .expect("found");
+        assert_eq!(
+            second, all[1],
+            "the same run as from the whole file, numbered as there"
+        );
+        assert_eq!(
+            run_in_file(&file, "r", 15_000_000_000).expect("reads"),
+            None
         );
     }
 

@@ -451,19 +451,15 @@ async fn run_figure(
         ));
     }
     let path = s.log_dir.join(&run.log_file);
+    // Streamed on a blocking thread, up to the run's end: a log of hundreds of MiB is never held whole.
     let svg = tokio::task::spawn_blocking(move || -> Result<String, String> {
-        let bytes = std::fs::read(&path)
-            .map_err(|e| format!("cannot read the run's log {}: {e}", path.display()))?;
-        let runs = crate::report::runs(&bytes, &id, None).map_err(|e| e.to_string())?;
-        let found = runs
-            .iter()
-            .min_by_key(|r| r.start_log_ns.abs_diff(run.start_log_ns))
-            .filter(|r| r.start_log_ns.abs_diff(run.start_log_ns) < 1_000_000_000)
+        let found = crate::report::run_in_file(&path, &id, run.start_log_ns)
+            .map_err(|e| format!("{e:#}"))?
             .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
         Ok(if figure == "path.svg" {
-            crate::report::path_svg(found)
+            crate::report::path_svg(&found)
         } else {
-            crate::report::velocity_svg(found)
+            crate::report::velocity_svg(&found)
         })
     })
     .await
