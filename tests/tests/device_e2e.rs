@@ -299,3 +299,184 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
     assert_eq!(runs[0]["reached_final_waypoint"], false, "{runs}");
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_plans_params_override_the_robots_configured_ones_and_harmful_ones_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let cfg = dir.path().join("h.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[robots]]\nid = \"r\"\ndevice = {:?}\nparams = {{ v_r_mm_s = 30, v_max_mm_s = 31 }}\n",
+            dev.display().to_string()
+        ),
+    )
+    .expect("config");
+    let c = reqwest::Client::new();
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(
+        &["--config".into(), cfg.display().to_string()],
+        &dir.path().join("logs"),
+    )
+    .await;
+    let v = robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
+    let url = format!("{base}/api/v1/robots/r/plan");
+    let wps = json!([{"x_mm": 200, "y_mm": 200}, {"x_mm": 260, "y_mm": 200}]);
+    for (params, says) in [
+        (
+            json!({"v_max_mm_s": 0}),
+            "v_max_mm_s must be from 1 to 1000 mm/s (given 0)",
+        ),
+        (
+            json!({"wheel_omega_max_rad_s": 1e-30}),
+            "wheel_omega_max_rad_s must be from 0.5 to 30 rad/s",
+        ),
+        (
+            json!({"stop_tolerance_mm": 1e20}),
+            "stop_tolerance_mm must be from",
+        ),
+    ] {
+        let r = c
+            .put(&url)
+            .json(&json!({"waypoints": wps, "params": params}))
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(r.status(), 422, "{params}");
+        let body: Value = r.json().await.expect("problem");
+        let detail = body["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(says), "{params}: {detail}");
+    }
+    // Only k1 is given: v_r stays the configured 30 mm/s, not the paper's 40.
+    let r = c
+        .put(&url)
+        .json(&json!({"waypoints": wps, "params": {"k1": 0.03}}))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let v = robot_until(&c, &base, "the upload", |v| v["plan"]["state"] == "ready").await;
+    assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
+    stop(daemon, Signal::SIGINT).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
+    let c = reqwest::Client::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let cfg = dir.path().join("h.toml");
+    // With `continue`, a lost link leaves the run going: only the new boot ends it.
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[robots]]\nid = \"r\"\ndevice = {:?}\non_link_loss = \"continue\"\n",
+            dev.display().to_string()
+        ),
+    )
+    .expect("config");
+    let emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(
+        &["--config".into(), cfg.display().to_string()],
+        &dir.path().join("logs"),
+    )
+    .await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/r/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    robot_until(&c, &base, "a second of the run", |v| {
+        v["telemetry"]["state"] == "running"
+            && v["telemetry"]["pose"]["x_mm"].as_f64() > Some(240.0)
+    })
+    .await;
+    stop(emu, Signal::SIGKILL).await;
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let t0 = Instant::now();
+    let runs = loop {
+        let runs: Value = c
+            .get(format!("{base}/api/v1/robots/r/runs"))
+            .send()
+            .await
+            .expect("sent")
+            .json()
+            .await
+            .expect("json");
+        if runs[0]["active"] == false {
+            break runs;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the run never ended: {runs}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(runs.as_array().map(Vec::len), Some(1), "ended once: {runs}");
+    assert_eq!(runs[0]["end_state"], "robot_restarted", "{runs}");
+    let d = runs[0]["duration_s"].as_f64().expect("duration");
+    // About a second and a half was driven, on the old boot's clock.
+    assert!((0.5..30.0).contains(&d), "{runs}");
+    stop(daemon, Signal::SIGINT).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_upload_says_so_beside_the_plan_the_robot_kept() {
+    let c = reqwest::Client::new();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    let url = format!("{base}/api/v1/robots/r/plan");
+    let r = c
+        .put(&url)
+        .json(&json!({"waypoints": [{"x_mm": 300, "y_mm": 200}, {"x_mm": 300, "y_mm": 260}]}))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let kept: Value = r.json().await.expect("json");
+    robot_until(&c, &base, "the first plan", |v| {
+        v["plan"]["state"] == "ready"
+    })
+    .await;
+    // A long plan, cut off mid-upload by the device going away.
+    let long: Vec<Value> = (0..4000)
+        .map(|i| json!({"x_mm": 200 + (i % 100) * 5, "y_mm": 200 + (i / 100) * 5}))
+        .collect();
+    let r = c
+        .put(&url)
+        .json(&json!({ "waypoints": long }))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let failed: Value = r.json().await.expect("json");
+    robot_until(&c, &base, "the upload under way", |v| {
+        v["plan"]["state"] == "uploading"
+    })
+    .await;
+    stop(emu, Signal::SIGKILL).await;
+    let v = robot_until(&c, &base, "the upload's failure", |v| {
+        v["plan"]["last_upload"]["state"] == "failed"
+    })
+    .await;
+    let plan = &v["plan"];
+    assert_eq!(plan["plan_id"], kept["plan_id"], "the robot's plan: {v}");
+    assert_eq!(plan["state"], "ready", "{v}");
+    assert_eq!(plan["last_upload"]["plan_id"], failed["plan_id"], "{v}");
+    assert!(
+        plan["last_upload"]["error"]
+            .as_str()
+            .is_some_and(|e| !e.is_empty()),
+        "and why: {v}"
+    );
+    stop(daemon, Signal::SIGINT).await;
+}

@@ -13,7 +13,7 @@ use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
 use axum::{Json, Router};
-use hilare_protocol::{coordinate_ok, ControllerParams, HostMsg, Pose};
+use hilare_protocol::{coordinate_ok, HostMsg, Pose};
 use serde::{Deserialize, Serialize};
 use tokio_stream::wrappers::{BroadcastStream, WatchStream};
 use tokio_stream::{Stream, StreamExt};
@@ -35,6 +35,8 @@ pub struct AppState {
     pub token: Option<String>,
     /// Log items dropped because the disk could not keep up.
     pub log_dropped: Arc<std::sync::atomic::AtomicU64>,
+    /// Why the MCAP log is not being written, while it is not.
+    pub log_error: tokio::sync::watch::Receiver<Option<String>>,
     /// Turns true when the daemon stops, so open SSE streams end and the
     /// graceful shutdown does not wait on them forever.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
@@ -124,14 +126,24 @@ fn robot<'a>(s: &'a AppState, id: &str) -> Result<&'a Arc<Robot>, ApiError> {
 /// `GET /healthz` answer.
 #[derive(Serialize, ToSchema)]
 pub struct Health {
-    /// `ok`.
+    /// `ok`, or `degraded` while the MCAP log cannot be written.
     pub status: &'static str,
+    /// Why the MCAP log is not being written (e.g. the disk is full), while it is not.
+    pub log_error: Option<String>,
 }
 
-/// Liveness.
+/// Liveness, and whether the log is being written.
 #[utoipa::path(get, path = "/healthz", responses((status = 200, body = Health)))]
-async fn healthz() -> Json<Health> {
-    Json(Health { status: "ok" })
+async fn healthz(State(s): State<Arc<AppState>>) -> Json<Health> {
+    let log_error = s.log_error.borrow().clone();
+    Json(Health {
+        status: if log_error.is_some() {
+            "degraded"
+        } else {
+            "ok"
+        },
+        log_error,
+    })
 }
 
 /// Every robot.
@@ -156,7 +168,8 @@ async fn get_robot(
 pub struct PlanRequest {
     /// Waypoints, at least one, at most the robot's capacity, within ±100 m.
     pub waypoints: Vec<WaypointJson>,
-    /// Controller parameters for this plan.
+    /// Controller parameters for this plan, over the robot's parameters in force
+    /// (its configured ones, or the last upload's); each must be within its range, else 422.
     pub params: Option<ParamsJson>,
     /// Start the plan once it is committed.
     pub start: Option<bool>,
@@ -194,9 +207,11 @@ async fn put_plan(
         }
         other => ApiError::new(StatusCode::BAD_REQUEST, other.to_string()),
     })?;
+    // Overrides apply to the robot's parameters in force (a `preset` starts afresh),
+    // so a partial override keeps what its configuration set.
     let params = match &req.params {
         Some(p) => Some(
-            p.apply(ControllerParams::PAPER)
+            p.apply(r.params())
                 .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()))?,
         ),
         None => None,
@@ -378,11 +393,17 @@ pub struct PlanPathRequest {
     pub to: WaypointJson,
     /// Seed of the road map (default 1).
     pub seed: Option<u64>,
-    /// Spacing of the waypoints (default 70 mm).
+    /// Spacing of the waypoints (default 70 mm, at least 1 mm; the path must fit in 4096 waypoints).
     pub spacing_mm: Option<f64>,
 }
 
+/// Longest a `POST /api/v1/plan` may plan for.
+const PLAN_TIME_BUDGET: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// Plans a path around obstacles (probabilistic road map); the waypoints can be PUT as a plan.
+///
+/// The arena must lie within ±100 m, with at most 256 obstacles (polygons of at most 64
+/// vertices); the path at most 4096 waypoints; planning at most 5 s. Beyond these: 422.
 #[utoipa::path(post, path = "/api/v1/plan", request_body = PlanPathRequest,
     responses((status = 200, body = crate::prm::PlannedPath), (status = 400, body = Problem), (status = 422, body = Problem)))]
 async fn plan_path(
@@ -396,16 +417,19 @@ async fn plan_path(
         samples: 400,
         spacing_mm: req.spacing_mm.unwrap_or(70.0),
     };
-    // Planning is CPU work of up to a second; keep it off the async workers.
+    // Planning is CPU work; keep it off the async workers, and bounded in time
+    // (the arena, obstacles, samples and output are bounded by the planner itself).
     let arena = req.arena;
-    let result = tokio::task::spawn_blocking(move || crate::prm::plan(&arena, &query))
-        .await
-        .map_err(|e| {
-            ApiError::new(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("the planner failed: {e}"),
-            )
-        })?;
+    let result = tokio::task::spawn_blocking(move || {
+        crate::prm::plan_within(&arena, &query, PLAN_TIME_BUDGET)
+    })
+    .await
+    .map_err(|e| {
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("the planner failed: {e}"),
+        )
+    })?;
     result
         .map(Json)
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()))
@@ -428,19 +452,15 @@ async fn run_figure(
         ));
     }
     let path = s.log_dir.join(&run.log_file);
+    // Streamed on a blocking thread, up to the run's end: a log of hundreds of MiB is never held whole.
     let svg = tokio::task::spawn_blocking(move || -> Result<String, String> {
-        let bytes = std::fs::read(&path)
-            .map_err(|e| format!("cannot read the run's log {}: {e}", path.display()))?;
-        let runs = crate::report::runs(&bytes, &id, None).map_err(|e| e.to_string())?;
-        let found = runs
-            .iter()
-            .min_by_key(|r| r.start_log_ns.abs_diff(run.start_log_ns))
-            .filter(|r| r.start_log_ns.abs_diff(run.start_log_ns) < 1_000_000_000)
+        let found = crate::report::run_in_file(&path, &id, run.start_log_ns)
+            .map_err(|e| format!("{e:#}"))?
             .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
         Ok(if figure == "path.svg" {
-            crate::report::path_svg(found)
+            crate::report::path_svg(&found)
         } else {
-            crate::report::velocity_svg(found)
+            crate::report::velocity_svg(&found)
         })
     })
     .await
@@ -550,6 +570,8 @@ async fn get_log(
         PlanRequest,
         PlanAccepted,
         PlanView,
+        super::fleet::UploadView,
+        super::fleet::UploadStateView,
         Done,
         PoseView,
         RunView,

@@ -269,8 +269,8 @@ pub struct ServeFlags {
     pub listen: Option<SocketAddr>,
     /// `--log-dir`.
     pub log_dir: Option<PathBuf>,
-    /// `--robot ID=DEVICE[@BAUD]`.
-    pub robots: Vec<(String, String, Option<u32>)>,
+    /// `--robot ID=DEVICE[@BAUD][:asercom]`.
+    pub robots: Vec<RobotFlag>,
     /// `--emulated N`.
     pub emulated: Option<u32>,
     /// `--token-file`.
@@ -283,11 +283,30 @@ pub struct ServeFlags {
     pub no_foxglove: bool,
 }
 
-/// Parses `ID=DEVICE[@BAUD]`.
-pub fn parse_robot_flag(s: &str) -> Result<(String, String, Option<u32>), String> {
+/// A `--robot` flag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RobotFlag {
+    /// Robot id.
+    pub id: String,
+    /// Serial device.
+    pub device: String,
+    /// Serial speed, if given.
+    pub baud: Option<u32>,
+    /// Firmware, if given (`:asercom` for a stock robot).
+    pub protocol: Option<crate::emulate::RobotProtocol>,
+}
+
+/// Parses `ID=DEVICE[@BAUD][:asercom|:hilare]`.
+pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
     let (id, rest) = s
         .split_once('=')
-        .ok_or_else(|| format!("expected ID=DEVICE[@BAUD], got {s:?}"))?;
+        .ok_or_else(|| format!("expected ID=DEVICE[@BAUD][:asercom], got {s:?}"))?;
+    // Only a known firmware name after the last ':' is one; a device path may hold ':' (COM ports do not, URLs might).
+    let (rest, protocol) = match rest.rsplit_once(':') {
+        Some((r, "asercom")) => (r, Some(crate::emulate::RobotProtocol::Asercom)),
+        Some((r, "hilare")) => (r, Some(crate::emulate::RobotProtocol::Hilare)),
+        _ => (rest, None),
+    };
     let (device, baud) = match rest.rsplit_once('@') {
         Some((d, b)) => (
             d,
@@ -302,7 +321,12 @@ pub fn parse_robot_flag(s: &str) -> Result<(String, String, Option<u32>), String
     if device.is_empty() {
         return Err(format!("no device given for robot {id}"));
     }
-    Ok((id.to_string(), device.to_string(), baud))
+    Ok(RobotFlag {
+        id: id.to_string(),
+        device: device.to_string(),
+        baud,
+        protocol,
+    })
 }
 
 /// Robot ids appear in URLs and MCAP topics: letters, digits, `-` and `_`, at most 32.
@@ -318,6 +342,19 @@ pub fn check_id(id: &str) -> Result<(), String> {
         Err(format!(
             "robot id {id:?} must be 1 to 32 letters, digits, '-' or '_' (it is used in URLs and log topics)"
         ))
+    }
+}
+
+/// Largest `log_rotate_mib`: 1 TiB per file.
+pub const MAX_ROTATE_MIB: u64 = 1024 * 1024;
+/// Largest `log_rotate_minutes`: a year per file.
+pub const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
+
+/// `value` (at least 1) times `unit`, refused above `max` rather than wrapped.
+fn scaled(name: &str, value: u64, unit: u64, max: u64) -> anyhow::Result<u64> {
+    match value.max(1).checked_mul(unit) {
+        Some(v) if value <= max => Ok(v),
+        _ => anyhow::bail!("[server] {name} = {value} is too large; give at most {max}"),
     }
 }
 
@@ -400,19 +437,24 @@ impl ServeConfig {
                 on_shutdown: r.on_shutdown,
             });
         }
-        for (id, device, baud) in &flags.robots {
+        for f in &flags.robots {
             let kind = RobotKind::Serial {
-                device: device.clone(),
-                baud: baud.unwrap_or(115_200),
+                device: f.device.clone(),
+                baud: f.baud.unwrap_or(115_200),
             };
-            match robots.iter_mut().find(|r| &r.id == id) {
-                Some(r) => r.kind = kind,
+            match robots.iter_mut().find(|r| r.id == f.id) {
+                Some(r) => {
+                    r.kind = kind;
+                    if let Some(p) = f.protocol {
+                        r.protocol = p;
+                    }
+                }
                 None => robots.push(RobotConfig {
-                    id: id.clone(),
+                    id: f.id.clone(),
                     kind,
                     start: None,
                     params: ControllerParams::PAPER,
-                    protocol: crate::emulate::RobotProtocol::Hilare,
+                    protocol: f.protocol.unwrap_or_default(),
                     geometry: None,
                     on_link_loss: LinkLossPolicy::Stop,
                     on_shutdown: ShutdownPolicy::Stop,
@@ -508,10 +550,18 @@ impl ServeConfig {
             },
             limits,
             robots,
-            rotate_bytes: file.server.log_rotate_mib.unwrap_or(256).max(1) * 1024 * 1024,
-            rotate_age: Duration::from_secs(
-                file.server.log_rotate_minutes.unwrap_or(60).max(1) * 60,
-            ),
+            rotate_bytes: scaled(
+                "log_rotate_mib",
+                file.server.log_rotate_mib.unwrap_or(256),
+                1024 * 1024,
+                MAX_ROTATE_MIB,
+            )?,
+            rotate_age: Duration::from_secs(scaled(
+                "log_rotate_minutes",
+                file.server.log_rotate_minutes.unwrap_or(60),
+                60,
+                MAX_ROTATE_MINUTES,
+            )?),
         })
     }
 }
@@ -615,6 +665,29 @@ mod tests {
     }
 
     #[test]
+    fn huge_rotation_limits_are_refused_not_wrapped() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let resolve = |body: &str| {
+            let p = dir.path().join("r.toml");
+            std::fs::write(&p, body).expect("write");
+            ServeConfig::resolve(&ServeFlags {
+                config: Some(p),
+                ..ServeFlags::default()
+            })
+        };
+        let e =
+            resolve("[server]\nlog_rotate_mib = 18446744073709551615\n").expect_err("overflows");
+        assert!(e.to_string().contains("log_rotate_mib"), "{e}");
+        let e = resolve("[server]\nlog_rotate_minutes = 18446744073709551615\n")
+            .expect_err("overflows");
+        assert!(e.to_string().contains("log_rotate_minutes"), "{e}");
+        let c = resolve("[server]\nlog_rotate_mib = 1024\nlog_rotate_minutes = 1440\n")
+            .expect("a GiB and a day are fine");
+        assert_eq!(c.rotate_bytes, 1 << 30);
+        assert_eq!(c.rotate_age, Duration::from_secs(86_400));
+    }
+
+    #[test]
     fn file_and_flags_merge() {
         let dir = tempfile::tempdir().expect("tempdir");
         let p = dir.path().join("h.toml");
@@ -680,6 +753,23 @@ params = { k1 = 0.5 }
         .expect_err("bad");
         assert!(e.to_string().contains("not a valid hilare config"), "{e}");
         assert!(parse_robot_flag("bad id=/dev/x").is_err());
+        let f = parse_robot_flag("s=/dev/rfcomm1@57600:asercom").expect("stock");
+        assert_eq!(
+            (f.device.as_str(), f.baud, f.protocol),
+            (
+                "/dev/rfcomm1",
+                Some(57_600),
+                Some(crate::emulate::RobotProtocol::Asercom)
+            )
+        );
+        let f = parse_robot_flag("s=/dev/rfcomm1:asercom").expect("stock, default baud");
+        assert_eq!((f.device.as_str(), f.baud), ("/dev/rfcomm1", None));
+        let c = ServeConfig::resolve(&ServeFlags {
+            robots: vec![f],
+            ..ServeFlags::default()
+        })
+        .expect("valid");
+        assert_eq!(c.robots[0].protocol, crate::emulate::RobotProtocol::Asercom);
         assert!(parse_robot_flag("x=/dev/y@fast").is_err());
     }
 }

@@ -142,6 +142,32 @@ pub struct PlanView {
     pub current_waypoint: Option<u16>,
     /// Why it failed.
     pub error: Option<String>,
+    /// The last upload this daemon made, whether or not it became this plan:
+    /// a failed one stays here, with why, until the next upload.
+    pub last_upload: Option<UploadView>,
+}
+
+/// Where the last upload to a robot got.
+#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum UploadStateView {
+    /// Under way.
+    Uploading,
+    /// Committed: it is the robot's plan.
+    Committed,
+    /// It failed; the robot kept the plan it held before.
+    Failed,
+}
+
+/// The last upload to a robot.
+#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
+pub struct UploadView {
+    /// Id of the plan uploaded.
+    pub plan_id: u32,
+    /// Where it got.
+    pub state: UploadStateView,
+    /// Why it failed.
+    pub error: Option<String>,
 }
 
 /// One executed plan and the paper's metrics for it (Table 3).
@@ -159,11 +185,12 @@ pub struct RunView {
     pub avg_linear_velocity_error_mm_s: f64,
     /// Largest cross-track error.
     pub max_cross_track_error_mm: f64,
-    /// Robot time from start to end.
+    /// Robot time from start to its last sample, on the clock of one boot.
     pub duration_s: f64,
     /// Whether it ended at the final waypoint.
     pub reached_final_waypoint: bool,
-    /// How it ended (`completed`, `stopped`, `faulted`, `link_lost`), if it has.
+    /// How it ended, once it has: `completed`, `stopped`, `faulted`,
+    /// `robot_restarted` (a new boot, or the robot's clock went back) or `link_lost`.
     pub end_state: Option<String>,
     /// MCAP file its telemetry is in.
     pub log_file: String,
@@ -198,6 +225,8 @@ pub struct RobotView {
     pub telemetry: Option<TelemetryView>,
     /// The plan.
     pub plan: Option<PlanView>,
+    /// Why the daemon's MCAP log is not being written, while it is not (this robot's telemetry is then lost).
+    pub log_error: Option<String>,
 }
 
 /// Something sent on a robot's SSE stream.
@@ -229,10 +258,13 @@ struct ActiveRun {
     waypoints: Arc<Vec<Waypoint>>,
     start: Waypoint,
     start_time_ms: u32,
+    /// Robot clock of the run's last sample.
+    last_time_ms: u32,
     metrics: RunMetrics,
     v_r: f32,
 }
 
+#[derive(Clone)]
 struct PlanState {
     view: PlanView,
     waypoints: Arc<Vec<Waypoint>>,
@@ -253,6 +285,17 @@ pub struct RobotState {
     pose_set: bool,
     /// The active run was ended by a link loss: the next running sample starts a new one.
     run_ended_by_link_loss: bool,
+    /// Telemetry samples received so far, to tell whether the link came back.
+    telemetry_seen: u64,
+    /// The link was lost during the active run (a hilare robot then faults
+    /// the run itself, which is recorded as `link_lost`).
+    link_lost_in_run: bool,
+    /// Boot id of the robot's last hello: a new one means it restarted.
+    boot_id: Option<u32>,
+    /// The last upload.
+    last_upload: Option<UploadView>,
+    /// The plan shown before the upload under way, shown again if it fails.
+    held_before_upload: Option<PlanState>,
 }
 
 /// A stream event with its place in the robot's stream, the SSE `id`.
@@ -377,6 +420,11 @@ impl Robot {
                 params: config.params,
                 pose_set: false,
                 run_ended_by_link_loss: false,
+                telemetry_seen: 0,
+                link_lost_in_run: false,
+                boot_id: None,
+                last_upload: None,
+                held_before_upload: None,
             }),
             config,
             stream,
@@ -391,7 +439,37 @@ impl Robot {
         });
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
+        if robot.config.protocol == crate::emulate::RobotProtocol::Hilare {
+            tokio::spawn(watch_hello(Arc::downgrade(&robot)));
+        }
         Ok(robot)
+    }
+
+    /// The link has stayed `connecting` (device open, hello unanswered) for `waited`: say why it may be.
+    fn hello_unanswered(&self, waited: Duration) {
+        let device = match &self.config.kind {
+            RobotKind::Serial { device, .. } => device.as_str(),
+            RobotKind::Emulated => "the emulated robot",
+        };
+        let message = {
+            let mut s = self.lock();
+            let m = if s.info.is_none() {
+                format!(
+                    "no answer to hello from {device} for {} s — is it a stock robot? try --robot {}={device}:asercom (or protocol = \"asercom\" in the config)",
+                    waited.as_secs(),
+                    self.config.id
+                )
+            } else {
+                format!(
+                    "no answer to hello from {device} for {} s — is the robot on and in range?",
+                    waited.as_secs()
+                )
+            };
+            s.link_error = Some(m.clone());
+            m
+        };
+        tracing::warn!(robot = %self.config.id, "{message}");
+        self.event_line(Level::Warning, message);
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, RobotState> {
@@ -417,7 +495,10 @@ impl Robot {
         (missed, rx)
     }
 
-    fn publish(&self, event: StreamEvent) {
+    fn publish(&self, mut event: StreamEvent) {
+        if let StreamEvent::Plan(v) = &mut event {
+            v.last_upload = self.lock().last_upload.clone();
+        }
         let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
         let p = Published {
             id: h.next_id,
@@ -521,22 +602,47 @@ impl Robot {
         }
     }
 
-    /// With `on_link_loss = "stop"` the robot ends its run when the link goes
-    /// (hilare's firmware by itself, a stock robot's driver for it), so the
-    /// run is recorded as ended by the link loss, at its last sample.
-    fn on_link_loss(&self) {
+    /// With `on_link_loss = "stop"` the robot ends its run when the link
+    /// goes. A stock robot's driver ends it at once, so the run is recorded
+    /// as ended by the link loss now. hilare's firmware ends it itself after
+    /// its link-loss timeout: the run is recorded so once that time has
+    /// passed without the link coming back, or when the robot reports the
+    /// fault; a link back sooner (a device that blinked) continues the run.
+    fn on_link_loss(self: &Arc<Self>) {
         if self.config.on_link_loss != LinkLossPolicy::Stop {
             return;
         }
+        if self.config.protocol == crate::emulate::RobotProtocol::Hilare {
+            let seen = {
+                let mut s = self.lock();
+                if s.active.is_none() || s.link_lost_in_run {
+                    return;
+                }
+                s.link_lost_in_run = true;
+                s.telemetry_seen
+            };
+            let me = self.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(LINK_LOSS_GRACE).await;
+                let back = me.lock().telemetry_seen != seen;
+                if !back {
+                    me.end_run_by_link_loss();
+                }
+            });
+        } else {
+            self.end_run_by_link_loss();
+        }
+    }
+
+    fn end_run_by_link_loss(&self) {
         let ended = {
             let mut s = self.lock();
-            s.active.take().map(|mut run| {
-                run.view.active = false;
-                run.view.end_state = Some("link_lost".into());
-                s.runs.push(run.view.clone());
+            s.link_lost_in_run = false;
+            let ended = end_active(&mut s, "link_lost");
+            if ended.is_some() {
                 s.run_ended_by_link_loss = true;
-                run.view
-            })
+            }
+            ended
         };
         if let Some(run) = ended {
             self.event_line(
@@ -550,7 +656,32 @@ impl Robot {
         }
     }
 
+    /// A new boot id: the robot restarted, its run (and plan) are gone. The
+    /// run ends here, with the duration its old boot's clock measured.
+    fn on_restart(&self) {
+        let ended = end_active(&mut self.lock(), "robot_restarted");
+        if let Some(run) = ended {
+            self.event_line(
+                Level::Warning,
+                format!(
+                    "run {} ended: the robot restarted after {:.1} s of it",
+                    run.run_id, run.duration_s
+                ),
+            );
+            self.publish(StreamEvent::Run(run));
+        }
+    }
+
     fn on_up(self: &Arc<Self>, info: RobotInfo) {
+        // Stock robots have no boot id (0): a restart shows as a clock gone back instead.
+        let restarted = {
+            let mut s = self.lock();
+            let before = s.boot_id.replace(info.boot_id);
+            info.boot_id != 0 && before.is_some_and(|b| b != info.boot_id)
+        };
+        if restarted {
+            self.on_restart();
+        }
         let first = {
             let mut s = self.lock();
             s.link_state = LinkStateView::Up;
@@ -625,6 +756,7 @@ impl Robot {
                         waypoints_total: waypoints.len(),
                         current_waypoint: None,
                         error: None,
+                        last_upload: None,
                     };
                     let waypoints = Arc::new(waypoints);
                     self.lock().plan = Some(PlanState {
@@ -671,11 +803,21 @@ impl Robot {
         let mut plan_changed = None;
         {
             let mut s = self.lock();
+            s.telemetry_seen += 1;
+            if t.state == RunState::Running {
+                // Still driving: whatever link loss there was did not end the run.
+                s.link_lost_in_run = false;
+            }
+            let plan_id = match &s.active {
+                Some(run) => Some(run.view.plan_id),
+                None => s.plan.as_ref().map(|p| p.view.plan_id),
+            };
             self.log.log(LogItem::Telemetry {
                 robot: self.config.id.clone(),
                 log_ns,
                 telemetry: t,
                 v_r_mm_s: s.params.v_r_mm_s,
+                plan_id,
             });
             let prev = s.telemetry.map(|p| p.state);
             s.telemetry = Some(t);
@@ -736,12 +878,24 @@ impl Robot {
                         waypoints: plan_waypoints,
                         start: Waypoint::new(t.pose.x_mm, t.pose.y_mm),
                         start_time_ms: t.time_ms,
+                        last_time_ms: t.time_ms,
                         metrics: RunMetrics::new(),
                         v_r: s.params.v_r_mm_s,
                     });
                 }
             }
+            // Within one boot the robot's clock only moves on (wrapping after
+            // 49 days); one that went back belongs to a new boot.
+            let clock_went_back = s
+                .active
+                .as_ref()
+                .is_some_and(|run| t.time_ms.wrapping_sub(run.last_time_ms) > u32::MAX / 2);
+            if clock_went_back {
+                finished = end_active(&mut s, "robot_restarted");
+            }
+            let link_lost = s.link_lost_in_run;
             if let Some(run) = s.active.as_mut() {
+                run.last_time_ms = t.time_ms;
                 if running {
                     let i = (t.waypoint_index as usize).min(run.waypoints.len().saturating_sub(1));
                     let target = run.waypoints.get(i).copied().unwrap_or(run.start);
@@ -759,16 +913,20 @@ impl Robot {
                     run.metrics.avg_linear_velocity_error_mm_s();
                 run.view.max_cross_track_error_mm = run.metrics.max_cross_track_error_mm() as f64;
                 run.view.duration_s = t.time_ms.wrapping_sub(run.start_time_ms) as f64 / 1000.0;
-                if !matches!(t.state, RunState::Running | RunState::Paused) {
-                    run.view.active = false;
+                let end = match t.state {
+                    RunState::Running | RunState::Paused => None,
+                    RunState::Completed => Some("completed"),
+                    RunState::Stopped | RunState::Ready => Some("stopped"),
+                    // The robot faulted its run because the link was lost.
+                    RunState::Faulted if link_lost => Some("link_lost"),
+                    RunState::Faulted => Some("faulted"),
+                    // Only a restarted robot has no plan mid-run.
+                    RunState::NoPlan => Some("robot_restarted"),
+                };
+                if let Some(end) = end {
                     run.view.reached_final_waypoint = t.state == RunState::Completed;
-                    run.view.end_state = Some(run_state_name(t.state).to_string());
-                    finished = Some(run.view.clone());
+                    finished = end_active(&mut s, end);
                 }
-            }
-            if let Some(done) = &finished {
-                s.active = None;
-                s.runs.push(done.clone());
             }
         }
         self.publish(StreamEvent::Telemetry((&t).into()));
@@ -809,13 +967,24 @@ impl Robot {
             v_r_mm_s: s.params.v_r_mm_s,
             pose: s.telemetry.map(|t| t.pose.into()),
             telemetry: s.telemetry.as_ref().map(Into::into),
-            plan: s.plan.as_ref().map(|p| p.view.clone()),
+            plan: plan_view(&s),
+            log_error: self.log.error(),
         }
+    }
+
+    /// Puts a daemon event (not the robot's) on this robot's event stream and log.
+    pub fn daemon_event(&self, level: Level, message: String) {
+        self.event_line(level, message);
+    }
+
+    /// The controller parameters in force: configured, or as the last upload set them.
+    pub fn params(&self) -> ControllerParams {
+        self.lock().params
     }
 
     /// The plan, if any.
     pub fn plan(&self) -> Option<PlanView> {
-        self.lock().plan.as_ref().map(|p| p.view.clone())
+        plan_view(&self.lock())
     }
 
     /// Runs, oldest first, the active one last.
@@ -905,6 +1074,15 @@ impl Robot {
                     self.config.id
                 )));
             }
+            s.held_before_upload = s
+                .plan
+                .take()
+                .filter(|p| p.view.state != PlanStateView::Failed);
+            s.last_upload = Some(UploadView {
+                plan_id,
+                state: UploadStateView::Uploading,
+                error: None,
+            });
             s.plan = Some(PlanState {
                 view: PlanView {
                     plan_id,
@@ -913,6 +1091,7 @@ impl Robot {
                     waypoints_total: waypoints.len(),
                     current_waypoint: None,
                     error: None,
+                    last_upload: None,
                 },
                 waypoints: waypoints.clone(),
             });
@@ -938,10 +1117,22 @@ impl Robot {
         let fail = |me: &Arc<Self>, error: String| {
             let view = {
                 let mut s = me.lock();
+                s.last_upload = Some(UploadView {
+                    plan_id,
+                    state: UploadStateView::Failed,
+                    error: Some(error.clone()),
+                });
+                let held = s.held_before_upload.take();
                 match s.plan.as_mut() {
                     Some(p) if p.view.plan_id == plan_id => {
-                        p.view.state = PlanStateView::Failed;
-                        p.view.error = Some(error.clone());
+                        match held {
+                            // The robot still holds its previous plan: show it (runs are measured against it).
+                            Some(h) => *p = h,
+                            None => {
+                                p.view.state = PlanStateView::Failed;
+                                p.view.error = Some(error.clone());
+                            }
+                        }
                         Some(p.view.clone())
                     }
                     _ => None,
@@ -989,6 +1180,12 @@ impl Robot {
                 }
                 let view = {
                     let mut s = self.lock();
+                    s.held_before_upload = None;
+                    s.last_upload = Some(UploadView {
+                        plan_id,
+                        state: UploadStateView::Committed,
+                        error: None,
+                    });
                     s.plan
                         .as_mut()
                         .filter(|p| p.view.plan_id == plan_id)
@@ -1027,6 +1224,53 @@ impl Robot {
         }
     }
 }
+
+/// How long a hello may go unanswered before the daemon says so.
+pub const HELLO_PATIENCE: Duration = Duration::from_secs(5);
+
+/// Says once per spell when a robot's link stays `connecting` for [`HELLO_PATIENCE`].
+async fn watch_hello(robot: std::sync::Weak<Robot>) {
+    let mut since: Option<tokio::time::Instant> = None;
+    let mut told = false;
+    loop {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let Some(r) = robot.upgrade() else { return };
+        let connecting = r.lock().link_state == LinkStateView::Connecting;
+        if !connecting {
+            (since, told) = (None, false);
+            continue;
+        }
+        let waited = since
+            .get_or_insert_with(tokio::time::Instant::now)
+            .elapsed();
+        if !told && waited >= HELLO_PATIENCE {
+            told = true;
+            r.hello_unanswered(waited);
+        }
+    }
+}
+
+/// The plan as the API shows it, with the last upload beside it.
+fn plan_view(s: &RobotState) -> Option<PlanView> {
+    s.plan.as_ref().map(|p| PlanView {
+        last_upload: s.last_upload.clone(),
+        ..p.view.clone()
+    })
+}
+
+/// Ends the active run, if any, as `end`, and keeps its record: the one place a run ends.
+fn end_active(s: &mut RobotState, end: &str) -> Option<RunView> {
+    s.link_lost_in_run = false;
+    let mut run = s.active.take()?;
+    run.view.active = false;
+    run.view.end_state = Some(end.to_string());
+    s.runs.push(run.view.clone());
+    Some(run.view)
+}
+
+/// How long after a link loss a run on hilare's firmware counts as ended by
+/// it: the robot's own link-loss timeout (1.5 s), and a second to spare.
+const LINK_LOSS_GRACE: Duration = Duration::from_millis(2_500);
 
 /// All robots, by id.
 pub struct Fleet {

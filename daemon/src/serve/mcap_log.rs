@@ -9,8 +9,9 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -48,6 +49,9 @@ pub enum LogItem {
         /// Reference velocity of the parameters in force, so a report made
         /// from the log later measures velocity error against the right one.
         v_r_mm_s: f32,
+        /// The plan the daemon knows the robot to run, so a report matches
+        /// runs to plans by id and not by which plan message came last.
+        plan_id: Option<u32>,
     },
     /// A committed plan: `/ROBOT/plan`.
     Plan {
@@ -90,14 +94,46 @@ pub fn now_ns() -> u64 {
 
 /// Handle to the logging thread.
 pub struct McapLogger {
+    /// Held while this daemon writes the directory, so a second one refuses it.
+    _lock: nix::fcntl::Flock<File>,
     tx: Option<SyncSender<Msg>>,
     thread: Option<JoinHandle<anyhow::Result<()>>>,
     current: Arc<Mutex<String>>,
     dropped: Arc<AtomicU64>,
+    error: tokio::sync::watch::Receiver<Option<String>>,
     dir: PathBuf,
 }
 
 const QUEUE: usize = 16_384;
+
+/// The file under the MCAP writer; tests make its writes fail as a full disk does.
+struct LogFile {
+    file: File,
+    fault: Option<Arc<AtomicBool>>,
+}
+
+impl Write for LogFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self
+            .fault
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::Relaxed))
+        {
+            return Err(std::io::Error::from_raw_os_error(nix::libc::ENOSPC));
+        }
+        self.file.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl Seek for LogFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        self.file.seek(pos)
+    }
+}
 
 impl McapLogger {
     /// Starts logging into a new file in `dir`.
@@ -107,12 +143,26 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
     ) -> anyhow::Result<Self> {
+        Self::start_inner(dir, rotate_bytes, rotate_age, live, None)
+    }
+
+    fn start_inner(
+        dir: &Path,
+        rotate_bytes: u64,
+        rotate_age: Duration,
+        live: Option<Arc<super::live::LiveView>>,
+        fault: Option<Arc<AtomicBool>>,
+    ) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| {
             anyhow::anyhow!("cannot create the log directory {}: {e}", dir.display())
         })?;
+        let lock = lock_dir(dir)?;
+        // Under the lock: no other daemon is writing any of these.
+        recover_dir(dir);
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
-        let mut state = Files::new(dir.to_path_buf(), current.clone(), live)?;
+        let (error_tx, error) = tokio::sync::watch::channel(None);
+        let mut state = Files::new(dir.to_path_buf(), current.clone(), live, fault)?;
         let thread = std::thread::Builder::new()
             .name("hilare-mcap".into())
             .spawn(move || -> anyhow::Result<()> {
@@ -120,28 +170,54 @@ impl McapLogger {
                 loop {
                     let wait = Duration::from_secs(1).saturating_sub(last_flush.elapsed());
                     match rx.recv_timeout(wait) {
-                        Ok(Msg::Item(item)) => state.write(&item)?,
+                        Ok(Msg::Item(item)) => {
+                            if state.writer.is_some() {
+                                if let Err(e) = state.write(&item) {
+                                    state.fail(&e, &error_tx);
+                                }
+                            } else {
+                                // Lost while the disk refuses; a plan is kept for the next file.
+                                state.remember(&item);
+                            }
+                        }
                         Ok(Msg::Finish) => break,
                         Err(RecvTimeoutError::Timeout) => {}
                         Err(RecvTimeoutError::Disconnected) => break,
                     }
                     if last_flush.elapsed() >= Duration::from_secs(1) {
-                        state.flush()?;
                         last_flush = Instant::now();
-                        if state.bytes() >= rotate_bytes || state.age() >= rotate_age {
-                            state.rotate()?;
+                        if state.writer.is_some() {
+                            let r = state.flush().and_then(|()| {
+                                if state.bytes() >= rotate_bytes || state.age() >= rotate_age {
+                                    state.rotate()
+                                } else {
+                                    Ok(())
+                                }
+                            });
+                            if let Err(e) = r {
+                                state.fail(&e, &error_tx);
+                            }
+                        } else {
+                            state.retry(&error_tx);
                         }
                     }
                 }
                 state.finish()
             })?;
         Ok(Self {
+            _lock: lock,
             tx: Some(tx),
             thread: Some(thread),
             current,
             dropped: Arc::new(AtomicU64::new(0)),
+            error,
             dir: dir.to_path_buf(),
         })
+    }
+
+    /// Why the log is not being written, while it is not; `None` when all is well.
+    pub fn error_watch(&self) -> tokio::sync::watch::Receiver<Option<String>> {
+        self.error.clone()
     }
 
     /// Queues an item; if the disk cannot keep up it is dropped and counted.
@@ -158,6 +234,7 @@ impl McapLogger {
         LogSender {
             tx: self.tx.clone(),
             dropped: self.dropped.clone(),
+            error: self.error.clone(),
         }
     }
 
@@ -206,9 +283,15 @@ impl McapLogger {
 pub struct LogSender {
     tx: Option<SyncSender<Msg>>,
     dropped: Arc<AtomicU64>,
+    error: tokio::sync::watch::Receiver<Option<String>>,
 }
 
 impl LogSender {
+    /// Why the log is not being written, while it is not.
+    pub fn error(&self) -> Option<String> {
+        self.error.borrow().clone()
+    }
+
     /// Queues an item; dropped and counted if the queue is full.
     pub fn log(&self, item: LogItem) {
         if let Some(tx) = &self.tx {
@@ -222,7 +305,11 @@ impl LogSender {
 struct Files {
     dir: PathBuf,
     current: Arc<Mutex<String>>,
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    /// `None` while writes fail: the thread carries on and retries with a new file.
+    writer: Option<mcap::Writer<BufWriter<LogFile>>>,
+    fault: Option<Arc<AtomicBool>>,
+    /// Items lost since writes began to fail.
+    lost: u64,
     path: PathBuf,
     opened: Instant,
     schemas: HashMap<&'static str, u16>,
@@ -232,6 +319,178 @@ struct Files {
     plans: BTreeMap<String, LogItem>,
     index: u32,
     live: Option<Arc<super::live::LiveView>>,
+}
+
+/// The magic an MCAP file starts and, once finished, ends with.
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// Whether an MCAP file was finished: it ends with its magic, after its summary and footer.
+pub fn is_finished(path: &Path) -> std::io::Result<bool> {
+    let mut f = File::open(path)?;
+    let len = f.metadata()?.len();
+    if len < MAGIC.len() as u64 * 2 {
+        return Ok(false);
+    }
+    f.seek(SeekFrom::End(-(MAGIC.len() as i64)))?;
+    let mut tail = [0u8; 8];
+    std::io::Read::read_exact(&mut f, &mut tail)?;
+    Ok(tail == MAGIC)
+}
+
+/// What [`recover`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Recovered {
+    /// Messages kept.
+    pub messages: u64,
+    /// The file was already finished and was left as it was.
+    pub already_finished: bool,
+}
+
+impl std::fmt::Display for Recovered {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.already_finished {
+            f.write_str("the file is already finished; left as it was")
+        } else {
+            write!(
+                f,
+                "finished: {} messages kept, with summary and index",
+                self.messages
+            )
+        }
+    }
+}
+
+/// Finishes an MCAP file left unfinished by a daemon killed outright: every
+/// message up to the first damaged record (the chunk being written) is kept,
+/// and the file is rewritten with its summary and index, then put in place.
+pub fn recover(path: &Path) -> anyhow::Result<Recovered> {
+    if is_finished(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))? {
+        return Ok(Recovered {
+            messages: 0,
+            already_finished: true,
+        });
+    }
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    if !bytes.starts_with(MAGIC) {
+        anyhow::bail!("{} is not an MCAP file", path.display());
+    }
+    let tmp = path.with_extension("mcap.recovering");
+    let out =
+        File::create(&tmp).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", tmp.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("")
+        .library(concat!(
+            "hilare ",
+            env!("CARGO_PKG_VERSION"),
+            " (recovered)"
+        ))
+        .create(BufWriter::new(out))?;
+    let mut schemas: HashMap<u16, u16> = HashMap::new();
+    let mut channels: HashMap<u16, u16> = HashMap::new();
+    let mut messages = 0u64;
+    for m in mcap::MessageStream::new(&bytes)? {
+        // The chunk being written when the daemon died ends the readable part.
+        let Ok(m) = m else { break };
+        let channel_id = match channels.get(&m.channel.id) {
+            Some(&id) => id,
+            None => {
+                let schema_id = match &m.channel.schema {
+                    Some(sc) => match schemas.get(&sc.id) {
+                        Some(&id) => id,
+                        None => {
+                            let id = w.add_schema(&sc.name, &sc.encoding, &sc.data)?;
+                            schemas.insert(sc.id, id);
+                            id
+                        }
+                    },
+                    None => 0,
+                };
+                let id = w.add_channel(
+                    schema_id,
+                    &m.channel.topic,
+                    &m.channel.message_encoding,
+                    &m.channel.metadata,
+                )?;
+                channels.insert(m.channel.id, id);
+                id
+            }
+        };
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            },
+            &m.data,
+        )?;
+        messages += 1;
+    }
+    w.finish()?;
+    let mut out = w.into_inner();
+    out.flush()?;
+    out.get_ref().sync_all()?;
+    drop(out);
+    std::fs::rename(&tmp, path)
+        .map_err(|e| anyhow::anyhow!("cannot replace {}: {e}", path.display()))?;
+    Ok(Recovered {
+        messages,
+        already_finished: false,
+    })
+}
+
+/// Finishes every unfinished MCAP file in `dir`; a file it cannot finish is left as it is.
+fn recover_dir(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.filter_map(Result::ok) {
+        let path = e.path();
+        if path.extension().is_none_or(|x| x != "mcap") || is_finished(&path).unwrap_or(true) {
+            continue;
+        }
+        match recover(&path) {
+            Ok(r) => {
+                tracing::warn!(file = %path.display(), "a log left unfinished by a daemon that was killed: {r}")
+            }
+            Err(err) => {
+                tracing::warn!(file = %path.display(), "cannot finish a log left unfinished: {err:#}")
+            }
+        }
+    }
+}
+
+/// Name of the lock file in a log directory.
+pub const LOCK_FILE: &str = ".hilare.lock";
+
+/// Takes the log directory's advisory lock, or says which daemon holds it.
+fn lock_dir(dir: &Path) -> anyhow::Result<nix::fcntl::Flock<File>> {
+    let path = dir.join(LOCK_FILE);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))?;
+    let mut lock = nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock)
+        .map_err(|(f, e)| {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            drop(f);
+            anyhow::anyhow!(
+                "the log directory {} is in use by another hilare serve (pid {}; {e}): give this one its own --log-dir",
+                dir.display(),
+                holder.trim()
+            )
+        })?;
+    use std::io::{Seek, Write};
+    // The pid is only for the message above; the lock is what counts.
+    let _ = lock.set_len(0);
+    let _ = lock.rewind();
+    let _ = write!(lock, "{}", std::process::id());
+    Ok(lock)
 }
 
 fn file_name(index: u32) -> String {
@@ -246,11 +505,14 @@ impl Files {
         dir: PathBuf,
         current: Arc<Mutex<String>>,
         live: Option<Arc<super::live::LiveView>>,
+        fault: Option<Arc<AtomicBool>>,
     ) -> anyhow::Result<Self> {
         let mut f = Self {
             dir,
             current,
             writer: None,
+            fault,
+            lost: 0,
             path: PathBuf::new(),
             opened: Instant::now(),
             schemas: HashMap::new(),
@@ -265,18 +527,36 @@ impl Files {
     }
 
     fn open(&mut self) -> anyhow::Result<()> {
-        let name = file_name(self.index);
+        let base = file_name(self.index);
         self.index += 1;
-        let path = self.dir.join(&name);
-        let file = File::create(&path)
-            .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
+        // Never over an existing file: a daemon restarted within the same second gets `-1`, `-2`, ….
+        let mut name = base.clone();
+        let mut n = 0u32;
+        let (path, file) = loop {
+            let path = self.dir.join(&name);
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (path, f),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1000 => {
+                    n += 1;
+                    name = format!("{}-{n}.mcap", base.trim_end_matches(".mcap"));
+                }
+                Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
+            }
+        };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
             .library(concat!("hilare ", env!("CARGO_PKG_VERSION")))
             // Chunks close on the 1 s timer, not by size.
             .chunk_size(Some(64 * 1024 * 1024))
-            .create(BufWriter::new(file))?;
+            .create(BufWriter::new(LogFile {
+                file,
+                fault: self.fault.clone(),
+            }))?;
         self.writer = Some(writer);
         self.path = path;
         self.opened = Instant::now();
@@ -290,6 +570,50 @@ impl Files {
             self.write(&p)?;
         }
         Ok(())
+    }
+
+    /// Writes failed: say so at once (log, robots' views, `/healthz`), drop the
+    /// file (what reached the disk stays recoverable) and carry on without one.
+    fn fail(&mut self, e: &anyhow::Error, error: &tokio::sync::watch::Sender<Option<String>>) {
+        // Dropping it tries to finish it, which may fail too: nothing more to do then.
+        self.writer = None;
+        self.lost = 1;
+        let msg = format!(
+            "cannot write the MCAP log {}: {e:#}; log items are lost until writes succeed again (retrying every second with a new file)",
+            self.path.display()
+        );
+        tracing::error!("{msg}");
+        error.send_replace(Some(msg));
+    }
+
+    /// Keeps what a new file needs from an item that cannot be written now.
+    fn remember(&mut self, item: &LogItem) {
+        self.lost += 1;
+        if let LogItem::Plan { robot, .. } = item {
+            self.plans.insert(robot.clone(), item.clone());
+        }
+    }
+
+    /// Tries a new file; keeps it only if its first bytes reach the disk.
+    fn retry(&mut self, error: &tokio::sync::watch::Sender<Option<String>>) {
+        if let Err(e) = self.open() {
+            self.writer = None;
+            tracing::debug!("the MCAP log still cannot be written: {e:#}");
+            return;
+        }
+        match self.flush() {
+            Ok(()) => {
+                tracing::info!(file = %self.path.display(), lost = self.lost, "the MCAP log is written again");
+                self.lost = 0;
+                error.send_replace(None);
+            }
+            Err(e) => {
+                tracing::debug!("the MCAP log still cannot be written: {e:#}");
+                self.writer = None;
+                // The file just made, not one with data: no file per second of outage.
+                let _ = std::fs::remove_file(&self.path);
+            }
+        }
     }
 
     fn bytes(&self) -> u64 {
@@ -373,6 +697,7 @@ impl Files {
                 log_ns,
                 telemetry: t,
                 v_r_mm_s,
+                plan_id,
             } => {
                 let half = t.pose.theta_rad as f64 / 2.0;
                 let odom = json!({
@@ -402,6 +727,7 @@ impl Files {
                     "waypoint_index": t.waypoint_index,
                     "state": t.state,
                     "v_r_mm_s": v_r_mm_s,
+                    "plan_id": plan_id,
                 });
                 self.put(
                     format!("/{robot}/telemetry"),
@@ -413,7 +739,7 @@ impl Files {
             LogItem::Plan {
                 robot,
                 log_ns,
-                plan_id: _,
+                plan_id,
                 waypoints,
             } => {
                 self.plans.insert(robot.clone(), item.clone());
@@ -433,10 +759,12 @@ impl Files {
                         "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}
                     }));
                 }
+                // `plan_id` is hilare's, beside Foxglove's fields (which Foxglove ignores).
                 let plan = json!({
                     "timestamp": stamp(*log_ns),
                     "frame_id": FRAME_ID,
                     "poses": poses,
+                    "plan_id": plan_id,
                 });
                 self.put(
                     format!("/{robot}/plan"),
@@ -488,7 +816,7 @@ pub fn schema_json(name: &str) -> String {
             r#"{{"title":"foxglove.Log","description":"A log message","type":"object","properties":{{"timestamp":{TIME},"level":{{"type":"integer","description":"Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal","oneOf":[{{"const":0}},{{"const":1}},{{"const":2}},{{"const":3}},{{"const":4}},{{"const":5}}]}},"message":{{"type":"string"}},"name":{{"type":"string"}},"file":{{"type":"string"}},"line":{{"type":"integer","minimum":0}}}}}}"#
         ),
         _ => format!(
-            r#"{{"title":"hilare.Telemetry","description":"Full telemetry of a hilare robot; timestamp is the daemon's receive time, robot_time_ms the robot's own clock","type":"object","properties":{{"timestamp":{TIME},"robot_time_ms":{{"type":"integer"}},"x_mm":{{"type":"number"}},"y_mm":{{"type":"number"}},"theta_rad":{{"type":"number"}},"steps_left":{{"type":"integer"}},"steps_right":{{"type":"integer"}},"v_mm_s":{{"type":"number"}},"omega_rad_s":{{"type":"number"}},"waypoint_index":{{"type":"integer"}},"state":{{"type":"string","enum":["no_plan","ready","running","paused","completed","stopped","faulted"]}},"v_r_mm_s":{{"type":"number","description":"reference velocity of the controller parameters in force"}}}}}}"#
+            r#"{{"title":"hilare.Telemetry","description":"Full telemetry of a hilare robot; timestamp is the daemon's receive time, robot_time_ms the robot's own clock","type":"object","properties":{{"timestamp":{TIME},"robot_time_ms":{{"type":"integer"}},"x_mm":{{"type":"number"}},"y_mm":{{"type":"number"}},"theta_rad":{{"type":"number"}},"steps_left":{{"type":"integer"}},"steps_right":{{"type":"integer"}},"v_mm_s":{{"type":"number"}},"omega_rad_s":{{"type":"number"}},"waypoint_index":{{"type":"integer"}},"state":{{"type":"string","enum":["no_plan","ready","running","paused","completed","stopped","faulted"]}},"v_r_mm_s":{{"type":"number","description":"reference velocity of the controller parameters in force"}},"plan_id":{{"type":["integer","null"],"description":"the plan the robot runs, as in /ROBOT/plan"}}}}}}"#
         ),
     }
 }
@@ -496,6 +824,153 @@ pub fn schema_json(name: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_full_disk_is_reported_at_once_and_logging_resumes_when_writes_succeed() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let full = Arc::new(AtomicBool::new(false));
+        let log = McapLogger::start_inner(
+            dir.path(),
+            u64::MAX,
+            Duration::from_secs(3600),
+            None,
+            Some(full.clone()),
+        )
+        .expect("starts");
+        let errors = log.error_watch();
+        let sender = log.sender();
+        let sample = |k: u32| LogItem::Telemetry {
+            robot: "r".into(),
+            log_ns: now_ns(),
+            telemetry: Telemetry {
+                time_ms: k,
+                ..Telemetry::default()
+            },
+            v_r_mm_s: 40.0,
+            plan_id: None,
+        };
+        let until = |what: &str, done: &dyn Fn() -> bool| {
+            let t0 = Instant::now();
+            let mut k = 0;
+            while !done() {
+                assert!(t0.elapsed() < Duration::from_secs(20), "timed out: {what}");
+                log.log(sample(k));
+                k += 1;
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        };
+        until("a first file", &|| log.current_file().ends_with(".mcap"));
+        let first = log.current_file();
+        full.store(true, Ordering::Relaxed);
+        until("the error", &|| errors.borrow().is_some());
+        let e = errors.borrow().clone().unwrap_or_default();
+        assert!(e.contains("No space left on device"), "{e}");
+        assert_eq!(sender.error(), Some(e), "the robots' views see it");
+        full.store(false, Ordering::Relaxed);
+        until("recovery", &|| errors.borrow().is_none());
+        let second = log.current_file();
+        assert_ne!(second, first, "a new file after the outage");
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(300) {
+            log.log(sample(7));
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        log.finish().expect("finishes");
+        let bytes = std::fs::read(dir.path().join(&second)).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("valid")
+            .expect("summary written");
+        let samples: u64 = summary.stats.map(|s| s.message_count).unwrap_or_default();
+        assert!(samples > 0, "written after recovery");
+    }
+
+    /// A log as a daemon killed outright leaves it: complete chunks, then half of one.
+    fn killed_log(dir: &Path) -> PathBuf {
+        let log =
+            McapLogger::start(dir, u64::MAX, Duration::from_secs(3600), None).expect("starts");
+        let live = dir.join(log.current_file());
+        let t0 = Instant::now();
+        // Past the first 1 s flush, so at least one chunk is on disk.
+        while t0.elapsed() < Duration::from_millis(1_500) {
+            log.log(LogItem::Telemetry {
+                robot: "r".into(),
+                log_ns: now_ns(),
+                telemetry: Telemetry::default(),
+                v_r_mm_s: 40.0,
+                plan_id: None,
+            });
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let killed = dir.join("killed.mcap");
+        let mut bytes = std::fs::read(&live).expect("read");
+        // A chunk record (opcode 6) announcing 4096 bytes, of which 10 made it.
+        bytes.push(0x06);
+        bytes.extend_from_slice(&4096u64.to_le_bytes());
+        bytes.extend_from_slice(&[0u8; 10]);
+        std::fs::write(&killed, bytes).expect("write");
+        log.finish().expect("finishes");
+        killed
+    }
+
+    #[test]
+    fn a_killed_daemons_file_is_finished_by_recover_and_at_start() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let killed = killed_log(dir.path());
+        let bytes = std::fs::read(&killed).expect("read");
+        assert!(
+            !matches!(mcap::Summary::read(&bytes), Ok(Some(_))),
+            "an indexed reader opens nothing"
+        );
+        let r = recover(&killed).expect("recovers");
+        assert!(r.messages > 0 && !r.already_finished, "{r:?}");
+        let bytes = std::fs::read(&killed).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("valid")
+            .expect("summary written");
+        assert!(!summary.chunk_indexes.is_empty(), "indexed");
+        assert_eq!(
+            summary.stats.map(|s| s.message_count),
+            Some(r.messages),
+            "every message of the complete chunks"
+        );
+        assert!(recover(&killed).expect("again").already_finished);
+        // At start, under the directory's lock, the daemon does the same.
+        let other = tempfile::tempdir().expect("tempdir");
+        let killed = killed_log(other.path());
+        assert!(!is_finished(&killed).expect("readable"));
+        McapLogger::start(other.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("starts")
+            .finish()
+            .expect("finishes");
+        assert!(is_finished(&killed).expect("readable"), "finished at start");
+    }
+
+    #[test]
+    fn a_restart_never_overwrites_and_a_second_daemon_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("starts");
+        let e = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .map(|l| l.current_file())
+            .expect_err("the directory is taken");
+        assert!(
+            e.to_string().contains("in use by another hilare serve"),
+            "{e}"
+        );
+        let name = first.current_file();
+        first.finish().expect("finishes");
+        // Within the same second, as a quick restart is.
+        let second = McapLogger::start(dir.path(), u64::MAX, Duration::from_secs(3600), None)
+            .expect("the lock went with the first");
+        assert_ne!(second.current_file(), name);
+        second.finish().expect("finishes");
+        let files = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".mcap"))
+            .count();
+        assert_eq!(files, 2);
+    }
 
     #[test]
     fn rotates_and_repeats_the_plan_in_each_file() {
@@ -517,6 +992,7 @@ mod tests {
                 log_ns: now_ns(),
                 telemetry: Telemetry::default(),
                 v_r_mm_s: 40.0,
+                plan_id: None,
             });
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -526,6 +1002,7 @@ mod tests {
             .expect("dir")
             .filter_map(Result::ok)
             .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
             .collect();
         files.sort();
         assert!(files.len() >= 2, "{files:?}");

@@ -51,6 +51,7 @@ pub async fn run_until(
     };
     let logger = McapLogger::start(&cfg.log_dir, cfg.rotate_bytes, cfg.rotate_age, live.clone())?;
     tracing::info!(file = %logger.current_file(), dir = %cfg.log_dir.display(), "logging to MCAP");
+    clean_stale_runtime_dirs(&std::env::temp_dir());
     let runtime_dir = std::env::temp_dir().join(format!("hilare-{}", std::process::id()));
     std::fs::create_dir_all(&runtime_dir)
         .with_context(|| format!("cannot create {}", runtime_dir.display()))?;
@@ -70,7 +71,27 @@ pub async fn run_until(
         log_dir: cfg.log_dir.clone(),
         token: cfg.token.clone(),
         log_dropped: logger.dropped_handle(),
+        log_error: logger.error_watch(),
         shutdown,
+    });
+    // A log that stops (or starts again) being written is news on every robot's stream.
+    let mut log_error = logger.error_watch();
+    let weak = Arc::downgrade(&state);
+    tokio::spawn(async move {
+        while log_error.changed().await.is_ok() {
+            let now = log_error.borrow_and_update().clone();
+            let Some(state) = weak.upgrade() else { break };
+            let (level, message) = match now {
+                Some(e) => (mcap_log::Level::Error, e),
+                None => (
+                    mcap_log::Level::Info,
+                    "the MCAP log is written again, in a new file".to_string(),
+                ),
+            };
+            for r in state.fleet.robots.values() {
+                r.daemon_event(level, message.clone());
+            }
+        }
     });
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
@@ -116,6 +137,41 @@ pub async fn run_until(
 /// How long shutdown waits for every robot to confirm its stop.
 const ROBOTS_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
 
+/// Removes the `hilare-PID` runtime directories that daemons killed outright left in `tmp`.
+///
+/// Only those whose process is gone: a live one (another daemon, or a pid
+/// reused since) is left alone.
+pub fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return;
+    };
+    for e in entries.filter_map(Result::ok) {
+        let name = e.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("hilare-"))
+            .and_then(|p| p.parse::<i32>().ok())
+            .filter(|&p| p > 0)
+        else {
+            continue;
+        };
+        let gone = matches!(
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None),
+            Err(nix::errno::Errno::ESRCH)
+        );
+        if gone && e.file_type().is_ok_and(|t| t.is_dir()) {
+            match std::fs::remove_dir_all(e.path()) {
+                Ok(()) => {
+                    tracing::info!(dir = %e.path().display(), "removed the runtime directory of a daemon that is gone")
+                }
+                Err(err) => {
+                    tracing::warn!(dir = %e.path().display(), "cannot remove a stale runtime directory: {err}")
+                }
+            }
+        }
+    }
+}
+
 async fn shutdown() {
     let term = async {
         match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
@@ -128,5 +184,24 @@ async fn shutdown() {
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn only_the_runtime_dirs_of_dead_daemons_are_removed() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dead = tmp.path().join("hilare-999999999");
+        let alive = tmp.path().join(format!("hilare-{}", std::process::id()));
+        let other = tmp.path().join("hilare-notes");
+        for d in [&dead, &alive, &other] {
+            std::fs::create_dir(d).expect("mkdir");
+            std::fs::write(d.join("sim-1"), "").expect("a pty link");
+        }
+        super::clean_stale_runtime_dirs(tmp.path());
+        assert!(!dead.exists(), "a killed daemon's directory is removed");
+        assert!(alive.exists(), "a running daemon's directory is kept");
+        assert!(other.exists(), "what is not ours is kept");
     }
 }
