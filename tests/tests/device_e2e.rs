@@ -165,48 +165,58 @@ async fn the_measured_geometry_is_sent_to_the_robot() {
     stop(daemon, Signal::SIGINT).await;
 }
 
+/// A robot `r` on `dev` with these extra `[[robots]]` lines; the flags that serve it.
+fn robot_config(dir: &Path, dev: &Path, extra: &str) -> [String; 2] {
+    let cfg = dir.join("h.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[[robots]]\nid = \"r\"\ndevice = {:?}\n{extra}",
+            dev.display().to_string()
+        ),
+    )
+    .expect("config");
+    ["--config".into(), cfg.display().to_string()]
+}
+
+/// Uploads a 700 mm straight with `start` and waits until the robot drives it.
+async fn start_driving(c: &reqwest::Client, base: &str) {
+    robot_until(c, base, "the link", |v| v["link_state"] == "up").await;
+    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/r/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    robot_until(c, base, "the run", |v| v["telemetry"]["state"] == "running").await;
+}
+
+/// Serves the robot again and says what state the last daemon left it in.
+async fn state_left_behind(c: &reqwest::Client, args: &[String], logs: &Path) -> Value {
+    let (daemon, base) = serve_with(args, logs).await;
+    let v = robot_until(c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+    stop(daemon, Signal::SIGKILL).await;
+    v["telemetry"]["state"].clone()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_that_stops_stops_its_robot_unless_told_to_leave_it_running() {
     let c = reqwest::Client::new();
     for (on_shutdown, expected) in [("stop", "stopped"), ("continue", "running")] {
         let dir = tempfile::tempdir().expect("tempdir");
         let dev = dir.path().join("epuck");
-        let cfg = dir.path().join("h.toml");
         // Link loss would stop the robot too; here only the shutdown may.
-        std::fs::write(
-            &cfg,
-            format!(
-                "[[robots]]\nid = \"r\"\ndevice = {:?}\non_shutdown = {on_shutdown:?}\non_link_loss = \"continue\"\n",
-                dev.display().to_string()
-            ),
-        )
-        .expect("config");
-        let args = ["--config".into(), cfg.display().to_string()];
+        let extra = format!("on_shutdown = {on_shutdown:?}\non_link_loss = \"continue\"\n");
+        let args = robot_config(dir.path(), &dev, &extra);
         let logs = dir.path().join("logs");
         let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
         let (daemon, base) = serve_with(&args, &logs).await;
-        robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
-        let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
-        let r = c
-            .put(format!("{base}/api/v1/robots/r/plan"))
-            .json(&plan)
-            .send()
-            .await
-            .expect("sent");
-        assert_eq!(r.status(), 202);
-        robot_until(&c, &base, "the run", |v| {
-            v["telemetry"]["state"] == "running"
-        })
-        .await;
+        start_driving(&c, &base).await;
         assert!(stop(daemon, Signal::SIGINT).await.success());
-        // Another daemon looks at the robot: what did the first leave behind?
-        let (daemon, base) = serve_with(&args, &logs).await;
-        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
-        assert_eq!(
-            v["telemetry"]["state"], expected,
-            "on_shutdown = {on_shutdown}: {v}"
-        );
-        stop(daemon, Signal::SIGKILL).await;
+        let left = state_left_behind(&c, &args, &logs).await;
+        assert_eq!(left, expected, "on_shutdown = {on_shutdown}");
     }
 }
 
@@ -216,42 +226,20 @@ async fn a_robot_whose_daemon_vanishes_stops_by_itself_unless_told_to_continue()
     for (on_link_loss, expected) in [("stop", "faulted"), ("continue", "running")] {
         let dir = tempfile::tempdir().expect("tempdir");
         let dev = dir.path().join("epuck");
-        let cfg = dir.path().join("h.toml");
-        std::fs::write(
-            &cfg,
-            format!(
-                "[[robots]]\nid = \"r\"\ndevice = {:?}\non_link_loss = {on_link_loss:?}\n",
-                dev.display().to_string()
-            ),
-        )
-        .expect("config");
-        let args = ["--config".into(), cfg.display().to_string()];
+        let args = robot_config(
+            dir.path(),
+            &dev,
+            &format!("on_link_loss = {on_link_loss:?}\n"),
+        );
         let logs = dir.path().join("logs");
         let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
         let (daemon, base) = serve_with(&args, &logs).await;
-        robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
-        let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
-        let r = c
-            .put(format!("{base}/api/v1/robots/r/plan"))
-            .json(&plan)
-            .send()
-            .await
-            .expect("sent");
-        assert_eq!(r.status(), 202);
-        robot_until(&c, &base, "the run", |v| {
-            v["telemetry"]["state"] == "running"
-        })
-        .await;
+        start_driving(&c, &base).await;
         // Killed outright: nothing is sent, the robot only notices the silence.
         stop(daemon, Signal::SIGKILL).await;
         tokio::time::sleep(Duration::from_secs(3)).await;
-        let (daemon, base) = serve_with(&args, &logs).await;
-        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
-        assert_eq!(
-            v["telemetry"]["state"], expected,
-            "on_link_loss = {on_link_loss}: {v}"
-        );
-        stop(daemon, Signal::SIGKILL).await;
+        let left = state_left_behind(&c, &args, &logs).await;
+        assert_eq!(left, expected, "on_link_loss = {on_link_loss}");
     }
 }
 
@@ -262,19 +250,7 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
     let dev = dir.path().join("epuck");
     let emu = emulate(&dev, &["--start", "200,200,0"]).await;
     let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
-    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
-    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 900, "y_mm": 200}]});
-    let r = c
-        .put(format!("{base}/api/v1/robots/r/plan"))
-        .json(&plan)
-        .send()
-        .await
-        .expect("sent");
-    assert_eq!(r.status(), 202);
-    robot_until(&c, &base, "the run", |v| {
-        v["telemetry"]["state"] == "running"
-    })
-    .await;
+    start_driving(&c, &base).await;
     stop(emu, Signal::SIGKILL).await;
     let t0 = Instant::now();
     let runs = loop {
