@@ -80,7 +80,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Recover(cmd) => println!(
             "{}: {}",
             cmd.file.display(),
-            hilare_daemon::serve::mcap_log::recover(&cmd.file)?
+            hilare_daemon::serve::mcap_log::recover_by_hand(&cmd.file)?
         ),
         Command::Report(cmd) => {
             let bytes = std::fs::read(&cmd.file)

@@ -360,9 +360,24 @@ impl std::fmt::Display for Recovered {
     }
 }
 
+/// [`recover`] for `hilare recover`: refused while a daemon holds the file's directory.
+pub fn recover_by_hand(path: &Path) -> anyhow::Result<Recovered> {
+    // The file a running daemon writes has no end yet either: rewriting it
+    // under the daemon would lose all it logs from then on.
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let _lock = lock_dir(dir).map_err(|e| {
+        anyhow::anyhow!("{e}; stop that daemon first, it finishes its files itself when it stops")
+    })?;
+    recover(path)
+}
+
 /// Finishes an MCAP file left unfinished by a daemon killed outright: every
 /// message up to the first damaged record (the chunk being written) is kept,
 /// and the file is rewritten with its summary and index, then put in place.
+/// The caller holds the directory's lock, so no daemon is writing the file.
 pub fn recover(path: &Path) -> anyhow::Result<Recovered> {
     if is_finished(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))? {
         return Ok(Recovered {
@@ -824,6 +839,18 @@ pub fn schema_json(name: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn recover_by_hand_refuses_a_file_a_running_daemon_writes() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = dir.path().join("hilare-x.mcap");
+        std::fs::write(&file, MAGIC).expect("write");
+        let held = lock_dir(dir.path()).expect("a daemon's lock");
+        let e = recover_by_hand(&file).expect_err("refused");
+        assert!(e.to_string().contains("stop that daemon first"), "{e}");
+        assert_eq!(std::fs::read(&file).expect("read"), MAGIC, "untouched");
+        drop(held);
+    }
 
     #[test]
     fn a_full_disk_is_reported_at_once_and_logging_resumes_when_writes_succeed() {
