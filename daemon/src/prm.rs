@@ -382,6 +382,10 @@ fn roadmap_path(
     let mut nodes = vec![from, to];
     let mut tries = 0;
     while nodes.len() < samples + 2 && tries < samples * 50 {
+        if tries % 1024 == 0 {
+            // A mostly blocked arena makes this loop the long part.
+            deadline.check()?;
+        }
         tries += 1;
         let p = (
             rng.random_range(b.x_min_mm..b.x_max_mm),

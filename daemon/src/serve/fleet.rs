@@ -287,6 +287,8 @@ pub struct RobotState {
     run_ended_by_link_loss: bool,
     /// Telemetry samples received so far, to tell whether the link came back.
     telemetry_seen: u64,
+    /// Link losses so far, so that only the latest one's timer decides.
+    link_losses: u64,
     /// The link was lost during the active run (a hilare robot then faults
     /// the run itself, which is recorded as `link_lost`).
     link_lost_in_run: bool,
@@ -421,6 +423,7 @@ impl Robot {
                 pose_set: false,
                 run_ended_by_link_loss: false,
                 telemetry_seen: 0,
+                link_losses: 0,
                 link_lost_in_run: false,
                 boot_id: None,
                 last_upload: None,
@@ -613,19 +616,24 @@ impl Robot {
             return;
         }
         if self.config.protocol == crate::emulate::RobotProtocol::Hilare {
-            let seen = {
+            let (seen, loss) = {
                 let mut s = self.lock();
-                if s.active.is_none() || s.link_lost_in_run {
+                if s.active.is_none() {
                     return;
                 }
                 s.link_lost_in_run = true;
-                s.telemetry_seen
+                s.link_losses += 1;
+                (s.telemetry_seen, s.link_losses)
             };
             let me = self.clone();
             tokio::spawn(async move {
                 tokio::time::sleep(LINK_LOSS_GRACE).await;
-                let back = me.lock().telemetry_seen != seen;
-                if !back {
+                // Only the latest loss decides, and only if no sample came since.
+                let undecided = {
+                    let s = me.lock();
+                    s.telemetry_seen == seen && s.link_losses == loss
+                };
+                if undecided {
                     me.end_run_by_link_loss();
                 }
             });
@@ -804,8 +812,8 @@ impl Robot {
         {
             let mut s = self.lock();
             s.telemetry_seen += 1;
-            if t.state == RunState::Running {
-                // Still driving: whatever link loss there was did not end the run.
+            if matches!(t.state, RunState::Running | RunState::Paused) {
+                // The run goes on: whatever link loss there was did not end it.
                 s.link_lost_in_run = false;
             }
             let plan_id = match &s.active {
@@ -1144,6 +1152,20 @@ impl Robot {
             );
             if let Some(v) = view {
                 me.publish(StreamEvent::Plan(v));
+            }
+            if params.is_some() {
+                // The robot may have taken the plan's parameters before the
+                // upload failed: give it back those the daemon shows, which
+                // the plan it kept was running with.
+                let (me, kept) = (me.clone(), me.lock().params);
+                tokio::spawn(async move {
+                    if let Err(e) = me.request(HostMsg::SetParams(kept)).await {
+                        me.event_line(
+                            Level::Warning,
+                            format!("restoring the controller parameters after the failed upload failed: {e}"),
+                        );
+                    }
+                });
             }
         };
         let progress = {
