@@ -264,6 +264,13 @@ pub struct SimulateCmd {
     /// Seed of the slip and noise generator.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Wheel diameter of the emulated robot, which its odometry also uses
+    /// (default: the paper's Table 1, 40 mm; hilare's e-puck2 firmware uses 41).
+    #[arg(long, value_name = "MM", value_parser = parse_length_mm)]
+    pub wheel_diameter_mm: Option<f32>,
+    /// Distance between the emulated robot's wheels (default: Table 1, 54 mm; the firmware's 53).
+    #[arg(long, value_name = "MM", value_parser = parse_length_mm)]
+    pub axle_mm: Option<f32>,
 }
 
 /// `hilare bench …`.
@@ -378,6 +385,14 @@ fn parse_time_scale(s: &str) -> Result<f64, String> {
     let x: f64 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
     if !(x.is_finite() && x > 0.0 && x <= 1000.0) {
         return Err(format!("{s} is not a time scale between 0 and 1000"));
+    }
+    Ok(x)
+}
+
+fn parse_length_mm(s: &str) -> Result<f32, String> {
+    let x: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if !hilare_protocol::geometry_length_ok(x) {
+        return Err(format!("{s} is not a length between 10 and 500 mm"));
     }
     Ok(x)
 }

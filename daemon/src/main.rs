@@ -52,6 +52,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 slip: cmd.slip,
                 noise: cmd.noise,
                 seed: cmd.seed,
+                wheel_diameter_mm: cmd.wheel_diameter_mm,
+                axle_mm: cmd.axle_mm,
             })?;
             if cmd.json {
                 println!("{}", serde_json::to_string_pretty(&out)?);

@@ -99,6 +99,10 @@ pub struct SimulateArgs<'a> {
     pub noise: f32,
     /// Seed for slip and noise.
     pub seed: u64,
+    /// Wheel diameter, if not Table 1's.
+    pub wheel_diameter_mm: Option<f32>,
+    /// Axle length, if not Table 1's.
+    pub axle_mm: Option<f32>,
 }
 
 /// Loads a plan and its parameters the way `simulate` does.
@@ -121,7 +125,11 @@ pub fn load_plan(
 /// Runs `simulate` and returns its output; writes the trace if asked.
 pub fn run(args: &SimulateArgs<'_>) -> anyhow::Result<SimulateOutput> {
     let (wps, params) = load_plan(args.waypoints, args.params)?;
+    let mut geometry = SimConfig::default().geometry;
+    geometry.wheel_diameter_mm = args.wheel_diameter_mm.unwrap_or(geometry.wheel_diameter_mm);
+    geometry.axle_mm = args.axle_mm.unwrap_or(geometry.axle_mm);
     let config = SimConfig {
+        geometry,
         start: args.start,
         slip: args.slip,
         noise: args.noise,
