@@ -1,0 +1,242 @@
+//! The e-puck2 image itself in the loop: `hilare-epuck2-qemu` (the real
+//! firmware's code, built with the `qemu` feature) on QEMU's STM32F405 board,
+//! its USART3 on a pty, driven by `hilare serve` through the REST API.
+//!
+//! The ELF is built by `.ci/run` (a thumb build from inside a test would be
+//! slow and would fight the test's own cargo for the target directory) and
+//! found through `HILARE_QEMU_ELF`; without it the test says so and passes,
+//! and `.ci/run` always sets it.
+//!
+//! The link coming up at all checks one thing QEMU does differently from the
+//! chip: its USART never raises the transmit-empty interrupt, so every byte
+//! the firmware sends leaves because the 1 ms tick pends USART3 while bytes
+//! wait (`firmware.rs`, `SysTick`). Without that pend the hello never arrives.
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::Signal;
+use serde_json::{json, Value};
+use tokio::io::AsyncBufReadExt;
+use tokio::process::Child;
+
+use hilare_tests::{hilare_bin, serve, stop};
+
+/// The firmware's GPIOE inputs of each motor, IN1..IN4 (pins.rs, from board.h).
+const LEFT_INPUTS: [u32; 4] = [9, 8, 11, 10];
+const RIGHT_INPUTS: [u32; 4] = [13, 12, 14, 15];
+
+/// The stock firmware's half-step table (coils.rs, from motors.c).
+const HALF_STEP_TABLE: [[bool; 4]; 8] = [
+    [true, false, true, false],
+    [false, false, true, false],
+    [false, true, true, false],
+    [false, true, false, false],
+    [false, true, false, true],
+    [false, false, false, true],
+    [true, false, false, true],
+    [true, false, false, false],
+];
+
+/// Starts QEMU with the image, USART3 (the third `-serial`) on a new pty and
+/// every unmodelled-device access logged to `unimp_log`; returns it and the pty.
+async fn start_qemu(elf: &Path, unimp_log: &Path) -> (Child, PathBuf) {
+    let mut qemu = tokio::process::Command::new("qemu-system-arm")
+        .args(["-M", "netduinoplus2", "-nographic", "-monitor", "none"])
+        .args(["-serial", "null", "-serial", "null", "-serial", "pty"])
+        .args(["-d", "unimp", "-D"])
+        .arg(unimp_log)
+        .arg("-kernel")
+        .arg(elf)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("qemu-system-arm starts");
+    let mut lines = tokio::io::BufReader::new(qemu.stdout.take().expect("piped")).lines();
+    let pty = loop {
+        let l = tokio::time::timeout(Duration::from_secs(20), lines.next_line())
+            .await
+            .expect("QEMU names its pty in time")
+            .expect("stdout")
+            .expect("QEMU prints the pty before anything else");
+        // "char device redirected to /dev/pts/N (label serial2)"
+        if let Some(rest) = l.strip_prefix("char device redirected to ") {
+            break PathBuf::from(rest.split_whitespace().next().expect("a path"));
+        }
+    };
+    (qemu, pty)
+}
+
+async fn robot_until(
+    c: &reqwest::Client,
+    base: &str,
+    what: &str,
+    limit: Duration,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let t0 = Instant::now();
+    loop {
+        if let Ok(r) = c.get(format!("{base}/api/v1/robots/q")).send().await {
+            if let Ok(v) = r.json::<Value>().await {
+                if pred(&v) {
+                    return v;
+                }
+            }
+        }
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Net steps (forward positive) of each motor, decoded from the GPIOE BSRR
+/// writes in QEMU's `-d unimp` log: each write that powers a motor's inputs
+/// puts them at a table entry, and a step is two entries up (or down, for the
+/// mirrored right motor) from the last one; writes that only release the
+/// coils leave the entry where it was, as the firmware does.
+fn steps_from_bsrr_log(log: &str) -> (i64, i64, usize) {
+    let mut index = [0u8; 2];
+    let mut net = [0i64; 2];
+    let mut writes = 0;
+    for line in log.lines() {
+        let Some(rest) =
+            line.strip_prefix("GPIOE: unimplemented device write (size 4, offset 0x018, value 0x")
+        else {
+            continue;
+        };
+        writes += 1;
+        let word = u32::from_str_radix(rest.trim_end_matches(')'), 16).expect("a hex BSRR word");
+        for (m, (inputs, forward_up)) in [(LEFT_INPUTS, true), (RIGHT_INPUTS, false)]
+            .into_iter()
+            .enumerate()
+        {
+            if inputs.iter().all(|p| word & (1 << p) == 0) {
+                continue; // not this motor, or its coils released
+            }
+            let pattern = inputs.map(|p| word & (1 << p) != 0);
+            let entry = HALF_STEP_TABLE
+                .iter()
+                .position(|row| *row == pattern)
+                .unwrap_or_else(|| panic!("BSRR {word:#010x} is no table entry"))
+                as u8;
+            let delta = entry.wrapping_sub(index[m]) & 7;
+            let up = match delta {
+                2 => true,
+                6 => false,
+                0 => continue, // powered again where it rested
+                _ => panic!("motor {m} jumped {delta} table entries at {word:#010x}"),
+            };
+            net[m] += if up == forward_up { 1 } else { -1 };
+            index[m] = entry;
+        }
+    }
+    (net[0], net[1], writes)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() {
+    let Some(elf) = std::env::var_os("HILARE_QEMU_ELF") else {
+        eprintln!(
+            "SKIPPED: HILARE_QEMU_ELF is not set; .ci/run builds hilare-epuck2-qemu and sets it"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let unimp_log = dir.path().join("unimp.log");
+    let (qemu, pty) = start_qemu(Path::new(&elf), &unimp_log).await;
+    let (daemon, base) = serve(&[
+        "--robot".into(),
+        format!("q={}", pty.display()),
+        "--log-dir".into(),
+        dir.path().join("logs").display().to_string(),
+    ])
+    .await;
+    let c = reqwest::Client::new();
+    let v = robot_until(&c, &base, "the link", Duration::from_secs(30), |v| {
+        v["link_state"] == "up"
+    })
+    .await;
+    let firmware = v["firmware"].as_str().expect("firmware named in the hello");
+    assert!(firmware.starts_with("hilare-epuck2 "), "{v}");
+
+    let r = c
+        .put(format!("{base}/api/v1/robots/q/pose"))
+        .json(&json!({"x_mm": 200, "y_mm": 200, "theta_rad": 0}))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 200, "{:?}", r.text().await);
+    let rectangle =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/trajectories/rectangle.json");
+    let mut plan: Value =
+        serde_json::from_str(&std::fs::read_to_string(&rectangle).expect("plan")).expect("json");
+    plan["start"] = json!(true);
+    let r = c
+        .put(format!("{base}/api/v1/robots/q/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202, "{:?}", r.text().await);
+    // The emulator takes 29 s; QEMU runs in real time.
+    let end = robot_until(&c, &base, "the run's end", Duration::from_secs(90), |v| {
+        v["plan"]["state"] == "completed"
+    })
+    .await;
+    let runs: Value = c
+        .get(format!("{base}/api/v1/robots/q/runs"))
+        .send()
+        .await
+        .expect("sent")
+        .json()
+        .await
+        .expect("json");
+    let run = &runs[0];
+    assert_eq!(run["reached_final_waypoint"], true, "{runs}");
+
+    // The emulator with the firmware's own geometry (Geometry::EPUCK_AS_BUILT):
+    // in QEMU the firmware's odometry is the only pose, so the emulator's
+    // odometry must count steps of the same length and heading.
+    let out = std::process::Command::new(hilare_bin())
+        .args(["simulate", "--json", "--start", "200,200,0"])
+        .args([
+            "--wheel-diameter-mm",
+            "41",
+            "--axle-mm",
+            "53",
+            "--waypoints",
+        ])
+        .arg(&rectangle)
+        .output()
+        .expect("simulate runs");
+    assert!(out.status.success(), "{out:?}");
+    let sim: Value = serde_json::from_slice(&out.stdout).expect("json");
+    for key in ["avg_cross_track_error_mm", "duration_s"] {
+        let on_qemu = run[key].as_f64().expect("a figure");
+        let emulated = sim[key].as_f64().expect("a figure");
+        eprintln!("{key}: QEMU {on_qemu:.3}, emulator {emulated:.3}");
+        assert!(
+            (on_qemu - emulated).abs() <= 0.1 * emulated,
+            "{key}: QEMU {on_qemu}, emulator {emulated}; {run}"
+        );
+    }
+
+    // The coils QEMU saw switching count the steps the telemetry reports.
+    let t = &end["telemetry"];
+    let told = (
+        t["steps_left"].as_i64().expect("steps"),
+        t["steps_right"].as_i64().expect("steps"),
+    );
+    stop(daemon, Signal::SIGINT).await;
+    // SIGTERM, not a kill: QEMU flushes its log as it exits.
+    stop(qemu, Signal::SIGTERM).await;
+    let log = std::fs::read_to_string(&unimp_log).expect("QEMU's unimp log");
+    let (left, right, writes) = steps_from_bsrr_log(&log);
+    eprintln!("GPIOE BSRR writes {writes}: left {left}, right {right}; telemetry {told:?}");
+    assert!(
+        told.0 > 1000 && told.1 > 1000,
+        "the rectangle is 1400 mm: {t}"
+    );
+    assert_eq!((left, right), told, "{writes} BSRR writes");
+}
