@@ -281,10 +281,11 @@ static mut BOOT_COUNT: core::mem::MaybeUninit<u32> = core::mem::MaybeUninit::uni
 /// makes every reset within one QEMU process a different id (it goes through
 /// a bijection, so distinct counts never collide), but starts at 0 in every
 /// new process; the SysTick count after start-up is host timing noise (QEMU
-/// runs SysTick from the host clock without `-icount`, and translating the
-/// start-up code takes a different number of host nanoseconds every run), so
-/// it tells QEMU processes apart. Not a security feature, just what the host
-/// needs: a number that changes on each boot.
+/// runs SysTick from the host clock without `-icount`, so how often a loop
+/// runs in 10 ms of it, and where the count stands when it ends, depend on the
+/// host's scheduling), so it tells QEMU processes apart: three QEMU runs of
+/// three boots each gave nine different ids. Not a security feature, just
+/// what the host needs: a number that changes on each boot.
 #[cfg(feature = "qemu")]
 fn qemu_boot_id(syst: &mut cortex_m::peripheral::SYST) -> u32 {
     // SAFETY: read and written once, here, before any interrupt is enabled.
@@ -300,9 +301,12 @@ fn qemu_boot_id(syst: &mut cortex_m::peripheral::SYST) -> u32 {
     syst.set_reload(0x00FF_FFFF);
     syst.clear_current();
     syst.enable_counter();
-    // Long enough for the host's timing to show in the count's low bits.
+    // 10 ms of the 168 MHz count: long enough for the host's scheduling to
+    // change how many times the loop runs (0.6 ms was seen to repeat).
     let mut spin = 0u32;
-    while cortex_m::peripheral::SYST::get_current() > 0x00FF_FFFF - 100_000 {
+    // Cleared, the count reads 0 until the next clock loads the reload value.
+    while cortex_m::peripheral::SYST::get_current() == 0 {}
+    while cortex_m::peripheral::SYST::get_current() > 0x00FF_FFFF - 1_680_000 {
         spin = spin.wrapping_add(1);
     }
     let noise = cortex_m::peripheral::SYST::get_current() ^ spin.rotate_left(16);
