@@ -39,14 +39,13 @@ const HALF_STEP_TABLE: [[bool; 4]; 8] = [
     [true, false, false, false],
 ];
 
-/// Starts QEMU with the image, USART3 (the third `-serial`) on a new pty and
-/// every unmodelled-device access logged to `unimp_log`; returns it and the pty.
-async fn start_qemu(elf: &Path, unimp_log: &Path) -> (Child, PathBuf) {
+/// Starts QEMU with the image, USART3 (the third `-serial`) on a new pty, and
+/// `extra` arguments; returns it and the pty.
+async fn start_qemu(elf: &Path, extra: &[&std::ffi::OsStr]) -> (Child, PathBuf) {
     let mut qemu = tokio::process::Command::new("qemu-system-arm")
-        .args(["-M", "netduinoplus2", "-nographic", "-monitor", "none"])
+        .args(["-M", "netduinoplus2", "-nographic"])
         .args(["-serial", "null", "-serial", "null", "-serial", "pty"])
-        .args(["-d", "unimp", "-D"])
-        .arg(unimp_log)
+        .args(extra)
         .arg("-kernel")
         .arg(elf)
         .stdout(Stdio::piped())
@@ -144,7 +143,19 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let unimp_log = dir.path().join("unimp.log");
-    let (qemu, pty) = start_qemu(Path::new(&elf), &unimp_log).await;
+    let (qemu, pty) = start_qemu(
+        Path::new(&elf),
+        &[
+            "-monitor".as_ref(),
+            "none".as_ref(),
+            // Every unmodelled-device access, GPIOE's BSRR writes among them.
+            "-d".as_ref(),
+            "unimp".as_ref(),
+            "-D".as_ref(),
+            unimp_log.as_os_str(),
+        ],
+    )
+    .await;
     let (daemon, base) = serve(&[
         "--robot".into(),
         format!("q={}", pty.display()),
@@ -239,4 +250,144 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
         "the rectangle is 1400 mm: {t}"
     );
     assert_eq!((left, right), told, "{writes} BSRR writes");
+}
+
+/// Resets the emulated chip through QEMU's monitor: the same system reset QEMU
+/// carries out when the firmware writes `SYSRESETREQ` (as its panic and fault
+/// handlers do). RAM is kept, as on the chip; registers and the image's
+/// initialised data start again.
+async fn reset_chip(monitor: &Path) {
+    use tokio::io::AsyncWriteExt;
+    let mut m = tokio::net::UnixStream::connect(monitor)
+        .await
+        .expect("QEMU's monitor");
+    m.write_all(b"system_reset\n").await.expect("sent");
+    // The monitor echoes the command and prompts again once it is done.
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 512];
+    while !String::from_utf8_lossy(&seen).contains("system_reset\u{1b}[K\r\n(qemu)") {
+        let n = tokio::time::timeout(
+            Duration::from_secs(10),
+            tokio::io::AsyncReadExt::read(&mut m, &mut buf),
+        )
+        .await
+        .expect("the monitor answers")
+        .expect("read");
+        assert!(
+            n > 0,
+            "the monitor closed: {}",
+            String::from_utf8_lossy(&seen)
+        );
+        seen.extend_from_slice(&buf[..n]);
+    }
+}
+
+/// The messages of robot `q`'s event lines in the (one) MCAP log under `logs`.
+fn event_lines(logs: &Path) -> Vec<String> {
+    let file = std::fs::read_dir(logs)
+        .expect("log dir")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("an MCAP log");
+    let bytes = std::fs::read(file).expect("log file");
+    mcap::MessageStream::new(&bytes)
+        .expect("messages")
+        .map(|m| m.expect("message"))
+        .filter(|m| m.channel.topic == "/q/events")
+        .map(|m| {
+            let v: Value = serde_json::from_slice(&m.data).expect("JSON");
+            v["message"].as_str().expect("a message").to_string()
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
+    let Some(elf) = std::env::var_os("HILARE_QEMU_ELF") else {
+        eprintln!(
+            "SKIPPED: HILARE_QEMU_ELF is not set; .ci/run builds hilare-epuck2-qemu and sets it"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let monitor = dir.path().join("monitor.sock");
+    let mut monitor_arg = std::ffi::OsString::from("unix:");
+    monitor_arg.push(&monitor);
+    monitor_arg.push(",server,nowait");
+    let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), &monitor_arg]).await;
+    let logs = dir.path().join("logs");
+    let (daemon, base) = serve(&[
+        "--robot".into(),
+        format!("q={}", pty.display()),
+        "--log-dir".into(),
+        logs.display().to_string(),
+    ])
+    .await;
+    let c = reqwest::Client::new();
+    let long = Duration::from_secs(30);
+    robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
+    let plan =
+        json!({"start": true, "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
+    for reset in 0..2 {
+        let r = c
+            .put(format!("{base}/api/v1/robots/q/plan"))
+            .json(&plan)
+            .send()
+            .await
+            .expect("sent");
+        assert_eq!(r.status(), 202, "{:?}", r.text().await);
+        robot_until(&c, &base, "the run", long, |v| {
+            v["telemetry"]["state"] == "running"
+                && v["telemetry"]["steps_left"].as_i64() > Some(200)
+        })
+        .await;
+        reset_chip(&monitor).await;
+        let v = robot_until(&c, &base, "the restarted robot", long, |v| {
+            v["link_state"] == "up" && v["plan"].is_null() && v["telemetry"]["state"] == "no_plan"
+        })
+        .await;
+        assert_eq!(
+            v["telemetry"]["steps_left"], 0,
+            "a new boot counts from 0: {v}"
+        );
+        let runs: Value = c
+            .get(format!("{base}/api/v1/robots/q/runs"))
+            .send()
+            .await
+            .expect("sent")
+            .json()
+            .await
+            .expect("json");
+        let run = runs
+            .as_array()
+            .expect("runs")
+            .iter()
+            .find(|r| r["run_id"] == reset + 1)
+            .unwrap_or_else(|| panic!("run {}: {runs}", reset + 1));
+        assert_eq!(run["end_state"], "robot_restarted", "{runs}");
+        assert_eq!(run["reached_final_waypoint"], false, "{runs}");
+    }
+    stop(daemon, Signal::SIGINT).await;
+    stop(qemu, Signal::SIGTERM).await;
+
+    // Three boots, three ids, and the daemon said what the resets cost.
+    let events = event_lines(&logs);
+    let boots: Vec<&str> = events
+        .iter()
+        .filter_map(|e| {
+            e.strip_prefix("link up: ")?
+                .rsplit_once("boot ")
+                .map(|(_, id)| id.trim_end_matches(')'))
+        })
+        .collect();
+    eprintln!("boot ids: {boots:?}");
+    let mut distinct = boots.clone();
+    distinct.sort();
+    distinct.dedup();
+    assert!(
+        boots.len() >= 3 && distinct.len() == 3,
+        "boot ids {boots:?}: {events:#?}"
+    );
+    let said = |what: &str| events.iter().filter(|e| e.contains(what)).count();
+    assert_eq!(said("the robot restarted after"), 2, "{events:#?}");
 }
