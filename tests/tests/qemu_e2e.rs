@@ -391,3 +391,71 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
     let said = |what: &str| events.iter().filter(|e| e.contains(what)).count();
     assert_eq!(said("the robot restarted after"), 2, "{events:#?}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan() {
+    let Some(elf) = std::env::var_os("HILARE_QEMU_ELF") else {
+        eprintln!(
+            "SKIPPED: HILARE_QEMU_ELF is not set; .ci/run builds hilare-epuck2-qemu and sets it"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), "none".as_ref()]).await;
+    let args = [
+        "--robot".to_string(),
+        format!("q={}", pty.display()),
+        "--log-dir".into(),
+        dir.path().join("logs").display().to_string(),
+    ];
+    let c = reqwest::Client::new();
+    let long = Duration::from_secs(30);
+    let (daemon, base) = serve(&args).await;
+    robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
+    let plan =
+        json!({"start": true, "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/q/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202, "{:?}", r.text().await);
+    let plan_id = r.json::<Value>().await.expect("json")["plan_id"].clone();
+    robot_until(&c, &base, "the run", long, |v| {
+        v["telemetry"]["state"] == "running" && v["telemetry"]["steps_left"].as_i64() > Some(200)
+    })
+    .await;
+    // Killed outright: nothing more is sent and the pty's host end closes; the
+    // firmware only notices the silence (1.5 s, the default `stop` policy).
+    stop(daemon, Signal::SIGKILL).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+
+    // A new daemon opens the pty again and finds the robot stopped on its own,
+    // its plan still held.
+    let (daemon, base) = serve(&args).await;
+    let v = robot_until(&c, &base, "the robot's state", long, |v| {
+        v["telemetry"]["state"].is_string() && v["plan"]["plan_id"] == plan_id
+    })
+    .await;
+    assert_eq!(v["telemetry"]["state"], "faulted", "{v}");
+    let steps = v["telemetry"]["steps_left"].as_i64().expect("steps");
+    assert!(steps > 200 && steps < 5000, "stopped part way: {v}");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let later = robot_until(&c, &base, "telemetry", long, |_| true).await;
+    assert_eq!(later["telemetry"]["steps_left"], steps, "{later}");
+
+    // A Start runs the held plan again.
+    let r = c
+        .post(format!("{base}/api/v1/robots/q/start"))
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 200, "{:?}", r.text().await);
+    robot_until(&c, &base, "the run again", long, |v| {
+        v["telemetry"]["state"] == "running" && v["telemetry"]["steps_left"].as_i64() > Some(steps)
+    })
+    .await;
+    stop(daemon, Signal::SIGINT).await;
+    stop(qemu, Signal::SIGTERM).await;
+}
