@@ -185,3 +185,58 @@ fn bad_input_is_a_clear_error_and_nonzero_exit() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("THETA_RAD"));
 }
+
+#[test]
+fn the_emulated_robot_can_be_built_to_other_wheel_and_axle_figures() {
+    let rect = docs("rectangle.json");
+    let run = |geometry: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "simulate",
+            "--waypoints",
+            rect.to_str().expect("utf-8 path"),
+            "--start",
+            "200,200,0",
+            "--json",
+        ];
+        args.extend_from_slice(geometry);
+        let out = hilare(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&out.stdout).expect("one JSON object");
+        // Wall-clock speed, the one figure that differs between equal runs.
+        v["simulated_s_per_wall_s"].take();
+        v
+    };
+    let table_1 = run(&[]);
+    assert_eq!(
+        table_1,
+        run(&["--wheel-diameter-mm", "40", "--axle-mm", "54"]),
+        "the defaults are Table 1's"
+    );
+    // hilare's e-puck2 firmware: steps 2.5 % longer turn the robot at other
+    // step counts, so its corners, and the error they leave, differ.
+    let as_built = run(&["--wheel-diameter-mm", "41", "--axle-mm", "53"]);
+    assert_eq!(as_built["reached_final_waypoint"], true, "{as_built}");
+    assert_ne!(
+        as_built["avg_cross_track_error_mm"], table_1["avg_cross_track_error_mm"],
+        "{as_built}"
+    );
+
+    let out = hilare(&[
+        "simulate",
+        "--waypoints",
+        rect.to_str().expect("utf-8 path"),
+        "--axle-mm",
+        "5",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("between 10 and 500 mm"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
