@@ -4,7 +4,8 @@
 //! is tested on the host: which GPIO pin drives which coil, the stepper phase
 //! sequence, the byte queues between the UART interrupt and the robot core,
 //! and the 1 ms tick that joins them to [`hilare_firmware_link::Robot`]. The
-//! binary (`src/main.rs`, feature `board`) only hands these the peripherals.
+//! binary (`src/firmware.rs`, built as `hilare-epuck2` with feature `board`,
+//! or as `hilare-epuck2-qemu` with `qemu`) only hands these the peripherals.
 #![no_std]
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
