@@ -165,6 +165,14 @@ async fn the_measured_geometry_is_sent_to_the_robot() {
     stop(daemon, Signal::SIGINT).await;
 }
 
+/// Kills the emulated robot outright and takes its device away, as a robot
+/// switched off takes its rfcomm device with it. Left behind, its link would
+/// point at whichever pty the system hands out next: another test's robot.
+async fn switch_off(emu: Child, dev: &Path) {
+    stop(emu, Signal::SIGKILL).await;
+    let _ = std::fs::remove_file(dev);
+}
+
 /// A robot `r` on `dev` with these extra `[[robots]]` lines; the flags that serve it.
 fn robot_config(dir: &Path, dev: &Path, extra: &str) -> [String; 2] {
     let cfg = dir.join("h.toml");
@@ -251,7 +259,7 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
     let emu = emulate(&dev, &["--start", "200,200,0"]).await;
     let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
     start_driving(&c, &base).await;
-    stop(emu, Signal::SIGKILL).await;
+    switch_off(emu, &dev).await;
     let t0 = Instant::now();
     let runs = loop {
         let runs: Value = c
@@ -373,7 +381,7 @@ async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
             && v["telemetry"]["pose"]["x_mm"].as_f64() > Some(240.0)
     })
     .await;
-    stop(emu, Signal::SIGKILL).await;
+    switch_off(emu, &dev).await;
     let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
     let t0 = Instant::now();
     let runs = loop {
@@ -439,7 +447,7 @@ async fn a_failed_upload_says_so_beside_the_plan_the_robot_kept() {
         v["plan"]["state"] == "uploading"
     })
     .await;
-    stop(emu, Signal::SIGKILL).await;
+    switch_off(emu, &dev).await;
     let v = robot_until(&c, &base, "the upload's failure", |v| {
         v["plan"]["last_upload"]["state"] == "failed"
     })
