@@ -143,3 +143,37 @@ pub async fn stop(
         .expect("stops in time")
         .expect("exit status")
 }
+
+/// GETs `url` and reads the answer as JSON.
+pub async fn get_json(c: &reqwest::Client, url: String) -> serde_json::Value {
+    c.get(url)
+        .send()
+        .await
+        .expect("get")
+        .json()
+        .await
+        .expect("json")
+}
+
+/// Polls robot `id`'s view until `pred` holds, for at most `limit`; returns the view.
+pub async fn robot_until(
+    c: &reqwest::Client,
+    base: &str,
+    id: &str,
+    what: &str,
+    limit: std::time::Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Ok(r) = c.get(format!("{base}/api/v1/robots/{id}")).send().await {
+            if let Ok(v) = r.json::<serde_json::Value>().await {
+                if pred(&v) {
+                    return v;
+                }
+            }
+        }
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}

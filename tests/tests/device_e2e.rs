@@ -9,7 +9,7 @@ use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 use tokio::process::Child;
 
-use hilare_tests::{emulate, serve, stop};
+use hilare_tests::{emulate, get_json, serve, stop};
 
 async fn serve_robot(dev: &Path, log_dir: &Path) -> (Child, String) {
     serve_with(&["--robot".into(), format!("r={}", dev.display())], log_dir).await
@@ -27,21 +27,7 @@ async fn robot_until(
     what: &str,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    let t0 = Instant::now();
-    loop {
-        if let Ok(r) = c.get(format!("{base}/api/v1/robots/r")).send().await {
-            if let Ok(v) = r.json::<Value>().await {
-                if pred(&v) {
-                    return v;
-                }
-            }
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "timed out waiting for {what}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    hilare_tests::robot_until(c, base, "r", what, Duration::from_secs(60), pred).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -87,14 +73,7 @@ async fn plans_survive_a_daemon_restart_and_not_a_robot_restart() {
         v["plan"]["state"] == "completed"
     })
     .await;
-    let runs: Value = c
-        .get(format!("{base}/api/v1/robots/r/runs"))
-        .send()
-        .await
-        .expect("sent")
-        .json()
-        .await
-        .expect("json");
+    let runs: Value = get_json(&c, format!("{base}/api/v1/robots/r/runs")).await;
     let run = &runs[0];
     assert_eq!(run["plan_id"], plan_id, "{runs}");
     assert_eq!(run["reached_final_waypoint"], true, "{runs}");
@@ -262,14 +241,7 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
     switch_off(emu, &dev).await;
     let t0 = Instant::now();
     let runs = loop {
-        let runs: Value = c
-            .get(format!("{base}/api/v1/robots/r/runs"))
-            .send()
-            .await
-            .expect("sent")
-            .json()
-            .await
-            .expect("json");
+        let runs: Value = get_json(&c, format!("{base}/api/v1/robots/r/runs")).await;
         if runs[0]["active"] == false {
             break runs;
         }
@@ -385,14 +357,7 @@ async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
     let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
     let t0 = Instant::now();
     let runs = loop {
-        let runs: Value = c
-            .get(format!("{base}/api/v1/robots/r/runs"))
-            .send()
-            .await
-            .expect("sent")
-            .json()
-            .await
-            .expect("json");
+        let runs: Value = get_json(&c, format!("{base}/api/v1/robots/r/runs")).await;
         if runs[0]["active"] == false {
             break runs;
         }

@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
@@ -75,18 +75,7 @@ async fn robot_until(
     limit: Duration,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    let t0 = Instant::now();
-    loop {
-        if let Ok(r) = c.get(format!("{base}/api/v1/robots/q")).send().await {
-            if let Ok(v) = r.json::<Value>().await {
-                if pred(&v) {
-                    return v;
-                }
-            }
-        }
-        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    hilare_tests::robot_until(c, base, "q", what, limit, pred).await
 }
 
 /// Net steps (forward positive) of each motor, decoded from the GPIOE BSRR
@@ -195,14 +184,7 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
         v["plan"]["state"] == "completed"
     })
     .await;
-    let runs: Value = c
-        .get(format!("{base}/api/v1/robots/q/runs"))
-        .send()
-        .await
-        .expect("sent")
-        .json()
-        .await
-        .expect("json");
+    let runs: Value = hilare_tests::get_json(&c, format!("{base}/api/v1/robots/q/runs")).await;
     let run = &runs[0];
     assert_eq!(run["reached_final_waypoint"], true, "{runs}");
 
@@ -350,14 +332,7 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
             v["telemetry"]["steps_left"], 0,
             "a new boot counts from 0: {v}"
         );
-        let runs: Value = c
-            .get(format!("{base}/api/v1/robots/q/runs"))
-            .send()
-            .await
-            .expect("sent")
-            .json()
-            .await
-            .expect("json");
+        let runs: Value = hilare_tests::get_json(&c, format!("{base}/api/v1/robots/q/runs")).await;
         let run = runs
             .as_array()
             .expect("runs")

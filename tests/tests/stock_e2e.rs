@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 
-use hilare_tests::{emulate, emulate_piped, emulator_final_line, serve, stop};
+use hilare_tests::{emulate, emulate_piped, emulator_final_line, get_json, serve, stop};
 
 /// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds it.
 async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
@@ -29,21 +29,11 @@ async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) 
     .await
 }
 
-async fn get(c: &reqwest::Client, url: String) -> Value {
-    c.get(url)
-        .send()
-        .await
-        .expect("get")
-        .json()
-        .await
-        .expect("json")
-}
-
 /// Waits for the robot's link to come up; returns the robot as the API shows it.
 async fn wait_up(c: &reqwest::Client, base: &str) -> Value {
     let t0 = Instant::now();
     loop {
-        let v = get(c, format!("{base}/api/v1/robots/stock")).await;
+        let v = get_json(c, format!("{base}/api/v1/robots/stock")).await;
         if v["link_state"] == "up" {
             return v;
         }
@@ -73,7 +63,7 @@ async fn start_rectangle(c: &reqwest::Client, base: &str) {
 async fn wait_run_end(c: &reqwest::Client, base: &str) -> Value {
     let t0 = Instant::now();
     loop {
-        let runs = get(c, format!("{base}/api/v1/robots/stock/runs")).await;
+        let runs = get_json(c, format!("{base}/api/v1/robots/stock/runs")).await;
         if let Some(r) = runs
             .as_array()
             .and_then(|a| a.first())
@@ -120,7 +110,7 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
     let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
     assert!(xte > 0.5 && xte < 10.0, "{run}");
-    let pose = get(&c, format!("{base}/api/v1/robots/stock")).await;
+    let pose = get_json(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         pose["pose"]["x_mm"].as_f64().expect("x"),
         pose["pose"]["y_mm"].as_f64().expect("y"),
@@ -160,7 +150,7 @@ async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
     let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
     assert!(xte < 15.0, "{run}");
-    let robot = get(&c, format!("{base}/api/v1/robots/stock")).await;
+    let robot = get_json(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         robot["pose"]["x_mm"].as_f64().expect("x"),
         robot["pose"]["y_mm"].as_f64().expect("y"),
@@ -206,7 +196,7 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     start_rectangle(&c, &base).await;
     // Past the lost byte, the robot driving its plan.
     tokio::time::sleep(Duration::from_secs(6)).await;
-    let plan = get(&c, format!("{base}/api/v1/robots/stock/plan")).await;
+    let plan = get_json(&c, format!("{base}/api/v1/robots/stock/plan")).await;
     assert_eq!(plan["state"], "running", "{plan}");
     assert!(stop(daemon, Signal::SIGINT).await.success());
     let last = emulator_final_line(emu, out).await;
@@ -227,22 +217,8 @@ async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     let robot_until = |base: String, pred: fn(&Value) -> bool| {
         let c = c.clone();
         async move {
-            let t0 = Instant::now();
-            loop {
-                let v: Value = c
-                    .get(format!("{base}/api/v1/robots/stock"))
-                    .send()
-                    .await
-                    .expect("get")
-                    .json()
-                    .await
-                    .expect("json");
-                if pred(&v) {
-                    return v;
-                }
-                assert!(t0.elapsed() < Duration::from_secs(30), "timed out: {v}");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
+            let limit = Duration::from_secs(30);
+            hilare_tests::robot_until(&c, &base, "stock", "the link's state", limit, pred).await
         }
     };
     // hilare's protocol to a stock robot: the unanswered hello is explained.
