@@ -259,10 +259,10 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
                 kind: RobotKind::Emulated,
                 start: None,
                 params: ControllerParams::PAPER,
-                protocol: crate::emulate::RobotProtocol::Hilare,
+                protocol: crate::robot::emulate::RobotProtocol::Hilare,
                 geometry: None,
-                on_link_loss: crate::session::LinkLossPolicy::Stop,
-                on_shutdown: crate::session::ShutdownPolicy::Stop,
+                on_link_loss: crate::robot::session::LinkLossPolicy::Stop,
+                on_shutdown: crate::robot::session::ShutdownPolicy::Stop,
             })
             .collect(),
         rotate_bytes: u64::MAX / 2,
@@ -429,7 +429,7 @@ pub struct StopBench {
 /// different point of the upload in each run, through the daemon's own session
 /// logic and the emulated robot in virtual time (115200 baud radios).
 pub fn stop_under_upload(latency_ms: u32, loss: f64, runs: u32) -> anyhow::Result<StopBench> {
-    use crate::session_sim::SessionHarness;
+    use crate::robot::session_sim::SessionHarness;
     use hilare_firmware_link::sim::radio::RadioConfig;
     use hilare_protocol::{HostMsg, RunState};
 
@@ -519,8 +519,8 @@ pub struct StockBench {
 /// Runs the paper's rectangle through the stock driver and the emulated
 /// stock robot at each round trip, pipelined and stop-and-wait.
 pub fn stock(rtts_ms: &[u32]) -> anyhow::Result<Vec<StockBench>> {
-    use crate::session::LinkLossPolicy;
-    use crate::stock::{VirtualRig, PIPELINE_DEPTH};
+    use crate::robot::session::LinkLossPolicy;
+    use crate::robot::stock::{VirtualRig, PIPELINE_DEPTH};
     use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
     use hilare_firmware_link::sim::asercom::Impairments;
     use hilare_protocol::HostMsg;

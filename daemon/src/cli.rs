@@ -73,8 +73,8 @@ pub struct EmulateCmd {
     #[arg(long, default_value_t = 1.0, value_parser = parse_time_scale)]
     pub time_scale: f64,
     /// Firmware to emulate: hilare's own, or the stock Advanced Sercom firmware.
-    #[arg(long, value_enum, default_value_t = crate::emulate::RobotProtocol::Hilare)]
-    pub protocol: crate::emulate::RobotProtocol,
+    #[arg(long, value_enum, default_value_t = crate::robot::emulate::RobotProtocol::Hilare)]
+    pub protocol: crate::robot::emulate::RobotProtocol,
     /// Stock firmware only: probability that a byte is lost, each way.
     #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
     pub byte_loss: f64,

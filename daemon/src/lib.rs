@@ -1,19 +1,14 @@
 //! The hilare ground station behind the `hilare` command.
+//!
+//! The tree follows the layers (see `ARCHITECTURE.md`): [`robot`] speaks to one robot over
+//! its serial link, [`serve`] is the daemon that runs a fleet of them behind HTTP, Foxglove and
+//! MCAP logs, [`tools`] are the offline commands (planning, simulation, tuning, reports), and
+//! [`bench`] measures all of it.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod bench;
 pub mod cli;
-pub mod emulate;
-pub mod link;
-pub mod plan_file;
-pub mod prm;
-pub mod reconnect;
-pub mod report;
+pub mod robot;
 pub mod serve;
-pub mod session;
-pub mod session_sim;
-pub mod simulate;
-pub mod stock;
-pub mod svg;
-pub mod tune;
+pub mod tools;

@@ -5,12 +5,13 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
+use hilare_daemon::bench;
 use hilare_daemon::cli::{BenchCmd, Cli, Command, EmulateCmd, TuneCmd, UploadCmd};
-use hilare_daemon::emulate::{Emulator, EmulatorConfig, Pty};
-use hilare_daemon::link::{LinkOptions, SerialLink};
-use hilare_daemon::plan_file::PlanFile;
+use hilare_daemon::robot::emulate::{Emulator, EmulatorConfig, Pty};
+use hilare_daemon::robot::link::{LinkOptions, SerialLink};
 use hilare_daemon::serve::config::{ServeConfig, ServeFlags};
-use hilare_daemon::{bench, simulate};
+use hilare_daemon::tools::plan_file::PlanFile;
+use hilare_daemon::tools::simulate;
 use hilare_protocol::{plan_crc32, ControllerParams, HostMsg};
 
 fn main() -> std::process::ExitCode {
@@ -89,22 +90,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .with_context(|| format!("cannot read {}", cmd.file.display()))?;
             let robots = match &cmd.robot {
                 Some(r) => vec![r.clone()],
-                None => hilare_daemon::report::robots(&bytes)
+                None => hilare_daemon::tools::report::robots(&bytes)
                     .with_context(|| format!("{} is not an MCAP file", cmd.file.display()))?,
             };
             std::fs::create_dir_all(&cmd.out)
                 .with_context(|| format!("cannot create {}", cmd.out.display()))?;
             let mut all = Vec::new();
             for robot in &robots {
-                for r in hilare_daemon::report::runs(&bytes, robot, cmd.v_r_mm_s)? {
+                for r in hilare_daemon::tools::report::runs(&bytes, robot, cmd.v_r_mm_s)? {
                     let base = format!("{}-run{}", r.robot, r.run);
                     std::fs::write(
                         cmd.out.join(format!("{base}-path.svg")),
-                        hilare_daemon::report::path_svg(&r),
+                        hilare_daemon::tools::report::path_svg(&r),
                     )?;
                     std::fs::write(
                         cmd.out.join(format!("{base}-velocity.svg")),
-                        hilare_daemon::report::velocity_svg(&r),
+                        hilare_daemon::tools::report::velocity_svg(&r),
                     )?;
                     all.push(r);
                 }
@@ -129,11 +130,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plan(cmd) => {
             let text = std::fs::read_to_string(&cmd.arena)
                 .with_context(|| format!("cannot read {}", cmd.arena.display()))?;
-            let arena: hilare_daemon::prm::Arena = serde_json::from_str(&text)
+            let arena: hilare_daemon::tools::prm::Arena = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a valid arena file", cmd.arena.display()))?;
-            let path = hilare_daemon::prm::plan(
+            let path = hilare_daemon::tools::prm::plan(
                 &arena,
-                &hilare_daemon::prm::PlanQuery {
+                &hilare_daemon::tools::prm::PlanQuery {
                     from: cmd.from,
                     to: cmd.to,
                     seed: cmd.seed,
@@ -281,7 +282,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn tune(cmd: TuneCmd) -> anyhow::Result<()> {
     let (waypoints, base) = simulate::load_plan(&cmd.waypoints, None)?;
-    let cfg = hilare_daemon::tune::TuneConfig {
+    let cfg = hilare_daemon::tools::tune::TuneConfig {
         waypoints,
         start: cmd.start,
         base,
@@ -290,7 +291,7 @@ fn tune(cmd: TuneCmd) -> anyhow::Result<()> {
         particles: cmd.particles.max(2),
         seed: cmd.seed,
     };
-    let r = hilare_daemon::tune::tune(&cfg)?;
+    let r = hilare_daemon::tools::tune::tune(&cfg)?;
     std::fs::create_dir_all(&cmd.out)
         .with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let write = |name: &str, text: String| -> anyhow::Result<()> {
@@ -298,8 +299,11 @@ fn tune(cmd: TuneCmd) -> anyhow::Result<()> {
         std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))
     };
     write("front.json", serde_json::to_string_pretty(&r.front)?)?;
-    write("front.csv", hilare_daemon::tune::front_csv(&r.front)?)?;
-    write("front.svg", hilare_daemon::tune::front_svg(&r))?;
+    write(
+        "front.csv",
+        hilare_daemon::tools::tune::front_csv(&r.front)?,
+    )?;
+    write("front.svg", hilare_daemon::tools::tune::front_svg(&r))?;
     let c = &r.chosen;
     let params = serde_json::json!({ "params": {
         "k1": c.k1, "k2": c.k2, "k3": c.k3, "v_max_mm_s": c.v_max_mm_s, "omega_max_rad_s": c.omega_max_rad_s
@@ -315,7 +319,7 @@ fn tune(cmd: TuneCmd) -> anyhow::Result<()> {
             r.front.len(),
             cmd.out.display()
         );
-        let show = |name: &str, p: &hilare_daemon::tune::Point| {
+        let show = |name: &str, p: &hilare_daemon::tools::tune::Point| {
             println!(
                 "  {name:<8} k1 {:.4} k2 {:.4} k3 {:.4} v_max {:.1} mm/s ω_max {:.3} rad/s: cross-track {:.2} mm, velocity error {:.2} mm/s",
                 p.k1, p.k2, p.k3, p.v_max_mm_s, p.omega_max_rad_s, p.avg_cross_track_error_mm, p.avg_linear_velocity_error_mm_s

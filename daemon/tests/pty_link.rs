@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use hilare_daemon::emulate::{Control, Emulator, EmulatorConfig, Pty};
-use hilare_daemon::link::{LinkError, LinkOptions, SerialLink};
+use hilare_daemon::robot::emulate::{Control, Emulator, EmulatorConfig, Pty};
+use hilare_daemon::robot::link::{LinkError, LinkOptions, SerialLink};
 use hilare_protocol::link::host::DownReason;
 use hilare_protocol::link::upload::UploadError;
 use hilare_protocol::{plan_crc32, Waypoint};

@@ -1,8 +1,8 @@
 //! The session's sans-IO core against the emulated robot, in virtual time:
 //! a Stop never waits behind an upload, and a shutdown stops the robot.
 
-use hilare_daemon::session::CommandError;
-use hilare_daemon::session_sim::SessionHarness;
+use hilare_daemon::robot::session::CommandError;
+use hilare_daemon::robot::session_sim::SessionHarness;
 use hilare_firmware_link::sim::radio::RadioConfig;
 use hilare_protocol::{HostMsg, Pose, RunState, Waypoint, MAX_FRAME_LEN};
 use tokio::sync::oneshot;
@@ -188,7 +188,7 @@ fn a_stop_right_after_an_upload_that_starts_it_keeps_the_robot_still() {
     };
     b.core.command(
         b.now(),
-        hilare_daemon::session::SessionCommand::Upload {
+        hilare_daemon::robot::session::SessionCommand::Upload {
             waypoints: rectangle(),
             plan_id: 7,
             start: true,
@@ -220,7 +220,7 @@ fn refused_parameters_fail_the_upload_before_any_waypoint_is_sent() {
     };
     b.core.command(
         b.now(),
-        hilare_daemon::session::SessionCommand::Upload {
+        hilare_daemon::robot::session::SessionCommand::Upload {
             waypoints: rectangle(),
             plan_id: 8,
             start: true,
@@ -246,9 +246,9 @@ fn refused_parameters_fail_the_upload_before_any_waypoint_is_sent() {
 fn a_stop_asked_while_the_link_is_down_goes_out_as_soon_as_it_is_back() {
     // A robot told to keep driving without its daemon: while the radio fades
     // the daemon loses the link, the user presses Stop, the radio returns.
-    let opts = hilare_daemon::link::LinkOptions {
+    let opts = hilare_daemon::robot::link::LinkOptions {
         stop_on_link_loss: false,
-        ..hilare_daemon::link::LinkOptions::default()
+        ..hilare_daemon::robot::link::LinkOptions::default()
     };
     let mut b = SessionHarness::with_options(RadioConfig::default(), 11, opts);
     assert!(b.run_until(3_000, |b| b.core.link().is_up()));
@@ -293,7 +293,7 @@ fn large_rectangle() -> Vec<Waypoint> {
 
 #[test]
 fn the_session_uploads_and_stops_across_the_wrap_of_its_millisecond_clock() {
-    let opts = hilare_daemon::link::LinkOptions::default();
+    let opts = hilare_daemon::robot::link::LinkOptions::default();
     // 49.7 days of uptime, half a second before the wrap.
     let start = hilare_protocol::Millis::from_ms(u32::MAX - 500);
     let mut b = SessionHarness::with_clocks(RadioConfig::default(), 12, opts, start);

@@ -20,7 +20,7 @@ use tokio_stream::{Stream, StreamExt};
 use utoipa::{OpenApi, ToSchema};
 
 use super::fleet::{Fleet, PlanView, PoseView, Robot, RobotError, RobotView, RunView, StreamEvent};
-use crate::plan_file::{validate_waypoints, ParamsJson, PlanFileError, WaypointJson};
+use crate::tools::plan_file::{validate_waypoints, ParamsJson, PlanFileError, WaypointJson};
 
 /// Largest request body: a 4096-waypoint plan is about 200 kB of JSON.
 pub const BODY_LIMIT: usize = 1024 * 1024;
@@ -386,7 +386,7 @@ async fn get_run(
 #[serde(deny_unknown_fields)]
 pub struct PlanPathRequest {
     /// The arena and its obstacles.
-    pub arena: crate::prm::Arena,
+    pub arena: crate::tools::prm::Arena,
     /// Start position.
     pub from: WaypointJson,
     /// Goal position.
@@ -405,12 +405,12 @@ const PLAN_TIME_BUDGET: std::time::Duration = std::time::Duration::from_secs(5);
 /// The arena must lie within ±100 m, with at most 256 obstacles (polygons of at most 64
 /// vertices); the path at most 4096 waypoints; planning at most 5 s. Beyond these: 422.
 #[utoipa::path(post, path = "/api/v1/plan", request_body = PlanPathRequest,
-    responses((status = 200, body = crate::prm::PlannedPath), (status = 400, body = Problem), (status = 422, body = Problem)))]
+    responses((status = 200, body = crate::tools::prm::PlannedPath), (status = 400, body = Problem), (status = 422, body = Problem)))]
 async fn plan_path(
     body: Result<Json<PlanPathRequest>, JsonRejection>,
-) -> Result<Json<crate::prm::PlannedPath>, ApiError> {
+) -> Result<Json<crate::tools::prm::PlannedPath>, ApiError> {
     let Json(req) = body?;
-    let query = crate::prm::PlanQuery {
+    let query = crate::tools::prm::PlanQuery {
         from: (req.from.x_mm, req.from.y_mm),
         to: (req.to.x_mm, req.to.y_mm),
         seed: req.seed.unwrap_or(1),
@@ -421,7 +421,7 @@ async fn plan_path(
     // (the arena, obstacles, samples and output are bounded by the planner itself).
     let arena = req.arena;
     let result = tokio::task::spawn_blocking(move || {
-        crate::prm::plan_within(&arena, &query, PLAN_TIME_BUDGET)
+        crate::tools::prm::plan_within(&arena, &query, PLAN_TIME_BUDGET)
     })
     .await
     .map_err(|e| {
@@ -454,13 +454,13 @@ async fn run_figure(
     let path = s.log_dir.join(&run.log_file);
     // Streamed on a blocking thread, up to the run's end: a log of hundreds of MiB is never held whole.
     let svg = tokio::task::spawn_blocking(move || -> Result<String, String> {
-        let found = crate::report::run_in_file(&path, &id, run.start_log_ns)
+        let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
             .map_err(|e| format!("{e:#}"))?
             .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
         Ok(if figure == "path.svg" {
-            crate::report::path_svg(&found)
+            crate::tools::report::path_svg(&found)
         } else {
-            crate::report::velocity_svg(&found)
+            crate::tools::report::velocity_svg(&found)
         })
     })
     .await
@@ -579,8 +579,8 @@ async fn get_log(
         WaypointJson,
         ParamsJson,
         PlanPathRequest,
-        crate::prm::PlannedPath,
-        crate::prm::Arena
+        crate::tools::prm::PlannedPath,
+        crate::tools::prm::Arena
     )),
     modifiers(&ProblemResponses)
 )]

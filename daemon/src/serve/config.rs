@@ -24,8 +24,8 @@ use hilare_firmware_link::Geometry;
 use hilare_protocol::{ControllerParams, Pose};
 use serde::Deserialize;
 
-use crate::plan_file::ParamsJson;
-use crate::session::{LinkLossPolicy, ShutdownPolicy};
+use crate::robot::session::{LinkLossPolicy, ShutdownPolicy};
+use crate::tools::plan_file::ParamsJson;
 
 /// The TOML file.
 #[derive(Debug, Default, Deserialize)]
@@ -104,7 +104,7 @@ pub struct RobotSection {
     pub params_file: Option<PathBuf>,
     /// Firmware the robot runs: `hilare` (default) or `asercom` (stock, driven from the daemon).
     #[serde(default)]
-    pub protocol: crate::emulate::RobotProtocol,
+    pub protocol: crate::robot::emulate::RobotProtocol,
     /// Measured wheel diameter: sent to a robot on hilare's firmware when it
     /// connects, used by the daemon's odometry for one on the stock firmware
     /// (default: the robot's own, or for stock robots the e-puck as built, 41 mm).
@@ -174,7 +174,7 @@ pub struct RobotConfig {
     /// Controller parameters.
     pub params: ControllerParams,
     /// Firmware the robot runs.
-    pub protocol: crate::emulate::RobotProtocol,
+    pub protocol: crate::robot::emulate::RobotProtocol,
     /// Drive geometry measured for this robot, if given.
     pub geometry: Option<Geometry>,
     /// What the robot does when its link to the daemon is lost.
@@ -293,7 +293,7 @@ pub struct RobotFlag {
     /// Serial speed, if given.
     pub baud: Option<u32>,
     /// Firmware, if given (`:asercom` for a stock robot).
-    pub protocol: Option<crate::emulate::RobotProtocol>,
+    pub protocol: Option<crate::robot::emulate::RobotProtocol>,
 }
 
 /// Parses `ID=DEVICE[@BAUD][:asercom|:hilare]`.
@@ -303,8 +303,8 @@ pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
         .ok_or_else(|| format!("expected ID=DEVICE[@BAUD][:asercom], got {s:?}"))?;
     // Only a known firmware name after the last ':' is one; a device path may hold ':' (COM ports do not, URLs might).
     let (rest, protocol) = match rest.rsplit_once(':') {
-        Some((r, "asercom")) => (r, Some(crate::emulate::RobotProtocol::Asercom)),
-        Some((r, "hilare")) => (r, Some(crate::emulate::RobotProtocol::Hilare)),
+        Some((r, "asercom")) => (r, Some(crate::robot::emulate::RobotProtocol::Asercom)),
+        Some((r, "hilare")) => (r, Some(crate::robot::emulate::RobotProtocol::Hilare)),
         _ => (rest, None),
     };
     let (device, baud) = match rest.rsplit_once('@') {
@@ -418,7 +418,7 @@ impl ServeConfig {
             check_id(&r.id).map_err(anyhow::Error::msg)?;
             let mut params = ControllerParams::PAPER;
             if let Some(f) = &r.params_file {
-                params = crate::plan_file::read_params(f)?.apply(params)?;
+                params = crate::tools::plan_file::read_params(f)?.apply(params)?;
             }
             if let Some(p) = &r.params {
                 params = p.apply(params)?;
@@ -471,7 +471,7 @@ impl ServeConfig {
                 kind: RobotKind::Emulated,
                 start: Some(Pose::new(200.0, 200.0, 0.0)),
                 params: ControllerParams::PAPER,
-                protocol: crate::emulate::RobotProtocol::Hilare,
+                protocol: crate::robot::emulate::RobotProtocol::Hilare,
                 geometry: None,
                 on_link_loss: LinkLossPolicy::Stop,
                 on_shutdown: ShutdownPolicy::Stop,
@@ -759,7 +759,7 @@ params = { k1 = 0.5 }
             (
                 "/dev/rfcomm1",
                 Some(57_600),
-                Some(crate::emulate::RobotProtocol::Asercom)
+                Some(crate::robot::emulate::RobotProtocol::Asercom)
             )
         );
         let f = parse_robot_flag("s=/dev/rfcomm1:asercom").expect("stock, default baud");
@@ -769,7 +769,10 @@ params = { k1 = 0.5 }
             ..ServeFlags::default()
         })
         .expect("valid");
-        assert_eq!(c.robots[0].protocol, crate::emulate::RobotProtocol::Asercom);
+        assert_eq!(
+            c.robots[0].protocol,
+            crate::robot::emulate::RobotProtocol::Asercom
+        );
         assert!(parse_robot_flag("x=/dev/y@fast").is_err());
     }
 }

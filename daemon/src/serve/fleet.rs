@@ -18,8 +18,8 @@ use utoipa::ToSchema;
 use super::config::{RobotConfig, RobotKind};
 use super::mcap_log::{now_ns, Level, LogItem, LogSender};
 use super::plan_cache::PlanCache;
-use crate::emulate::{Emulator, EmulatorConfig, Pty};
-use crate::session::{
+use crate::robot::emulate::{Emulator, EmulatorConfig, Pty};
+use crate::robot::session::{
     CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
 };
 
@@ -398,8 +398,8 @@ impl Robot {
         scfg.link.stop_on_link_loss = config.on_link_loss == LinkLossPolicy::Stop;
         scfg.on_shutdown = config.on_shutdown;
         let session = match config.protocol {
-            crate::emulate::RobotProtocol::Hilare => Session::spawn(scfg),
-            crate::emulate::RobotProtocol::Asercom => crate::stock::spawn(
+            crate::robot::emulate::RobotProtocol::Hilare => Session::spawn(scfg),
+            crate::robot::emulate::RobotProtocol::Asercom => crate::robot::stock::spawn(
                 scfg,
                 config
                     .geometry
@@ -442,7 +442,7 @@ impl Robot {
         });
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
-        if robot.config.protocol == crate::emulate::RobotProtocol::Hilare {
+        if robot.config.protocol == crate::robot::emulate::RobotProtocol::Hilare {
             tokio::spawn(watch_hello(Arc::downgrade(&robot)));
         }
         Ok(robot)
@@ -615,7 +615,7 @@ impl Robot {
         if self.config.on_link_loss != LinkLossPolicy::Stop {
             return;
         }
-        if self.config.protocol == crate::emulate::RobotProtocol::Hilare {
+        if self.config.protocol == crate::robot::emulate::RobotProtocol::Hilare {
             let (seen, loss) = {
                 let mut s = self.lock();
                 if s.active.is_none() {
@@ -721,7 +721,8 @@ impl Robot {
             if let Err(e) = me.request(HostMsg::SetParams(params)).await {
                 tracing::warn!(robot = %me.config.id, "setting parameters failed: {e:?}");
             }
-            if let (Some(g), crate::emulate::RobotProtocol::Hilare) = (geometry, me.config.protocol)
+            if let (Some(g), crate::robot::emulate::RobotProtocol::Hilare) =
+                (geometry, me.config.protocol)
             {
                 let msg = HostMsg::SetGeometry {
                     wheel_diameter_mm: g.wheel_diameter_mm,
@@ -1120,7 +1121,7 @@ impl Robot {
         params: Option<ControllerParams>,
         start: bool,
         mut prx: watch::Receiver<(usize, usize)>,
-        rrx: oneshot::Receiver<Result<crate::link::UploadReport, CommandError>>,
+        rrx: oneshot::Receiver<Result<crate::robot::link::UploadReport, CommandError>>,
     ) {
         let fail = |me: &Arc<Self>, error: String| {
             let view = {

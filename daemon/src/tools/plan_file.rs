@@ -317,7 +317,7 @@ mod tests {
             assert_eq!(base.validate(), Ok(()));
             for corner in 0..32u32 {
                 let pick = |d: usize| {
-                    let (lo, hi) = crate::tune::BOUNDS[d];
+                    let (lo, hi) = crate::tools::tune::BOUNDS[d];
                     (if corner >> d & 1 == 0 { lo } else { hi }) as f32
                 };
                 let p = ControllerParams {

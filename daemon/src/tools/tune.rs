@@ -369,26 +369,26 @@ pub fn front_svg(r: &TuneResult) -> String {
         r.chosen.avg_cross_track_error_mm,
         r.chosen.avg_linear_velocity_error_mm_s,
     )];
-    crate::svg::Plot {
+    crate::tools::svg::Plot {
         title: "Pareto front (MOPSO) and the paper's point",
         x_label: "average cross-track error (mm)",
         y_label: "average linear velocity error (mm/s)",
         series: vec![
-            crate::svg::Series {
+            crate::tools::svg::Series {
                 label: "Pareto front",
                 points: &front,
                 color: "#2563eb",
                 line: false,
                 radius: 3.0,
             },
-            crate::svg::Series {
+            crate::tools::svg::Series {
                 label: "paper's parameters (A)",
                 points: &paper,
                 color: "#dc2626",
                 line: false,
                 radius: 5.0,
             },
-            crate::svg::Series {
+            crate::tools::svg::Series {
                 label: "chosen (knee)",
                 points: &chosen,
                 color: "#16a34a",

@@ -7,7 +7,7 @@ use hilare_firmware_link::sim::{self, SimConfig, SimReport, SIM_CAPACITY};
 use hilare_protocol::{ControllerParams, Pose, Waypoint};
 use serde::Serialize;
 
-use crate::plan_file::{read_params, PlanFile};
+use crate::tools::plan_file::{read_params, PlanFile};
 
 /// A pose as JSON.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]

@@ -41,9 +41,9 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_serial::{SerialPort, SerialPortBuilderExt};
 
-use crate::link::UploadReport;
-use crate::reconnect::{wait_refusing, Backoff, Waited};
-use crate::session::{
+use crate::robot::link::UploadReport;
+use crate::robot::reconnect::{wait_refusing, Backoff, Waited};
+use crate::robot::session::{
     CommandError, LinkLossPolicy, Outbox, Session, SessionCommand, SessionConfig, SessionEvent,
     ShutdownPolicy,
 };

@@ -9,8 +9,8 @@ use hilare_protocol::{
 };
 use tokio::sync::{oneshot, watch};
 
-use crate::link::{LinkOptions, UploadReport};
-use crate::session::{CommandError, SessionCommand, SessionCore, SessionEvent};
+use crate::robot::link::{LinkOptions, UploadReport};
+use crate::robot::session::{CommandError, SessionCommand, SessionCore, SessionEvent};
 
 /// Where an upload's result arrives.
 pub type UploadReply = oneshot::Receiver<Result<UploadReport, CommandError>>;

@@ -14,7 +14,7 @@ use hilare_protocol::{Pose, Waypoint};
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::svg::{Plot, Series};
+use crate::tools::svg::{Plot, Series};
 
 /// The paper's reference velocity, for logs that did not record theirs.
 const PAPER_V_R_MM_S: f64 = 40.0;

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tokio::sync::mpsc;
 
-use crate::session::{CommandError, SessionCommand};
+use crate::robot::session::{CommandError, SessionCommand};
 
 /// The delay before the next attempt to reach a robot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::plan_file::WaypointJson;
+use crate::tools::plan_file::WaypointJson;
 
 /// Radius of an e-puck, the default inflation.
 pub const EPUCK_RADIUS_MM: f64 = 37.0;
@@ -597,7 +597,7 @@ mod tests {
     use super::*;
 
     fn arena() -> Arena {
-        serde_json::from_str(include_str!("../../docs/arenas/paper.json")).expect("valid arena")
+        serde_json::from_str(include_str!("../../../docs/arenas/paper.json")).expect("valid arena")
     }
 
     fn query(seed: u64) -> PlanQuery {

@@ -13,8 +13,10 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
 
-use crate::link::{fresh_nonce, open_port, read_error, LinkError, LinkOptions, UploadReport};
-use crate::reconnect::{wait_refusing, Backoff, Waited};
+use crate::robot::link::{
+    fresh_nonce, open_port, read_error, LinkError, LinkOptions, UploadReport,
+};
+use crate::robot::reconnect::{wait_refusing, Backoff, Waited};
 
 /// What a robot does when its link to the daemon is lost.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]

@@ -1,0 +1,9 @@
+//! One robot over one serial link: the hilare link session, the stock-firmware driver, the
+//! emulated robots behind a pty, and the reconnect policy they share.
+
+pub mod emulate;
+pub mod link;
+pub mod reconnect;
+pub mod session;
+pub mod session_sim;
+pub mod stock;

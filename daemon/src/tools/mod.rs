@@ -1,0 +1,9 @@
+//! Offline tools: plan files and the planner, the simulator, the parameter tuner, run reports
+//! and the SVG figures they draw.
+
+pub mod plan_file;
+pub mod prm;
+pub mod report;
+pub mod simulate;
+pub mod svg;
+pub mod tune;
