@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod odometry;
 pub mod plan;
 pub mod robot;
+pub mod robot_core;
 pub mod stepgen;
 pub mod tracker;
 
@@ -25,6 +26,7 @@ pub use geometry::Geometry;
 pub use hal::{ByteLink, Clock, Steppers};
 pub use hilare_protocol as protocol;
 pub use robot::Robot;
+pub use robot_core::{Drive, RobotCore};
 
 /// Period of the step timer, `Δt` of Eq 25, in milliseconds.
 pub const TICK_MS: u32 = 1;

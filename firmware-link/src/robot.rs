@@ -1,22 +1,20 @@
-//! The robot core: link endpoint, plan store, controller, steps and odometry together.
+//! The hilare robot: the link endpoint and the step generator around the
+//! [`RobotCore`], with telemetry and the link-loss policy.
 
 use heapless::Deque;
 use hilare_protocol::link::robot::RobotLink;
 use hilare_protocol::{
-    coordinate_ok, geometry_length_ok, ControllerParams, ErrorCode, Event, Fault, HostMsg,
-    LinkLoss, Millis, PlanInfo, Pose, RobotMsg, RunState, Telemetry, Waypoint, MAX_FRAME_LEN,
+    ControllerParams, ErrorCode, Event, HostMsg, LinkLoss, Millis, PlanInfo, Pose, RobotMsg,
+    RunState, Telemetry, Waypoint, MAX_FRAME_LEN,
 };
 
-use crate::control::wheel_speeds;
 use crate::geometry::Geometry;
 use crate::hal::{ByteLink, Clock, Steppers, Wheel};
-use crate::odometry::Odometry;
-use crate::plan::{Committed, PlanStore};
+use crate::robot_core::{Drive, RobotCore};
 use crate::stepgen::{StepGenerator, WheelSteps};
 use crate::tracker::Tracker;
 
-/// Default telemetry period: 50 Hz.
-pub const DEFAULT_TELEMETRY_PERIOD_MS: u16 = 20;
+pub use crate::robot_core::DEFAULT_TELEMETRY_PERIOD_MS;
 
 /// Requests the host may keep in flight towards this robot.
 pub const HOST_WINDOW: usize = 16;
@@ -70,12 +68,8 @@ impl CycleInfo {
 
 /// Everything the robot runs, generic over the plan capacity.
 pub struct Robot<const CAP: usize> {
-    geometry: Geometry,
-    params: ControllerParams,
-    plans: PlanStore<CAP>,
-    tracker: Tracker,
+    core: RobotCore<CAP>,
     stepgen: StepGenerator,
-    odom: Odometry,
     link: RobotLink<HOST_WINDOW, ROBOT_WINDOW>,
     firmware_id: &'static str,
     boot_id: u32,
@@ -84,7 +78,6 @@ pub struct Robot<const CAP: usize> {
     clock_read: bool,
     next_control: Millis,
     next_telemetry: Millis,
-    telemetry_period_ms: u16,
     link_loss: LinkLoss,
     measured: (f32, f32),
     events: EventQueue,
@@ -171,12 +164,8 @@ impl<const CAP: usize> Robot<CAP> {
     /// and all, in a `static` without building it on the stack first.
     pub const fn new(geometry: Geometry, firmware_id: &'static str, boot_id: u32) -> Self {
         Self {
-            geometry,
-            params: ControllerParams::PAPER,
-            plans: PlanStore::new(),
-            tracker: Tracker::new(),
+            core: RobotCore::new(geometry),
             stepgen: StepGenerator::new(),
-            odom: Odometry::at_origin(&geometry),
             link: RobotLink::new(),
             firmware_id,
             boot_id,
@@ -184,7 +173,6 @@ impl<const CAP: usize> Robot<CAP> {
             clock_read: false,
             next_control: Millis::ZERO,
             next_telemetry: Millis::ZERO,
-            telemetry_period_ms: DEFAULT_TELEMETRY_PERIOD_MS,
             link_loss: LinkLoss::DEFAULT,
             measured: (0.0, 0.0),
             events: EventQueue::new(),
@@ -201,46 +189,47 @@ impl<const CAP: usize> Robot<CAP> {
 
     /// Sets how often telemetry is sent once a host has said hello (0 = never).
     pub fn set_telemetry_period_ms(&mut self, period_ms: u16) {
-        self.telemetry_period_ms = period_ms;
+        let _ = self.core.handle(&HostMsg::SetTelemetry { period_ms });
+    }
+
+    /// Plan, tracker, odometry and command handling.
+    pub fn core(&self) -> &RobotCore<CAP> {
+        &self.core
     }
 
     /// The drive geometry.
     pub fn geometry(&self) -> &Geometry {
-        &self.geometry
+        self.core.geometry()
     }
 
     /// Controller parameters in force.
     pub fn params(&self) -> &ControllerParams {
-        &self.params
+        self.core.params()
     }
 
     /// Odometry pose.
     pub fn pose(&self) -> Pose {
-        self.odom.pose()
+        self.core.pose()
     }
 
     /// Run state.
     pub fn state(&self) -> RunState {
-        if self.plans.info().is_none() {
-            RunState::NoPlan
-        } else {
-            self.tracker.state()
-        }
+        self.core.state()
     }
 
     /// The stored plan's waypoints.
     pub fn plan(&self) -> &[Waypoint] {
-        self.plans.waypoints()
+        self.core.plan()
     }
 
     /// The stored plan's identity.
     pub fn plan_info(&self) -> Option<PlanInfo> {
-        self.plans.info()
+        self.core.plan_info()
     }
 
     /// The waypoint tracker.
     pub fn tracker(&self) -> &Tracker {
-        &self.tracker
+        self.core.tracker()
     }
 
     /// Number of control cycles run so far.
@@ -262,7 +251,7 @@ impl<const CAP: usize> Robot<CAP> {
         if steps.left != 0 {
             steppers.step(Wheel::Left, steps.left > 0);
         }
-        self.odom.apply(steps);
+        self.core.apply_steps(steps);
         steps
     }
 
@@ -302,7 +291,7 @@ impl<const CAP: usize> Robot<CAP> {
         self.check_link_loss(now);
         if now.reached(self.next_control) {
             self.control_cycle();
-            self.next_control = now + self.params.control_period_ms as u32;
+            self.next_control = now + self.core.params().control_period_ms as u32;
         }
         if let Some(first) = self.link.take_handed_back() {
             let link = &mut self.link;
@@ -316,12 +305,10 @@ impl<const CAP: usize> Robot<CAP> {
             };
             let _ = self.link.send(RobotMsg::Event(ev));
         }
-        if self.link.has_session()
-            && self.telemetry_period_ms > 0
-            && now.reached(self.next_telemetry)
-        {
+        let period_ms = self.core.telemetry_period_ms();
+        if self.link.has_session() && period_ms > 0 && now.reached(self.next_telemetry) {
             let _ = self.link.send(RobotMsg::Telemetry(self.telemetry()));
-            self.next_telemetry = now + self.telemetry_period_ms as u32;
+            self.next_telemetry = now + period_ms as u32;
         }
         let mut out = [0u8; MAX_FRAME_LEN];
         while let Some(n) = self.link.poll_transmit(now, &mut out) {
@@ -344,11 +331,11 @@ impl<const CAP: usize> Robot<CAP> {
         let Some(heard) = self.link.last_heard() else {
             return;
         };
+        let events = &mut self.events;
         if now.saturating_since(heard) >= self.link_loss.effective_timeout_ms()
-            && self.tracker.fault()
+            && self.core.link_lost(|ev| events.push(ev))
         {
             self.stepgen.halt();
-            self.events.push(Event::Fault(Fault::LinkLost));
         }
     }
 
@@ -364,48 +351,29 @@ impl<const CAP: usize> Robot<CAP> {
 
     /// Live state as sent in telemetry.
     pub fn telemetry(&self) -> Telemetry {
-        let (steps_left, steps_right) = self.odom.steps();
+        let (steps_left, steps_right) = self.core.odometry().steps();
         Telemetry {
             time_ms: self.now.as_ms(),
-            pose: self.odom.pose(),
+            pose: self.core.pose(),
             steps_left,
             steps_right,
             v_mm_s: self.measured.0,
             omega_rad_s: self.measured.1,
-            waypoint_index: self.tracker.index(),
+            waypoint_index: self.core.tracker().index(),
             state: self.state(),
         }
     }
 
     /// One control cycle (Fig 4): choose the reference, compute and apply wheel speeds.
     pub fn control_cycle(&mut self) {
-        let period_s = self.params.control_period_ms as f32 * 0.001;
-        let counted = self.odom.take_cycle_velocity(period_s);
-        self.measured = self.stepgen.executed_velocity(&self.geometry);
-        let pose = self.odom.pose();
-        let was_running = self.tracker.state() == RunState::Running;
+        let period_s = self.core.params().control_period_ms as f32 * 0.001;
+        let counted = self.core.take_cycle_velocity(period_s);
+        self.measured = self.stepgen.executed_velocity(self.core.geometry());
+        let pose = self.core.pose();
+        let was_running = self.core.tracker().state() == RunState::Running;
         let events = &mut self.events;
-        let decision = self.tracker.control(
-            &pose,
-            self.plans.waypoints(),
-            &self.params,
-            &self.geometry,
-            |ev| events.push(ev),
-        );
-        if decision.completed {
-            if let Some(info) = self.plans.info() {
-                self.events.push(Event::PlanCompleted {
-                    plan_id: info.plan_id,
-                });
-            }
-        }
-        if self.tracker.state() == RunState::Running {
-            let (wr, wl) = wheel_speeds(decision.v_mm_s, decision.omega_rad_s, &self.geometry);
-            self.stepgen
-                .set_wheel_speeds(wr, wl, &self.geometry, self.params.stepping);
-        } else {
-            self.stepgen.halt();
-        }
+        let decision = self.core.control(|ev| events.push(ev));
+        self.apply_drive();
         self.cycles = self.cycles.wrapping_add(1);
         self.last_cycle = CycleInfo {
             time: self.now,
@@ -415,11 +383,27 @@ impl<const CAP: usize> Robot<CAP> {
             v_counted_mm_s: counted.0,
             v_cmd_mm_s: decision.v_mm_s,
             omega_cmd_rad_s: decision.omega_rad_s,
-            segment: self.tracker.segment(self.plans.waypoints()),
-            waypoint_index: self.tracker.index(),
+            segment: self.core.segment(),
+            waypoint_index: self.core.tracker().index(),
             state: self.state(),
             was_running,
         };
+    }
+
+    /// Turns what the core wants of the wheels into step rates.
+    fn apply_drive(&mut self) {
+        match self.core.drive() {
+            Drive::Halt => self.stepgen.halt(),
+            Drive::Wheels {
+                right_rad_s,
+                left_rad_s,
+            } => self.stepgen.set_wheel_speeds(
+                right_rad_s,
+                left_rad_s,
+                self.core.geometry(),
+                self.core.params().stepping,
+            ),
+        }
     }
 
     /// Carries out one host message; returns the answer to send, if any.
@@ -442,108 +426,29 @@ impl<const CAP: usize> Robot<CAP> {
                 return Some(RobotMsg::Hello {
                     nonce,
                     firmware_id,
-                    plan_capacity: self.plans.capacity(),
+                    plan_capacity: self.core.plan_capacity(),
                     max_frame_len: MAX_FRAME_LEN as u16,
                     window: self.link.window(),
                     boot_id: self.boot_id,
-                    plan: self.plans.info(),
+                    plan: self.core.plan_info(),
                 });
             }
             // A heartbeat from a host this boot never said hello to (the robot
             // restarted, or dropped a silent host): tell it to start over.
             HostMsg::Ping { .. } if !self.link.has_session() => return Some(RobotMsg::NeedHello),
             HostMsg::Ping { nonce } => return Some(RobotMsg::Pong { nonce }),
-            HostMsg::PlanBegin { plan_id, count } => self.plans.begin(plan_id, count),
-            HostMsg::PlanChunk {
-                plan_id,
-                first_index,
-                waypoints,
-            } => self.plans.chunk(plan_id, first_index, &waypoints),
-            HostMsg::PlanCommit {
-                plan_id,
-                count,
-                crc32,
-                start,
-            } => self.plans.commit(plan_id, count, crc32).map(|c| {
-                let fresh = matches!(c, Committed::New(_));
-                if fresh {
-                    // The new plan replaces the old one, which stops here.
-                    self.tracker.plan_loaded();
+            ref command => {
+                let r = self.core.handle(command).unwrap_or(Ok(()));
+                // Only a stop changes the wheels between cycles; a start
+                // waits for the next cycle to choose its speeds.
+                if self.core.drive() == Drive::Halt {
                     self.stepgen.halt();
                 }
-                let running = matches!(self.tracker.state(), RunState::Running | RunState::Paused);
-                if start && (fresh || !running) {
-                    self.tracker.start(&self.odom.pose());
-                }
-            }),
-            HostMsg::Start => {
-                if self.plans.info().is_none() {
-                    Err(ErrorCode::NoPlan)
-                } else {
-                    self.tracker.start(&self.odom.pose());
-                    Ok(())
-                }
-            }
-            HostMsg::Stop => {
-                self.tracker.stop();
-                self.stepgen.halt();
-                Ok(())
-            }
-            HostMsg::Pause => {
-                if self.tracker.pause() {
-                    self.stepgen.halt();
-                    Ok(())
-                } else {
-                    Err(ErrorCode::NotRunning)
-                }
-            }
-            HostMsg::Resume => {
-                if self.tracker.resume() {
-                    Ok(())
-                } else {
-                    Err(ErrorCode::NotRunning)
-                }
-            }
-            HostMsg::SetGeometry {
-                wheel_diameter_mm,
-                axle_mm,
-            } => {
-                if geometry_length_ok(wheel_diameter_mm) && geometry_length_ok(axle_mm) {
-                    self.geometry.wheel_diameter_mm = wheel_diameter_mm;
-                    self.geometry.axle_mm = axle_mm;
-                    self.odom.set_geometry(&self.geometry);
-                    Ok(())
-                } else {
-                    Err(ErrorCode::BadGeometry)
-                }
-            }
-            HostMsg::SetPose(pose) => {
-                if coordinate_ok(pose.x_mm)
-                    && coordinate_ok(pose.y_mm)
-                    && pose.theta_rad.is_finite()
-                {
-                    self.odom.set_pose(pose);
-                    Ok(())
-                } else {
-                    Err(ErrorCode::BadPose)
-                }
-            }
-            HostMsg::SetTelemetry { period_ms } => {
-                if period_ms == 0 || (10..=10_000).contains(&period_ms) {
-                    self.telemetry_period_ms = period_ms;
+                if r.is_ok() && matches!(command, HostMsg::SetTelemetry { .. }) {
                     self.next_telemetry = self.now;
-                    Ok(())
-                } else {
-                    Err(ErrorCode::BadTelemetryPeriod)
                 }
+                r
             }
-            HostMsg::SetParams(params) => match params.validate() {
-                Ok(()) => {
-                    self.params = params;
-                    Ok(())
-                }
-                Err(e) => Err(ErrorCode::InvalidParams(e)),
-            },
         };
         let seq = seq.unwrap_or(0);
         match result {

@@ -21,22 +21,15 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use hilare_firmware_link::control::wheel_speeds;
-use hilare_firmware_link::odometry::Odometry;
 use hilare_firmware_link::sim::asercom::{Impairments, StockRobot};
 use hilare_firmware_link::sim::SimConfig;
-use hilare_firmware_link::stepgen::WheelSteps;
-use hilare_firmware_link::tracker::Tracker;
-use hilare_firmware_link::Geometry;
+use hilare_firmware_link::{Drive, Geometry, RobotCore};
 use hilare_protocol::asercom::{
     control_packet, parse_steps, parse_text_steps, resync_sequence, CONTROL_ANSWER_LEN,
     HW_VERSION_LINE, MAX_STEPS_PER_S, SET_SPEED, STOP_ANSWER,
 };
 use hilare_protocol::link::host::{DownReason, LinkEvent, RobotInfo};
-use hilare_protocol::{
-    ControllerParams, ErrorCode, Event, Fault, HostMsg, PlanInfo, Pose, RunState, Telemetry,
-    Waypoint,
-};
+use hilare_protocol::{ErrorCode, Event, HostMsg, Pose, RunState, Telemetry, Waypoint};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_serial::{SerialPort, SerialPortBuilderExt};
@@ -99,173 +92,105 @@ pub fn spawn(cfg: SessionConfig, geometry: Geometry) -> Session {
     Session::from_parts(ctx, erx, task)
 }
 
-/// The plan, tracker and odometry of one stock robot: what a hilare robot
-/// keeps on board, kept here.
+/// The plan, tracker and odometry of one stock robot: the [`RobotCore`] a
+/// hilare robot runs on board, run here, with the cycle count that paces
+/// its telemetry.
 struct Robot {
-    geometry: Geometry,
-    params: ControllerParams,
-    odom: Odometry,
-    tracker: Tracker,
-    plan: Vec<Waypoint>,
-    plan_info: Option<PlanInfo>,
-    speeds: (i16, i16),
-    telemetry_every: u32,
+    core: Box<RobotCore<{ PLAN_CAPACITY as usize }>>,
     cycle: u32,
-    last_telemetry_ms: u64,
 }
 
 impl Robot {
     fn new(geometry: Geometry) -> Self {
         Self {
-            geometry,
-            params: ControllerParams::PAPER,
-            odom: Odometry::new(&geometry, Pose::default()),
-            tracker: Tracker::new(),
-            plan: Vec::new(),
-            plan_info: None,
-            speeds: (0, 0),
-            telemetry_every: 1,
+            core: Box::new(RobotCore::new(geometry)),
             cycle: 0,
-            last_telemetry_ms: 0,
         }
     }
 
-    fn state(&self) -> RunState {
-        if self.plan_info.is_none() {
-            RunState::NoPlan
-        } else {
-            self.tracker.state()
-        }
-    }
-
-    /// Applies steps counted since the last reading, interleaving the two
-    /// wheels so that odometry sees them move together, as they did.
-    fn apply_steps(&mut self, dl: i64, dr: i64) {
-        let n = dl.abs().max(dr.abs());
-        let (mut done_l, mut done_r) = (0i64, 0i64);
-        for k in 1..=n {
-            let want_l = dl * k / n;
-            let want_r = dr * k / n;
-            let step = WheelSteps {
-                left: (want_l - done_l) as i8,
-                right: (want_r - done_r) as i8,
-            };
-            done_l = want_l;
-            done_r = want_r;
-            self.odom.apply(step);
-        }
-    }
-
-    fn control(&mut self, events: &mut Vec<Event>) {
-        let pose = self.odom.pose();
-        let d = self
-            .tracker
-            .control(&pose, &self.plan, &self.params, &self.geometry, |e| {
-                events.push(e)
-            });
-        if d.completed {
-            if let Some(info) = self.plan_info {
-                events.push(Event::PlanCompleted {
-                    plan_id: info.plan_id,
-                });
+    /// Wheel speeds the core wants now (left, right), steps/s.
+    fn speeds(&self) -> (i16, i16) {
+        match self.core.drive() {
+            Drive::Halt => (0, 0),
+            Drive::Wheels {
+                right_rad_s,
+                left_rad_s,
+            } => {
+                let per_rad = 1.0 / self.core.geometry().step_rad();
+                let max = MAX_STEPS_PER_S as f32;
+                let to_steps = |w: f32| (w * per_rad).round().clamp(-max, max) as i16;
+                (to_steps(left_rad_s), to_steps(right_rad_s))
             }
         }
-        self.speeds = if self.tracker.state() == RunState::Running {
-            let (wr, wl) = wheel_speeds(d.v_mm_s, d.omega_rad_s, &self.geometry);
-            let per_rad = 1.0 / self.geometry.step_rad();
-            let max = MAX_STEPS_PER_S as f32;
-            let to_steps = |w: f32| (w * per_rad).round().clamp(-max, max) as i16;
-            (to_steps(wl), to_steps(wr))
-        } else {
-            (0, 0)
-        };
+    }
+
+    /// Whether this control cycle sends telemetry, at the period the host asked for.
+    fn telemetry_due(&mut self) -> bool {
+        self.cycle = self.cycle.wrapping_add(1);
+        let period = self.core.telemetry_period_ms() as u32;
+        period > 0 && self.cycle % (period / CYCLE_MS as u32).max(1) == 0
     }
 
     fn telemetry(&mut self, now_ms: u64) -> Telemetry {
-        let dt_s = (now_ms.saturating_sub(self.last_telemetry_ms) as f32 / 1000.0).max(1e-3);
-        self.last_telemetry_ms = now_ms;
-        // As the hilare firmware reports it: the velocity the wheels are
-        // commanded to run at (steps counted over one 20 ms cycle alias by ±6 mm/s).
-        let _ = self.odom.take_cycle_velocity(dt_s);
-        let step = self.geometry.step_mm();
-        let (l, r) = (self.speeds.0 as f32 * step, self.speeds.1 as f32 * step);
-        let (v, w) = ((l + r) / 2.0, (r - l) / self.geometry.axle_mm);
-        let (steps_left, steps_right) = self.odom.steps();
+        // Only to reset the cycle's sums; the velocity sent is, as the hilare
+        // firmware reports it, the one the wheels are commanded to run at
+        // (steps counted over one 20 ms cycle alias by ±6 mm/s).
+        let _ = self.core.take_cycle_velocity(CYCLE_MS as f32 / 1000.0);
+        let g = self.core.geometry();
+        let step = g.step_mm();
+        let (l, r) = self.speeds();
+        let (l, r) = (l as f32 * step, r as f32 * step);
+        let (v, w) = ((l + r) / 2.0, (r - l) / g.axle_mm);
+        let (steps_left, steps_right) = self.core.odometry().steps();
         Telemetry {
             time_ms: now_ms as u32,
-            pose: self.odom.pose(),
+            pose: self.core.pose(),
             steps_left,
             steps_right,
             v_mm_s: v,
             omega_rad_s: w,
-            waypoint_index: self.tracker.index(),
-            state: self.state(),
+            waypoint_index: self.core.tracker().index(),
+            state: self.core.state(),
         }
     }
 
     /// Carries out a request; the answer as the session reports it.
+    ///
+    /// What a request means is the core's; the driver only adds that a run
+    /// cannot start or resume while the robot is out of reach.
     fn request(&mut self, msg: HostMsg, link_up: bool) -> Result<(), CommandError> {
-        let refused = |e: ErrorCode| {
-            Err(CommandError::Refused(format!(
-                "the robot refused the request: {e}"
+        let away = |what: &str| {
+            Err(CommandError::NotConnected(format!(
+                "the robot is not connected; it would {what} when it comes back"
             )))
         };
-        let away = || {
-            Err(CommandError::NotConnected(
-                "the robot is not connected; it would start driving when it comes back".into(),
-            ))
-        };
         match msg {
-            HostMsg::Start => {
-                if self.plan_info.is_none() {
-                    return refused(ErrorCode::NoPlan);
-                }
-                if !link_up {
-                    return away();
-                }
-                self.tracker.start(&self.odom.pose());
+            HostMsg::Start if self.core.plan_info().is_some() && !link_up => {
+                return away("start driving")
             }
-            HostMsg::Stop => {
-                self.tracker.stop();
-                self.speeds = (0, 0);
+            HostMsg::Resume if self.core.state() == RunState::Paused && !link_up => {
+                return away("start driving")
             }
-            HostMsg::Pause => {
-                if !self.tracker.pause() {
-                    return refused(ErrorCode::NotRunning);
-                }
-                self.speeds = (0, 0);
-            }
-            HostMsg::Resume => {
-                if self.tracker.state() == RunState::Paused && !link_up {
-                    return away();
-                }
-                if !self.tracker.resume() {
-                    return refused(ErrorCode::NotRunning);
-                }
-            }
-            HostMsg::SetPose(p) => {
-                if !(hilare_protocol::coordinate_ok(p.x_mm)
-                    && hilare_protocol::coordinate_ok(p.y_mm)
-                    && p.theta_rad.is_finite())
-                {
-                    return refused(ErrorCode::BadPose);
-                }
-                self.odom.set_pose(p);
-            }
-            HostMsg::SetParams(p) => match p.validate() {
-                Ok(()) => self.params = p,
-                Err(e) => return refused(ErrorCode::InvalidParams(e)),
-            },
-            HostMsg::SetTelemetry { period_ms } => {
-                self.telemetry_every = (period_ms as u32 / CYCLE_MS as u32).max(1);
-            }
-            _ => {
+            // Plans come whole, in an upload; the rest is the link's.
+            HostMsg::PlanBegin { .. }
+            | HostMsg::PlanChunk { .. }
+            | HostMsg::PlanCommit { .. }
+            | HostMsg::Hello { .. }
+            | HostMsg::Ping { .. }
+            | HostMsg::AckOnly => {
                 return Err(CommandError::Refused(
                     "not a request a stock robot carries out".into(),
                 ))
             }
+            _ => {}
         }
-        Ok(())
+        match self.core.handle(&msg) {
+            Some(Ok(())) => Ok(()),
+            Some(Err(e)) => Err(refused(e)),
+            None => Err(CommandError::Refused(
+                "not a request a stock robot carries out".into(),
+            )),
+        }
     }
 
     fn upload(
@@ -275,30 +200,17 @@ impl Robot {
         start: bool,
         link_up: bool,
     ) -> Result<UploadReport, CommandError> {
-        if waypoints.is_empty() || waypoints.len() > PLAN_CAPACITY as usize {
-            return Err(CommandError::Refused(format!(
-                "a plan must have 1 to {PLAN_CAPACITY} waypoints"
-            )));
-        }
         if start && !link_up {
             return Err(CommandError::NotConnected(
                 "the robot is not connected; a plan cannot start now".into(),
             ));
         }
-        let info = PlanInfo {
-            plan_id,
-            count: waypoints.len() as u16,
-            crc32: hilare_protocol::plan_crc32(&waypoints),
-        };
-        self.plan = waypoints;
-        self.plan_info = Some(info);
-        self.tracker.plan_loaded();
-        self.speeds = (0, 0);
-        if start {
-            self.tracker.start(&self.odom.pose());
-        }
+        let info = self
+            .core
+            .store_plan(plan_id, &waypoints, start)
+            .map_err(refused)?;
         Ok(UploadReport {
-            waypoints: self.plan.len(),
+            waypoints: waypoints.len(),
             outcome: "committed",
             plan_id,
             crc32: info.crc32,
@@ -309,6 +221,11 @@ impl Robot {
             wire_time_s: 0.0,
         })
     }
+}
+
+/// A refusal as the session reports it.
+fn refused(e: ErrorCode) -> CommandError {
+    CommandError::Refused(format!("the robot refused the request: {e}"))
 }
 
 /// What the driver is doing with the wire.
@@ -402,22 +319,22 @@ impl Driver {
 
     /// The odometry pose.
     pub fn pose(&self) -> Pose {
-        self.robot.odom.pose()
+        self.robot.core.pose()
     }
 
     /// Run state of the plan.
     pub fn run_state(&self) -> RunState {
-        self.robot.state()
+        self.robot.core.state()
     }
 
     /// The segment being tracked, for cross-track errors.
     pub fn segment(&self) -> (Waypoint, Waypoint) {
-        self.robot.tracker.segment(&self.robot.plan)
+        self.robot.core.segment()
     }
 
     /// Wheel speeds the controller wants now (left, right), steps/s.
     pub fn commanded(&self) -> (i16, i16) {
-        self.robot.speeds
+        self.robot.speeds()
     }
 
     /// Bytes to write to the robot now.
@@ -554,8 +471,7 @@ impl Driver {
     /// The daemon lets go of the robot: a stop that works in every firmware
     /// state goes out; [`Driver::stop_confirmed`] tells when it was answered.
     pub fn shutdown(&mut self) {
-        self.robot.tracker.stop();
-        self.robot.speeds = (0, 0);
+        let _ = self.robot.core.handle(&HostMsg::Stop);
         if self.phase != Phase::Closed {
             self.outbox.extend_from_slice(&[SET_SPEED, 0, 0, 0, 0, 0]);
             self.outbox.extend_from_slice(&resync_sequence());
@@ -607,13 +523,10 @@ impl Driver {
                 .push(SessionEvent::Link(LinkEvent::Down(DownReason::Silent)));
         }
         if self.on_link_loss == LinkLossPolicy::Stop {
-            if self.robot.tracker.stop() {
-                self.events
-                    .push(SessionEvent::Link(LinkEvent::Event(Event::Fault(
-                        Fault::LinkLost,
-                    ))));
-            }
-            self.robot.speeds = (0, 0);
+            let events = &mut self.events;
+            self.robot
+                .core
+                .link_lost(|e| events.push(SessionEvent::Link(LinkEvent::Event(e))));
         }
     }
 
@@ -674,7 +587,7 @@ impl Driver {
                     "odometry starts from a new baseline: {why}; the pose may be off by what the robot did meanwhile"
                 )));
             } else {
-                self.robot.apply_steps(dl, dr);
+                self.robot.core.apply_counted_steps(dl as i32, dr as i32);
             }
         }
         self.counts = Some(now);
@@ -693,7 +606,7 @@ impl Driver {
                 max_frame_len: 0,
                 window: self.depth as u8,
                 boot_id: 0,
-                plan: self.robot.plan_info,
+                plan: self.robot.core.plan_info(),
             };
             self.events.push(SessionEvent::Link(LinkEvent::Up(info)));
         }
@@ -726,15 +639,12 @@ impl Driver {
             self.good_sent_ms = sent_ms;
             self.last_good_ms = now_ms;
             self.stats.exchanges += 1;
-            self.robot.apply_steps(dl, dr);
-            let mut evs = Vec::new();
-            self.robot.control(&mut evs);
-            self.events.extend(
-                evs.into_iter()
-                    .map(|e| SessionEvent::Link(LinkEvent::Event(e))),
-            );
-            self.robot.cycle += 1;
-            if self.robot.cycle % self.robot.telemetry_every == 0 {
+            self.robot.core.apply_counted_steps(dl as i32, dr as i32);
+            let events = &mut self.events;
+            self.robot
+                .core
+                .control(|e| events.push(SessionEvent::Link(LinkEvent::Event(e))));
+            if self.robot.telemetry_due() {
                 let t = self.robot.telemetry(now_ms);
                 self.events
                     .push(SessionEvent::Link(LinkEvent::Telemetry(t)));
@@ -756,7 +666,7 @@ impl Driver {
         {
             return;
         }
-        let (l, r) = self.robot.speeds;
+        let (l, r) = self.robot.speeds();
         self.outbox.extend_from_slice(&control_packet(l, r));
         self.in_flight.push_back(now_ms);
         self.next_send_ms = (self.next_send_ms + CYCLE_MS).max(now_ms + CYCLE_MS / 2);
@@ -1149,6 +1059,7 @@ impl VirtualRig {
 mod tests {
     use super::*;
     use hilare_protocol::asercom::control_packet;
+    use hilare_protocol::Fault;
 
     fn rectangle() -> Vec<Waypoint> {
         crate::bench::paper_rectangle().1
@@ -1248,7 +1159,7 @@ mod tests {
         assert!(s.missed + s.implausible >= 5, "the impairments bit: {s:?}");
         assert_eq!(s.new_baselines, 0, "{s:?}");
         let (l, rr) = r.robot.counts();
-        let odo = r.driver.robot.odom.steps();
+        let odo = r.driver.robot.core.odometry().steps();
         assert_eq!(
             odo,
             (l, rr),
@@ -1271,7 +1182,7 @@ mod tests {
         let s = r.driver.stats();
         assert!(s.implausible >= 1, "{s:?}");
         let (l, rr) = r.robot.counts();
-        let (ol, or) = r.driver.robot.odom.steps();
+        let (ol, or) = r.driver.robot.core.odometry().steps();
         assert!(
             (ol - l).abs() < 50 && (or - rr).abs() < 50,
             "odometry {ol},{or} against the robot's {l},{rr}"
@@ -1296,7 +1207,7 @@ mod tests {
             1,
             "the run ended with a fault the daemon records"
         );
-        assert_eq!(r.driver.run_state(), RunState::Stopped);
+        assert_eq!(r.driver.run_state(), RunState::Faulted);
         assert!(!r.driver.is_up());
         r.set_outage(false);
         assert!(
