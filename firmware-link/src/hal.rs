@@ -1,7 +1,5 @@
 //! The hardware the core needs, as small traits.
 
-use hilare_protocol::Millis;
-
 /// One of the two driven wheels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Wheel {
@@ -15,13 +13,6 @@ pub enum Wheel {
 pub trait Steppers {
     /// Moves `wheel` by one step; `forward` is the direction that drives the robot ahead.
     fn step(&mut self, wheel: Wheel, forward: bool);
-}
-
-/// A millisecond clock, free-running from boot; it wraps after 49.7 days,
-/// which [`Millis`] is made for.
-pub trait Clock {
-    /// The time now.
-    fn now(&self) -> Millis;
 }
 
 /// A byte stream to the host (UART, Bluetooth SPP, a pty in the emulator).

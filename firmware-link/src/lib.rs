@@ -1,9 +1,10 @@
 //! The robot side of hilare, without hardware: link endpoint, plan store,
 //! the controller of Mathew & Hiremath (2018), step generator and odometry.
 //!
-//! Everything here is a state machine fed time and bytes. Real firmware
-//! calls [`Robot::tick`] from a 1 ms timer and [`Robot::poll`] from its main
-//! loop; the emulator (feature `sim`) does the same in virtual time.
+//! Everything here is a state machine fed time and bytes; nothing reads a
+//! clock. Real firmware calls [`Robot::tick`] from a 1 ms timer and
+//! [`Robot::poll`] with the time from its main loop; the emulator (feature
+//! `sim`) does the same in virtual time.
 #![cfg_attr(not(feature = "std"), no_std)]
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
@@ -23,7 +24,7 @@ pub mod tracker;
 pub mod sim;
 
 pub use geometry::Geometry;
-pub use hal::{ByteLink, Clock, Steppers};
+pub use hal::{ByteLink, Steppers};
 pub use hilare_protocol as protocol;
 pub use robot::Robot;
 pub use robot_core::{Drive, RobotCore};

@@ -9,7 +9,7 @@ use hilare_protocol::{
 };
 
 use crate::geometry::Geometry;
-use crate::hal::{ByteLink, Clock, Steppers, Wheel};
+use crate::hal::{ByteLink, Steppers, Wheel};
 use crate::robot_core::{Drive, RobotCore};
 use crate::stepgen::{StepGenerator, WheelSteps};
 use crate::tracker::Tracker;
@@ -261,8 +261,10 @@ impl<const CAP: usize> Robot<CAP> {
     }
 
     /// The main loop: reads the link, runs the control cycle when due, sends telemetry.
-    pub fn poll<C: Clock, L: ByteLink>(&mut self, clock: &C, io: &mut L) {
-        let now = clock.now();
+    ///
+    /// `now` is the robot's millisecond clock, free-running from boot; it
+    /// may wrap (after 49.7 days), which [`Millis`] is made for.
+    pub fn poll<L: ByteLink>(&mut self, now: Millis, io: &mut L) {
         self.now = now;
         if !self.clock_read {
             // A clock need not start at zero; a deadline of zero could lie
@@ -459,15 +461,6 @@ impl<const CAP: usize> Robot<CAP> {
     }
 }
 
-/// A clock that reads a stored value, for the fuzzer.
-struct FuzzClock(Millis);
-
-impl Clock for FuzzClock {
-    fn now(&self) -> Millis {
-        self.0
-    }
-}
-
 /// A link that reads from a byte slice and counts what is written.
 struct SliceLink<'a> {
     input: &'a [u8],
@@ -496,18 +489,18 @@ pub fn fuzz_robot(mut data: &[u8]) {
     let mut robot = Robot::<64>::new(Geometry::EPUCK, "fuzz", 1);
     let mut steppers = crate::hal::NoSteppers;
     // A few seconds before the clock wraps, so long inputs cross it.
-    let mut now = FuzzClock(Millis::from_ms(u32::MAX - 5_000));
+    let mut now = Millis::from_ms(u32::MAX - 5_000);
     while let [len, wait, rest @ ..] = data {
         let n = (*len as usize).min(rest.len());
         let mut link = SliceLink {
             input: &rest[..n],
             written: 0,
         };
-        robot.poll(&now, &mut link);
+        robot.poll(now, &mut link);
         for _ in 0..*wait as u32 * 4 {
-            now.0 += 1;
+            now += 1;
             robot.tick(&mut steppers);
-            robot.poll(&now, &mut link);
+            robot.poll(now, &mut link);
         }
         let pose = robot.pose();
         assert!(

@@ -26,13 +26,19 @@ impl Waypoint {
 }
 
 /// Position and heading of the robot's axle centre in the arena frame.
+///
+/// The one pose type: on the wire, in telemetry, in configuration files and
+/// in JSON output. In a self-describing format (TOML, JSON) the heading may
+/// be left out (0) and unknown fields are refused; neither changes postcard.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Pose {
     /// X coordinate, millimetres.
     pub x_mm: f32,
     /// Y coordinate, millimetres.
     pub y_mm: f32,
     /// Heading from the X axis, radians, counter-clockwise positive.
+    #[serde(default)]
     pub theta_rad: f32,
 }
 

@@ -73,19 +73,6 @@ pub struct ServerSection {
     pub send_timeout_s: Option<f64>,
 }
 
-/// A start pose in the file.
-#[derive(Debug, Clone, Copy, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PoseToml {
-    /// X, mm.
-    pub x_mm: f32,
-    /// Y, mm.
-    pub y_mm: f32,
-    /// Heading, rad.
-    #[serde(default)]
-    pub theta_rad: f32,
-}
-
 /// `[[robots]]`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,7 +84,7 @@ pub struct RobotSection {
     /// Serial speed.
     pub baud: Option<u32>,
     /// Pose set when the daemon first reaches the robot.
-    pub start: Option<PoseToml>,
+    pub start: Option<Pose>,
     /// Controller parameters sent when the robot connects.
     pub params: Option<ParamsJson>,
     /// A parameters file, e.g. the `params.json` that `hilare tune` writes; `params` override it.
@@ -429,7 +416,7 @@ impl ServeConfig {
                     device: r.device.clone(),
                     baud: r.baud.unwrap_or(115_200),
                 },
-                start: r.start.map(|s| Pose::new(s.x_mm, s.y_mm, s.theta_rad)),
+                start: r.start,
                 params,
                 protocol: r.protocol,
                 geometry: r.geometry()?,

@@ -9,27 +9,6 @@ use serde::Serialize;
 
 use crate::tools::plan_file::{read_params, PlanFile};
 
-/// A pose as JSON.
-#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
-pub struct PoseJson {
-    /// X, millimetres.
-    pub x_mm: f32,
-    /// Y, millimetres.
-    pub y_mm: f32,
-    /// Heading, radians.
-    pub theta_rad: f32,
-}
-
-impl From<Pose> for PoseJson {
-    fn from(p: Pose) -> Self {
-        Self {
-            x_mm: p.x_mm,
-            y_mm: p.y_mm,
-            theta_rad: p.theta_rad,
-        }
-    }
-}
-
 /// What `hilare simulate --json` prints.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct SimulateOutput {
@@ -48,9 +27,9 @@ pub struct SimulateOutput {
     /// Distance from the final pose to the final waypoint.
     pub final_distance_mm: f32,
     /// True final pose.
-    pub final_pose: PoseJson,
+    pub final_pose: Pose,
     /// Odometry's idea of the final pose (differs under slip or noise).
-    pub final_odometry_pose: PoseJson,
+    pub final_odometry_pose: Pose,
     /// Run state at the end (`completed`, `faulted`, …).
     pub final_state: hilare_protocol::RunState,
     /// Control iterations averaged over.
@@ -72,8 +51,8 @@ impl SimulateOutput {
             duration_s: report.duration_s,
             reached_final_waypoint: report.reached_final_waypoint,
             final_distance_mm: report.final_distance_mm,
-            final_pose: report.final_pose.into(),
-            final_odometry_pose: report.final_odometry_pose.into(),
+            final_pose: report.final_pose,
+            final_odometry_pose: report.final_odometry_pose,
             final_state: report.final_state,
             iterations: report.iterations,
             simulated_s_per_wall_s: report.simulated_s_per_wall_s(),

@@ -1,6 +1,6 @@
 //! The firmware's whole per-millisecond work, independent of registers.
 
-use hilare_firmware_link::hal::{ByteLink, Clock};
+use hilare_firmware_link::hal::ByteLink;
 use hilare_firmware_link::protocol::{Millis, RunState};
 use hilare_firmware_link::{Geometry, Robot};
 
@@ -32,15 +32,6 @@ pub struct Board {
     now: Millis,
 }
 
-/// The tick count as the core's clock.
-struct TickClock(Millis);
-
-impl Clock for TickClock {
-    fn now(&self) -> Millis {
-        self.0
-    }
-}
-
 impl Board {
     /// The board at power-on: no plan, coils off, clock at zero.
     ///
@@ -65,7 +56,7 @@ impl Board {
         self.robot.tick(&mut self.motors.driver(port));
         self.motors.end_tick(port);
         self.now += 1;
-        self.robot.poll(&TickClock(self.now), link);
+        self.robot.poll(self.now, link);
     }
 
     /// What the two status LEDs should show now.

@@ -21,7 +21,7 @@ pub mod harness;
 pub mod radio;
 
 use crate::geometry::Geometry;
-use crate::hal::{ByteLink, Clock, Steppers, Wheel};
+use crate::hal::{ByteLink, Steppers, Wheel};
 use crate::metrics::{cross_track_error_mm, RunMetrics};
 use crate::robot::Robot;
 use crate::TICK_MS;
@@ -132,16 +132,6 @@ impl Steppers for World {
             Wheel::Right => 1,
         };
         self.pending[i] += if forward { d } else { -d };
-    }
-}
-
-/// The emulator's clock: virtual milliseconds, advanced by [`SimRobot::step_ms`].
-#[derive(Clone, Copy, Debug)]
-pub struct VirtualClock(pub Millis);
-
-impl Clock for VirtualClock {
-    fn now(&self) -> Millis {
-        self.0
     }
 }
 
@@ -290,7 +280,7 @@ impl SimRobot {
         self.now += TICK_MS;
         self.robot.tick(&mut self.world);
         self.world.integrate();
-        self.robot.poll(&VirtualClock(self.now), &mut self.link);
+        self.robot.poll(self.now, &mut self.link);
     }
 
     /// Bytes from the host to the robot.
