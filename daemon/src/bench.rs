@@ -334,26 +334,19 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
     let mcap_rate = (dir_bytes(&dir) - bytes0) as f64 / wall;
     drop(subs);
     // Phase 2: HTTP load while streaming.
-    let client = reqwest::Client::new();
-    let base = format!("http://{addr}");
     let cpu1 = cpu_seconds();
     let w1 = Instant::now();
     let mut tasks = Vec::new();
     for c in 0..clients.max(1) {
-        let client = client.clone();
-        let base = base.clone();
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
             let mut i = c;
+            let mut conn = None;
             while w1.elapsed() < window {
-                let url = format!("{base}/api/v1/robots/sim-{}", i % robots + 1);
+                let path = format!("/api/v1/robots/sim-{}", i % robots + 1);
                 i += 1;
                 let t = Instant::now();
-                let ok = match client.get(&url).send().await {
-                    Ok(r) => r.status().is_success() && r.bytes().await.is_ok(),
-                    Err(_) => false,
-                };
-                if ok {
+                if get_ok(&mut conn, addr, &path).await {
                     lat.push(t.elapsed().as_secs_f64() * 1000.0);
                 }
             }
@@ -396,6 +389,47 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
         http_max_ms: lat.last().copied().unwrap_or(f64::NAN),
         cpu_percent_under_load: cpu_load,
     })
+}
+
+/// One keep-alive HTTP/1.1 connection of a load client.
+type Conn = hyper::client::conn::http1::SendRequest<http_body_util::Empty<axum::body::Bytes>>;
+
+/// GETs `path` on `addr` over `conn`, opening it first if there is none
+/// (or it broke); whether a successful answer came whole. hyper's own client
+/// connection, so the daemon needs no HTTP client library for its benchmark.
+async fn get_ok(conn: &mut Option<Conn>, addr: std::net::SocketAddr, path: &str) -> bool {
+    use http_body_util::BodyExt;
+    if conn.as_ref().is_none_or(|c| c.is_closed()) {
+        let Ok(stream) = tokio::net::TcpStream::connect(addr).await else {
+            return false;
+        };
+        let io = hyper_util::rt::TokioIo::new(stream);
+        let Ok((sender, connection)) = hyper::client::conn::http1::handshake(io).await else {
+            return false;
+        };
+        tokio::spawn(connection);
+        *conn = Some(sender);
+    }
+    let Some(sender) = conn.as_mut() else {
+        return false;
+    };
+    if sender.ready().await.is_err() {
+        *conn = None;
+        return false;
+    }
+    let Ok(req) = hyper::Request::get(path)
+        .header(hyper::header::HOST, addr.to_string())
+        .body(http_body_util::Empty::new())
+    else {
+        return false;
+    };
+    match sender.send_request(req).await {
+        Ok(r) => r.status().is_success() && r.into_body().collect().await.is_ok(),
+        Err(_) => {
+            *conn = None;
+            false
+        }
+    }
 }
 
 fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {

@@ -208,11 +208,6 @@ impl<const CAP: usize> PlanStore<CAP> {
         self.receiving = None;
         Ok(Committed::New(info))
     }
-
-    /// Whether an upload is in progress.
-    pub fn is_receiving(&self) -> bool {
-        self.receiving.is_some()
-    }
 }
 
 impl<const CAP: usize> Default for PlanStore<CAP> {

@@ -187,11 +187,6 @@ impl<const CAP: usize> Robot<CAP> {
         self.boot_id = boot_id;
     }
 
-    /// Sets how often telemetry is sent once a host has said hello (0 = never).
-    pub fn set_telemetry_period_ms(&mut self, period_ms: u16) {
-        let _ = self.core.handle(&HostMsg::SetTelemetry { period_ms });
-    }
-
     /// Plan, tracker, odometry and command handling.
     pub fn core(&self) -> &RobotCore<CAP> {
         &self.core

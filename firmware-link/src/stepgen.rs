@@ -91,11 +91,6 @@ impl StepGenerator {
         self.unmoved = [0.0; 2];
     }
 
-    /// Steps per tick currently commanded, right then left.
-    pub fn rates(&self) -> [f32; 2] {
-        self.rate
-    }
-
     /// Eq 30 averaged over ticks: the body velocity `(v, ω)` the wheels are
     /// executing. Unlike steps counted over one 5 ms cycle (one or two steps
     /// at 40 mm/s, so ±12 mm/s of quantisation), it is free of step aliasing.

@@ -298,11 +298,6 @@ impl Emulator {
             None => Err(io::Error::other("the emulator thread could not be started")),
         }
     }
-
-    /// Whether the emulator thread is still running.
-    pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
-    }
 }
 
 impl Drop for Emulator {

@@ -29,12 +29,6 @@ pub const RIGHT_MOTOR: MotorPins = MotorPins {
     inputs: [13, 12, 14, 15],
 };
 
-/// Body LED (green), PB2, lit when high (board.h `GPIOB_LED_BODY`, leds.c `set_body_led`).
-pub const LED_BODY: (char, u8) = ('B', 2);
-
-/// Front LED (red), PD14, lit when high (board.h `GPIOD_LED_FRONT`, leds.c `set_front_led`).
-pub const LED_FRONT: (char, u8) = ('D', 14);
-
 /// Outputs the firmware does not use, held where the stock board set-up
 /// leaves them (board.h `VAL_GPIOx_ODR`), instead of floating: IR emitter
 /// pulses low, the four ring LEDs off (they light when low), the audio

@@ -138,13 +138,6 @@ impl Radio {
             self.in_transit.pop_front();
         }
     }
-
-    /// When the next byte arrives, if any is in transit.
-    pub fn next_arrival_ns(&self) -> Option<u64> {
-        self.in_transit
-            .front()
-            .map(|&(at, _)| at.max(self.stall_until_ns))
-    }
 }
 
 #[cfg(test)]
