@@ -397,7 +397,7 @@ mod tests {
         }
 
         fn step_ms(&mut self) {
-            self.now = self.now + 1;
+            self.now += 1;
             let steps = self.wheels.tick();
             self.core.apply_steps(steps);
             if self.now.reached(self.next_control) {
