@@ -72,7 +72,11 @@ pub fn kanayama(err: &PostureError, params: &ControllerParams) -> (f32, f32) {
 }
 
 /// Eq 7 with the reference velocity given explicitly (used by the final approach).
-pub fn kanayama_with_v_r(err: &PostureError, params: &ControllerParams, v_r: f32) -> (f32, f32) {
+pub(crate) fn kanayama_with_v_r(
+    err: &PostureError,
+    params: &ControllerParams,
+    v_r: f32,
+) -> (f32, f32) {
     let (sin_e, cos_e) = libm::sincosf(err.theta_e_rad);
     let heading_term = if cos_e < 0.0 {
         if sin_e < 0.0 {
@@ -90,12 +94,12 @@ pub fn kanayama_with_v_r(err: &PostureError, params: &ControllerParams, v_r: f32
 }
 
 /// Eq 8: whether the robot is within the transition distance of its waypoint.
-pub fn waypoint_reached(err: &PostureError, d_t_mm: f32) -> bool {
+pub(crate) fn waypoint_reached(err: &PostureError, d_t_mm: f32) -> bool {
     err.distance_mm() <= d_t_mm
 }
 
 /// Eq 11: `α(m, n)` is 1 when `m > n`, else 0.
-pub fn alpha(m: f32, n: f32) -> f32 {
+pub(crate) fn alpha(m: f32, n: f32) -> f32 {
     if m > n {
         1.0
     } else {
@@ -104,7 +108,7 @@ pub fn alpha(m: f32, n: f32) -> f32 {
 }
 
 /// Eq 14: `γ(ω)` is −1 for negative ω, else 1.
-pub fn gamma(omega: f32) -> f32 {
+pub(crate) fn gamma(omega: f32) -> f32 {
     if omega < 0.0 {
         -1.0
     } else {
@@ -117,7 +121,7 @@ pub fn gamma(omega: f32) -> f32 {
 /// Eq 15 is a clamp written as a sum of terms that cancel; evaluated as
 /// printed in `f32` it loses precision when `v_c` is large, so it is computed
 /// as the clamp it equals (the tests check that the two agree).
-pub fn limit_linear(v_c: f32, params: &ControllerParams) -> f32 {
+pub(crate) fn limit_linear(v_c: f32, params: &ControllerParams) -> f32 {
     let (v_max, v_min) = (params.v_max_mm_s, params.v_min_mm_s);
     if v_c > v_max {
         v_max
@@ -134,7 +138,7 @@ pub fn limit_linear(v_c: f32, params: &ControllerParams) -> f32 {
 /// where the printed sum `… + ω_max + |ω_c| − … − |ω_c|` rounds `ω_max` to the
 /// `f32` spacing of `|ω_c|` (about 10⁻⁴ rad/s, so a limit that is not quite
 /// the limit); the equivalent clamp is exact.
-pub fn limit_angular(omega_c: f32, params: &ControllerParams) -> f32 {
+pub(crate) fn limit_angular(omega_c: f32, params: &ControllerParams) -> f32 {
     let (w_max, w_min) = (params.omega_max_rad_s, params.omega_min_rad_s);
     let m = libm::fabsf(omega_c);
     let limited = if m > w_max {
@@ -148,7 +152,7 @@ pub fn limit_angular(omega_c: f32, params: &ControllerParams) -> f32 {
 }
 
 /// Eq 9–16: the user-defined limits on both velocities.
-pub fn user_limits(v_c: f32, omega_c: f32, params: &ControllerParams) -> (f32, f32) {
+pub(crate) fn user_limits(v_c: f32, omega_c: f32, params: &ControllerParams) -> (f32, f32) {
     (limit_linear(v_c, params), limit_angular(omega_c, params))
 }
 

@@ -25,7 +25,7 @@ pub trait ByteLink {
 
 /// Steppers that do nothing, for runs where only the core's arithmetic matters.
 #[derive(Default, Debug)]
-pub struct NoSteppers;
+pub(crate) struct NoSteppers;
 
 impl Steppers for NoSteppers {
     fn step(&mut self, _wheel: Wheel, _forward: bool) {}

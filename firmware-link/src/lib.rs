@@ -10,6 +10,8 @@
 #![warn(missing_docs)]
 
 pub mod control;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod geometry;
 pub mod hal;
 pub mod metrics;

@@ -35,7 +35,7 @@ impl Odometry {
     }
 
     /// Odometry at the origin heading along X, usable in a `static`.
-    pub const fn at_origin(geometry: &Geometry) -> Self {
+    pub(crate) const fn at_origin(geometry: &Geometry) -> Self {
         Self {
             x_mm: 0.0,
             y_mm: 0.0,
@@ -51,7 +51,7 @@ impl Odometry {
     }
 
     /// Uses `geometry` for the steps to come; the pose reached so far stays.
-    pub fn set_geometry(&mut self, geometry: &Geometry) {
+    pub(crate) fn set_geometry(&mut self, geometry: &Geometry) {
         let pose = self.pose();
         self.half_step_mm = geometry.step_mm() * 0.5;
         self.heading_per_step_rad = geometry.heading_per_step_rad();
@@ -61,7 +61,7 @@ impl Odometry {
     }
 
     /// Places the robot at a known pose; the step counters keep counting.
-    pub fn set_pose(&mut self, pose: Pose) {
+    pub(crate) fn set_pose(&mut self, pose: Pose) {
         self.x_mm = pose.x_mm;
         self.y_mm = pose.y_mm;
         self.theta0_rad = wrap_angle(pose.theta_rad);

@@ -32,7 +32,7 @@ impl Committed {
 }
 
 /// Two plan buffers of `CAP` waypoints each.
-pub struct PlanStore<const CAP: usize> {
+pub(crate) struct PlanStore<const CAP: usize> {
     bufs: [[Waypoint; CAP]; 2],
     active: usize,
     stored: Option<PlanInfo>,

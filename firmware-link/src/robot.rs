@@ -17,10 +17,10 @@ use crate::tracker::Tracker;
 pub use crate::robot_core::DEFAULT_TELEMETRY_PERIOD_MS;
 
 /// Requests the host may keep in flight towards this robot.
-pub const HOST_WINDOW: usize = 16;
+pub(crate) const HOST_WINDOW: usize = 16;
 
 /// Results and events this robot keeps in flight towards the host.
-pub const ROBOT_WINDOW: usize = 8;
+pub(crate) const ROBOT_WINDOW: usize = 8;
 
 /// What the last control cycle saw and decided.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -93,7 +93,7 @@ pub struct Robot<const CAP: usize> {
 struct EventQueue(Deque<Event, EVENT_QUEUE_LEN>);
 
 /// Events the robot keeps for a host that is not taking them.
-pub const EVENT_QUEUE_LEN: usize = 16;
+pub(crate) const EVENT_QUEUE_LEN: usize = 16;
 
 impl EventQueue {
     const fn new() -> Self {
@@ -362,7 +362,7 @@ impl<const CAP: usize> Robot<CAP> {
     }
 
     /// One control cycle (Fig 4): choose the reference, compute and apply wheel speeds.
-    pub fn control_cycle(&mut self) {
+    pub(crate) fn control_cycle(&mut self) {
         let period_s = self.core.params().control_period_ms as f32 * 0.001;
         let counted = self.core.take_cycle_velocity(period_s);
         self.measured = self.stepgen.executed_velocity(self.core.geometry());
@@ -453,59 +453,5 @@ impl<const CAP: usize> Robot<CAP> {
             Ok(()) => Some(RobotMsg::Done { seq }),
             Err(error) => Some(RobotMsg::Refused { seq, error }),
         }
-    }
-}
-
-/// A link that reads from a byte slice and counts what is written.
-struct SliceLink<'a> {
-    input: &'a [u8],
-    written: usize,
-}
-
-impl ByteLink for SliceLink<'_> {
-    fn read(&mut self, buf: &mut [u8]) -> usize {
-        let n = buf.len().min(self.input.len());
-        buf[..n].copy_from_slice(&self.input[..n]);
-        self.input = &self.input[n..];
-        n
-    }
-
-    fn write(&mut self, frame: &[u8]) -> bool {
-        self.written += frame.len();
-        true
-    }
-}
-
-/// Fuzzing entry point: feeds `data` to a robot as host bytes, in pieces
-/// separated by runs of time, and checks the robot's invariants. The first
-/// byte of each piece says how long it is; the second how many ms pass after.
-#[doc(hidden)]
-pub fn fuzz_robot(mut data: &[u8]) {
-    let mut robot = Robot::<64>::new(Geometry::EPUCK, "fuzz", 1);
-    let mut steppers = crate::hal::NoSteppers;
-    // A few seconds before the clock wraps, so long inputs cross it.
-    let mut now = Millis::from_ms(u32::MAX - 5_000);
-    while let [len, wait, rest @ ..] = data {
-        let n = (*len as usize).min(rest.len());
-        let mut link = SliceLink {
-            input: &rest[..n],
-            written: 0,
-        };
-        robot.poll(now, &mut link);
-        for _ in 0..*wait as u32 * 4 {
-            now += 1;
-            robot.tick(&mut steppers);
-            robot.poll(now, &mut link);
-        }
-        let pose = robot.pose();
-        assert!(
-            pose.x_mm.is_finite() && pose.y_mm.is_finite() && pose.theta_rad.is_finite(),
-            "{pose:?}"
-        );
-        assert!(robot.plan().len() <= 64);
-        if matches!(robot.state(), RunState::Running | RunState::Paused) {
-            assert!(robot.plan_info().is_some());
-        }
-        data = &rest[n..];
     }
 }

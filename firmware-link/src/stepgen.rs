@@ -39,7 +39,7 @@ impl WheelSteps {
 
 /// The per-wheel accumulators of Eq 27–29.
 #[derive(Clone, Copy, Debug, Default)]
-pub struct StepGenerator {
+pub(crate) struct StepGenerator {
     /// Steps to add per tick, right then left (Eq 26 divided by β).
     rate: [f32; 2],
     /// Unmoved angle in steps, right then left.

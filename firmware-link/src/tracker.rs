@@ -31,7 +31,7 @@ use crate::control::{
 use crate::geometry::Geometry;
 
 /// How long a precise final approach may take before the robot gives up.
-pub const APPROACH_TIMEOUT_MS: u32 = 20_000;
+pub(crate) const APPROACH_TIMEOUT_MS: u32 = 20_000;
 
 /// What one control cycle decided.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -90,7 +90,7 @@ impl Tracker {
     }
 
     /// A plan was stored: ready to run it, nothing moving.
-    pub fn plan_loaded(&mut self) {
+    pub(crate) fn plan_loaded(&mut self) {
         *self = Self {
             state: RunState::Ready,
             ..Self::default()

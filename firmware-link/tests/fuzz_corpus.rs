@@ -9,7 +9,7 @@ fn robot_handler_corpus_replays_clean() {
     for entry in std::fs::read_dir(&dir).expect("corpus directory exists") {
         let path = entry.expect("readable entry").path();
         let data = std::fs::read(&path).expect("readable corpus file");
-        hilare_firmware_link::robot::fuzz_robot(&data);
+        hilare_firmware_link::fuzzing::fuzz_robot(&data);
         n += 1;
     }
     assert!(n >= 5, "corpus has only {n} inputs");

@@ -4,5 +4,5 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    hilare_protocol::frame::fuzz_decode(data);
+    hilare_protocol::fuzzing::fuzz_decode(data);
 });

@@ -4,5 +4,5 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    hilare_firmware_link::robot::fuzz_robot(data);
+    hilare_firmware_link::fuzzing::fuzz_robot(data);
 });

@@ -3,7 +3,7 @@
 use crate::messages::Waypoint;
 
 /// The one CRC-32 algorithm used on the wire.
-pub static CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+pub(crate) static CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
 
 /// CRC-32 of a byte slice.
 pub fn crc32(bytes: &[u8]) -> u32 {

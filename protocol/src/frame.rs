@@ -108,7 +108,7 @@ pub fn encode_frame<M: Serialize>(
 }
 
 /// Checks a decoded (un-COBSed) frame body and deserialises its payload.
-pub fn decode_body<M: DeserializeOwned>(body: &[u8]) -> Result<M, DecodeError> {
+pub(crate) fn decode_body<M: DeserializeOwned>(body: &[u8]) -> Result<M, DecodeError> {
     if body.len() < 1 + CRC_LEN {
         return Err(DecodeError::TooShort);
     }
@@ -189,37 +189,6 @@ impl Default for FrameDecoder {
     fn default() -> Self {
         Self::new()
     }
-}
-
-/// Fuzzing entry point: decodes `data` as both ends would and checks that
-/// every frame accepted re-encodes to the same message. Panics on a bug.
-#[doc(hidden)]
-pub fn fuzz_decode(data: &[u8]) {
-    use crate::messages::{HostPacket, RobotPacket};
-    fn check<M>(data: &[u8])
-    where
-        M: Serialize + DeserializeOwned + PartialEq + core::fmt::Debug,
-    {
-        let mut dec = FrameDecoder::new();
-        for &b in data {
-            if let Some(Ok(msg)) = dec.push::<M>(b) {
-                let mut out = [0u8; MAX_FRAME_LEN];
-                let n = encode_frame(&msg, &mut out).expect("a decoded message re-encodes");
-                let mut again = FrameDecoder::new();
-                let back = out[..n].iter().find_map(|&b| again.push::<M>(b));
-                // NaN payloads are valid f32 but never equal themselves; compare bytes then.
-                if let Some(Ok(back)) = back {
-                    let mut out2 = [0u8; MAX_FRAME_LEN];
-                    let n2 = encode_frame(&back, &mut out2).expect("re-encodes");
-                    assert_eq!(&out[..n], &out2[..n2]);
-                } else {
-                    panic!("re-encoded frame did not decode: {back:?}");
-                }
-            }
-        }
-    }
-    check::<HostPacket>(data);
-    check::<RobotPacket>(data);
 }
 
 #[cfg(test)]

@@ -15,12 +15,14 @@ extern crate std;
 pub mod asercom;
 pub mod crc;
 pub mod frame;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod link;
 pub mod messages;
 pub mod time;
 
-pub use crate::crc::{crc32, plan_crc32, PlanCrc, CRC32};
-pub use frame::{decode_body, encode_frame, DecodeError, EncodeError, FrameDecoder};
+pub use crate::crc::{crc32, plan_crc32, PlanCrc};
+pub use frame::{encode_frame, DecodeError, EncodeError, FrameDecoder};
 pub use messages::*;
 pub use time::Millis;
 
@@ -33,16 +35,16 @@ pub const PROTOCOL_VERSION: u8 = 2;
 pub const MAX_FRAME_LEN: usize = 128;
 
 /// Bytes of the CRC-32 trailer inside each frame.
-pub const CRC_LEN: usize = 4;
+pub(crate) const CRC_LEN: usize = 4;
 
 /// Longest frame body (version, payload and CRC) before COBS encoding.
 ///
 /// COBS adds one byte per 254 and the delimiter one more, so 126 body bytes
 /// become at most 128 on the wire.
-pub const MAX_BODY_LEN: usize = MAX_FRAME_LEN - 2;
+pub(crate) const MAX_BODY_LEN: usize = MAX_FRAME_LEN - 2;
 
 /// Longest postcard payload of one frame.
-pub const MAX_PAYLOAD_LEN: usize = MAX_BODY_LEN - 1 - CRC_LEN;
+pub(crate) const MAX_PAYLOAD_LEN: usize = MAX_BODY_LEN - 1 - CRC_LEN;
 
 /// Largest |coordinate| of a waypoint or pose, in millimetres: 100 m.
 pub const MAX_COORDINATE_MM: f32 = 100_000.0;

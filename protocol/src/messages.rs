@@ -237,7 +237,7 @@ pub enum Param {
 
 impl Param {
     /// Every numeric parameter, in the order they are checked.
-    pub const ALL: [Param; 13] = [
+    pub(crate) const ALL: [Param; 13] = [
         Param::K1,
         Param::K2,
         Param::K3,
@@ -494,7 +494,7 @@ pub fn geometry_length_ok(mm: f32) -> bool {
 
 impl HostMsg {
     /// Whether the message travels on the reliable channel.
-    pub fn is_reliable(&self) -> bool {
+    pub(crate) fn is_reliable(&self) -> bool {
         !matches!(self, Self::Hello { .. } | Self::Ping { .. } | Self::AckOnly)
     }
 }
@@ -725,7 +725,7 @@ pub enum RobotMsg {
 
 impl RobotMsg {
     /// Whether the message travels on the reliable channel.
-    pub fn is_reliable(&self) -> bool {
+    pub(crate) fn is_reliable(&self) -> bool {
         matches!(
             self,
             Self::Done { .. } | Self::Refused { .. } | Self::Event(_)

@@ -28,7 +28,7 @@ impl Millis {
 
     /// The reading `ms` milliseconds later.
     #[must_use]
-    pub const fn add_ms(self, ms: u32) -> Self {
+    pub(crate) const fn add_ms(self, ms: u32) -> Self {
         Self(self.0.wrapping_add(ms))
     }
 

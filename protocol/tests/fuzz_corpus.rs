@@ -9,7 +9,7 @@ fn frame_decoder_corpus_replays_clean() {
     for entry in std::fs::read_dir(&dir).expect("corpus directory exists") {
         let path = entry.expect("readable entry").path();
         let data = std::fs::read(&path).expect("readable corpus file");
-        hilare_protocol::frame::fuzz_decode(&data);
+        hilare_protocol::fuzzing::fuzz_decode(&data);
         n += 1;
     }
     assert!(n >= 5, "corpus has only {n} inputs");
@@ -22,7 +22,7 @@ fn host_link_corpus_replays_clean() {
     for entry in std::fs::read_dir(&dir).expect("corpus directory exists") {
         let path = entry.expect("readable entry").path();
         let data = std::fs::read(&path).expect("readable corpus file");
-        hilare_protocol::link::host::fuzz_host(&data);
+        hilare_protocol::fuzzing::fuzz_host(&data);
         n += 1;
     }
     assert!(n >= 3, "corpus has only {n} inputs");

@@ -162,7 +162,7 @@ pub enum SendError {
 
 /// Control events (everything but telemetry) the caller may leave unread
 /// before the link stops taking the robot's reliable packets.
-pub const CONTROL_EVENTS: usize = 64;
+pub(crate) const CONTROL_EVENTS: usize = 64;
 
 /// Room for the control events, plus what a link going down must still
 /// deliver: the robot's packets already acknowledged (up to a window) and
@@ -170,7 +170,7 @@ pub const CONTROL_EVENTS: usize = 64;
 const CONTROL_CAPACITY: usize = CONTROL_EVENTS + MAX_WINDOW + 1;
 
 /// Telemetry samples kept for a caller that reads late; the oldest goes first.
-pub const TELEMETRY_EVENTS: usize = 8;
+pub(crate) const TELEMETRY_EVENTS: usize = 8;
 
 /// The host end of one robot link.
 ///
@@ -369,7 +369,7 @@ impl HostLink {
     }
 
     /// Whether request `seq` has been acknowledged by the link.
-    pub fn is_acked(&self, seq: u16) -> bool {
+    pub(crate) fn is_acked(&self, seq: u16) -> bool {
         self.tx.is_acked(seq)
     }
 
@@ -488,7 +488,7 @@ impl HostLink {
     }
 
     /// Records that the robot now holds `plan` (after a commit it acknowledged).
-    pub fn note_plan(&mut self, plan: Option<PlanInfo>) {
+    pub(crate) fn note_plan(&mut self, plan: Option<PlanInfo>) {
         if let Some(r) = self.robot.as_mut() {
             r.plan = plan;
         }
@@ -605,33 +605,5 @@ impl HostLink {
         } else {
             now + 1
         }
-    }
-}
-
-/// Fuzzing entry point: any bytes from a "robot" into a connected host end,
-/// interleaved with time and requests; checks the host's invariants.
-#[doc(hidden)]
-pub fn fuzz_host(data: &[u8]) {
-    // Starts a little before the clock wraps, so every input crosses it.
-    let mut now = Millis::from_ms(u32::MAX - 2_000);
-    let mut link = HostLink::new(HostLinkConfig::default(), 7, now);
-    let mut out = [0u8; MAX_FRAME_LEN];
-    for piece in data.chunks(17) {
-        let (head, bytes) = piece.split_at(1);
-        now += head[0] as u32 * 3;
-        link.push_bytes(now, bytes);
-        if head[0] & 1 == 1 {
-            let _ = link.send(HostMsg::Stop);
-        }
-        let mut frames = 0;
-        while let Some(n) = link.poll_transmit(now, &mut out) {
-            assert!(n <= MAX_FRAME_LEN);
-            frames += 1;
-            assert!(frames <= 64, "poll_transmit must run dry");
-        }
-        while link.poll_event().is_some() {}
-        let t = link.poll_timeout(now);
-        assert!(now.is_before(t), "timeout in the future");
-        assert!(link.in_flight() as usize <= MAX_WINDOW);
     }
 }

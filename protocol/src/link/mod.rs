@@ -15,7 +15,7 @@ pub mod rtt;
 pub mod upload;
 
 /// Signed distance from `b` to `a` in wrapping sequence space.
-pub fn seq_diff(a: u16, b: u16) -> i16 {
+pub(crate) fn seq_diff(a: u16, b: u16) -> i16 {
     a.wrapping_sub(b) as i16
 }
 
