@@ -42,10 +42,7 @@ use crate::robot::session::{
 };
 
 /// Control cycle of the host-side loop, ms: one exchange per cycle.
-pub const CYCLE_MS: u64 = 20;
-
-/// Control cycle of the host-side loop.
-pub const CYCLE: Duration = Duration::from_millis(CYCLE_MS);
+pub(crate) const CYCLE_MS: u64 = 20;
 
 /// Exchanges in flight at most: one ahead of the answer being waited for,
 /// so a round trip of up to two cycles keeps the 20 ms period.
@@ -77,7 +74,7 @@ const SHUTDOWN_RESEND: Duration = Duration::from_millis(100);
 const WRITE_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// Most waypoints the daemon holds for a stock robot.
-pub const PLAN_CAPACITY: u16 = 4096;
+pub(crate) const PLAN_CAPACITY: u16 = 4096;
 
 /// Largest step count a wheel can make in `dt_ms`, with the margin.
 fn max_steps(dt_ms: u64) -> i64 {

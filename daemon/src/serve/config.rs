@@ -317,7 +317,7 @@ pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
 }
 
 /// Robot ids appear in URLs and MCAP topics: letters, digits, `-` and `_`, at most 32.
-pub fn check_id(id: &str) -> Result<(), String> {
+pub(crate) fn check_id(id: &str) -> Result<(), String> {
     let ok = !id.is_empty()
         && id.len() <= 32
         && id
@@ -333,9 +333,9 @@ pub fn check_id(id: &str) -> Result<(), String> {
 }
 
 /// Largest `log_rotate_mib`: 1 TiB per file.
-pub const MAX_ROTATE_MIB: u64 = 1024 * 1024;
+pub(crate) const MAX_ROTATE_MIB: u64 = 1024 * 1024;
 /// Largest `log_rotate_minutes`: a year per file.
-pub const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
+pub(crate) const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
 
 /// `value` (at least 1) times `unit`, refused above `max` rather than wrapped.
 fn scaled(name: &str, value: u64, unit: u64, max: u64) -> anyhow::Result<u64> {

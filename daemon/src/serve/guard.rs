@@ -32,11 +32,11 @@ use super::api::{ApiError, BODY_LIMIT};
 use super::config::WebSecurity;
 
 /// Longest request target served; hyper itself stops at 64 KiB with a bare 414.
-pub const MAX_URI: usize = 8 * 1024;
+pub(crate) const MAX_URI: usize = 8 * 1024;
 /// Most request headers served; hyper itself stops at [`HYPER_MAX_HEADERS`] with a bare 431.
-pub const MAX_HEADERS: usize = 100;
+pub(crate) const MAX_HEADERS: usize = 100;
 /// Largest request head (all header names and values) served.
-pub const MAX_HEADER_BYTES: usize = 32 * 1024;
+pub(crate) const MAX_HEADER_BYTES: usize = 32 * 1024;
 /// hyper's own header count limit, above ours so ours answers first.
 pub const HYPER_MAX_HEADERS: usize = 200;
 

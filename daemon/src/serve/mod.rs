@@ -141,7 +141,7 @@ const ROBOTS_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(
 ///
 /// Only those whose process is gone: a live one (another daemon, or a pid
 /// reused since) is left alone.
-pub fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
+pub(crate) fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
     let Ok(entries) = std::fs::read_dir(tmp) else {
         return;
     };

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use hilare_protocol::{plan_crc32, PlanInfo, Waypoint};
 
 /// How many plans are kept; the least recently stored go first.
-pub const KEEP_PLANS: usize = 64;
+pub(crate) const KEEP_PLANS: usize = 64;
 
 /// A directory of `plan-XXXXXXXX.json` files, one per plan id.
 #[derive(Clone, Debug)]

@@ -18,7 +18,7 @@ use utoipa::ToSchema;
 use crate::tools::plan_file::WaypointJson;
 
 /// Radius of an e-puck, the default inflation.
-pub const EPUCK_RADIUS_MM: f64 = 37.0;
+pub(crate) const EPUCK_RADIUS_MM: f64 = 37.0;
 
 /// The arena's bounds.
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema, PartialEq)]
@@ -72,13 +72,13 @@ pub struct Arena {
 /// Largest |coordinate| of the arena: the protocol's limit, 100 m.
 pub const MAX_COORDINATE_MM: f64 = hilare_protocol::MAX_COORDINATE_MM as f64;
 /// Most obstacles in one arena.
-pub const MAX_OBSTACLES: usize = 256;
+pub(crate) const MAX_OBSTACLES: usize = 256;
 /// Most vertices of one polygon obstacle.
-pub const MAX_POLYGON_VERTICES: usize = 64;
+pub(crate) const MAX_POLYGON_VERTICES: usize = 64;
 /// Most road-map samples a query may ask for (before the two doublings).
-pub const MAX_SAMPLES: usize = 5_000;
+pub(crate) const MAX_SAMPLES: usize = 5_000;
 /// Most waypoints in a planned path: what the robots hold.
-pub const MAX_WAYPOINTS: usize = 4096;
+pub(crate) const MAX_WAYPOINTS: usize = 4096;
 
 /// Why no plan was made.
 #[derive(Debug, thiserror::Error, PartialEq)]

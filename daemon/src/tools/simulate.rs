@@ -139,7 +139,7 @@ struct TraceCsvRow {
 }
 
 /// Writes one CSV row per control cycle.
-pub fn write_trace(path: &Path, report: &SimReport) -> anyhow::Result<()> {
+pub(crate) fn write_trace(path: &Path, report: &SimReport) -> anyhow::Result<()> {
     let mut w = csv::Writer::from_path(path)?;
     for r in &report.trace {
         w.serialize(TraceCsvRow {

@@ -28,7 +28,7 @@ pub const BOUNDS: [(f64, f64); 5] = [
 ];
 
 /// The paper's chosen point (section 4.1).
-pub const PAPER_POINT: [f64; 5] = [0.0247, 2.9671, 0.552, 41.0, 0.747];
+pub(crate) const PAPER_POINT: [f64; 5] = [0.0247, 2.9671, 0.552, 41.0, 0.747];
 
 /// One candidate and its objectives.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -127,7 +127,7 @@ pub struct TuneResult {
 }
 
 /// Evaluates one parameter vector on the trajectory.
-pub fn evaluate(x: &[f64; 5], cfg: &TuneConfig) -> Point {
+pub(crate) fn evaluate(x: &[f64; 5], cfg: &TuneConfig) -> Point {
     let params = ControllerParams {
         k1: x[0] as f32,
         k2: x[1] as f32,
@@ -322,7 +322,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
 }
 
 /// The front point nearest the utopia point once both objectives are scaled to [0, 1].
-pub fn knee(front: &[Point]) -> Option<&Point> {
+pub(crate) fn knee(front: &[Point]) -> Option<&Point> {
     let fs: Vec<[f64; 2]> = front.iter().map(Point::f).collect();
     let lo = [
         fs.iter().map(|f| f[0]).fold(f64::INFINITY, f64::min),
