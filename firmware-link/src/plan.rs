@@ -32,7 +32,7 @@ impl Committed {
 }
 
 /// Two plan buffers of `CAP` waypoints each.
-pub struct PlanStore<const CAP: usize> {
+pub(crate) struct PlanStore<const CAP: usize> {
     bufs: [[Waypoint; CAP]; 2],
     active: usize,
     stored: Option<PlanInfo>,
@@ -207,11 +207,6 @@ impl<const CAP: usize> PlanStore<CAP> {
         self.stored = Some(info);
         self.receiving = None;
         Ok(Committed::New(info))
-    }
-
-    /// Whether an upload is in progress.
-    pub fn is_receiving(&self) -> bool {
-        self.receiving.is_some()
     }
 }
 
