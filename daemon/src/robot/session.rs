@@ -261,7 +261,7 @@ impl Session {
 }
 
 /// How long a request may take before the session gives up on it.
-const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
+pub(crate) const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How long a plan upload may take.
 const UPLOAD_TIMEOUT: Duration = Duration::from_secs(600);

@@ -1,7 +1,5 @@
-//! The robots the daemon serves: one session task and one event task each,
-//! so one robot's dead link never stalls another, nor the HTTP server.
+//! One robot: its session task, its state, and what the API asks of it.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -9,327 +7,72 @@ use std::time::Duration;
 use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
 use hilare_protocol::link::host::{LinkEvent, RobotInfo};
 use hilare_protocol::{
-    ControllerParams, Event, Fault, HostMsg, PlanInfo, Pose, RunState, Telemetry, Waypoint,
+    ControllerParams, Event, Fault, HostMsg, PlanInfo, RunState, Telemetry, Waypoint,
 };
-use serde::Serialize;
-use tokio::sync::{broadcast, oneshot, watch};
-use utoipa::ToSchema;
+use tokio::sync::{broadcast, oneshot};
 
-use super::config::{RobotConfig, RobotKind};
-use super::mcap_log::{now_ns, Level, LogItem, LogSender};
-use super::plan_cache::PlanCache;
+use super::history::{History, Published, REPLAY_EVENTS};
+use super::runs::{end_active, ActiveRun};
+use super::view::{
+    LinkStateView, PlanStateView, PlanView, RobotView, RunView, StreamEvent, UploadView,
+};
 use crate::robot::emulate::{Emulator, EmulatorConfig, Pty};
 use crate::robot::session::{
     CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
+    REQUEST_TIMEOUT,
 };
-
-/// State of the link as the API reports it.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum LinkStateView {
-    /// Opening the device or waiting for the robot's hello.
-    Connecting,
-    /// Handshake done.
-    Up,
-    /// The device is missing or the robot stopped answering; retrying.
-    Down,
-    /// The robot speaks another protocol version.
-    Incompatible,
-}
-
-/// State of the daemon's plan for a robot.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum PlanStateView {
-    /// Being uploaded.
-    Uploading,
-    /// Committed, not running.
-    Ready,
-    /// Running.
-    Running,
-    /// Paused mid-run.
-    Paused,
-    /// Reached its final waypoint.
-    Completed,
-    /// The upload failed; the robot kept its previous plan.
-    Failed,
-    /// Stopped before the end.
-    Stopped,
-}
-
-/// A pose in the API.
-#[derive(Clone, Copy, Debug, Serialize, serde::Deserialize, ToSchema, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct PoseView {
-    /// X, millimetres.
-    pub x_mm: f64,
-    /// Y, millimetres.
-    pub y_mm: f64,
-    /// Heading, radians.
-    pub theta_rad: f64,
-}
-
-impl From<Pose> for PoseView {
-    fn from(p: Pose) -> Self {
-        Self {
-            x_mm: p.x_mm as f64,
-            y_mm: p.y_mm as f64,
-            theta_rad: p.theta_rad as f64,
-        }
-    }
-}
-
-/// Live figures from the last telemetry sample.
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
-pub struct TelemetryView {
-    /// Robot clock, ms since boot.
-    pub time_ms: u32,
-    /// Odometry pose.
-    pub pose: PoseView,
-    /// Left wheel steps since boot.
-    pub steps_left: i32,
-    /// Right wheel steps since boot.
-    pub steps_right: i32,
-    /// Linear velocity.
-    pub v_mm_s: f64,
-    /// Angular velocity.
-    pub omega_rad_s: f64,
-    /// Waypoint being tracked.
-    pub waypoint_index: u16,
-    /// Robot's run state.
-    pub state: String,
-}
-
-impl From<&Telemetry> for TelemetryView {
-    fn from(t: &Telemetry) -> Self {
-        Self {
-            time_ms: t.time_ms,
-            pose: t.pose.into(),
-            steps_left: t.steps_left,
-            steps_right: t.steps_right,
-            v_mm_s: t.v_mm_s as f64,
-            omega_rad_s: t.omega_rad_s as f64,
-            waypoint_index: t.waypoint_index,
-            state: run_state_name(t.state).to_string(),
-        }
-    }
-}
-
-fn run_state_name(s: RunState) -> &'static str {
-    match s {
-        RunState::NoPlan => "no_plan",
-        RunState::Ready => "ready",
-        RunState::Running => "running",
-        RunState::Paused => "paused",
-        RunState::Completed => "completed",
-        RunState::Stopped => "stopped",
-        RunState::Faulted => "faulted",
-    }
-}
-
-/// The daemon's plan for a robot.
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
-pub struct PlanView {
-    /// Plan id (the CRC-32 of its waypoints).
-    pub plan_id: u32,
-    /// Where it is.
-    pub state: PlanStateView,
-    /// Waypoints the robot has acknowledged.
-    pub waypoints_acked: usize,
-    /// Waypoints in the plan.
-    pub waypoints_total: usize,
-    /// Waypoint being tracked, while running.
-    pub current_waypoint: Option<u16>,
-    /// Why it failed.
-    pub error: Option<String>,
-    /// The last upload this daemon made, whether or not it became this plan:
-    /// a failed one stays here, with why, until the next upload.
-    pub last_upload: Option<UploadView>,
-}
-
-/// Where the last upload to a robot got.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum UploadStateView {
-    /// Under way.
-    Uploading,
-    /// Committed: it is the robot's plan.
-    Committed,
-    /// It failed; the robot kept the plan it held before.
-    Failed,
-}
-
-/// The last upload to a robot.
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
-pub struct UploadView {
-    /// Id of the plan uploaded.
-    pub plan_id: u32,
-    /// Where it got.
-    pub state: UploadStateView,
-    /// Why it failed.
-    pub error: Option<String>,
-}
-
-/// One executed plan and the paper's metrics for it (Table 3).
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
-pub struct RunView {
-    /// Run id, counting from 1 per robot.
-    pub run_id: u32,
-    /// The plan run.
-    pub plan_id: u32,
-    /// Whether it is still going.
-    pub active: bool,
-    /// Average cross-track error over telemetry samples.
-    pub avg_cross_track_error_mm: f64,
-    /// Average |v − v_r| over telemetry samples.
-    pub avg_linear_velocity_error_mm_s: f64,
-    /// Largest cross-track error.
-    pub max_cross_track_error_mm: f64,
-    /// Robot time from start to its last sample, on the clock of one boot.
-    pub duration_s: f64,
-    /// Whether it ended at the final waypoint.
-    pub reached_final_waypoint: bool,
-    /// How it ended, once it has: `completed`, `stopped`, `faulted`,
-    /// `robot_restarted` (a new boot, or the robot's clock went back) or `link_lost`.
-    pub end_state: Option<String>,
-    /// MCAP file its telemetry is in.
-    pub log_file: String,
-    /// Telemetry samples averaged over.
-    pub samples: u32,
-    /// Daemon receive time of the run's first sample, ns since the Unix epoch (its log time in the MCAP file).
-    pub start_log_ns: u64,
-}
-
-/// What the API says about a robot.
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
-pub struct RobotView {
-    /// Id.
-    pub id: String,
-    /// Serial device, or `emulated`.
-    pub device: String,
-    /// Link state.
-    pub link_state: LinkStateView,
-    /// Why the link is not up, when it is not.
-    pub link_error: Option<String>,
-    /// Firmware name and version, from the hello.
-    pub firmware: Option<String>,
-    /// Protocol version spoken (the robot's, when it differs).
-    pub protocol_version: u8,
-    /// Most waypoints a plan may have.
-    pub plan_capacity: Option<u16>,
-    /// Reference velocity `v_r` of the controller parameters in force.
-    pub v_r_mm_s: f32,
-    /// Current pose, from telemetry.
-    pub pose: Option<PoseView>,
-    /// Last telemetry sample.
-    pub telemetry: Option<TelemetryView>,
-    /// The plan.
-    pub plan: Option<PlanView>,
-    /// Why the daemon's MCAP log is not being written, while it is not (this robot's telemetry is then lost).
-    pub log_error: Option<String>,
-}
-
-/// Something sent on a robot's SSE stream.
-#[derive(Clone, Debug, Serialize)]
-#[serde(tag = "type", rename_all = "snake_case")]
-pub enum StreamEvent {
-    /// A telemetry sample.
-    Telemetry(TelemetryView),
-    /// A robot event.
-    Event {
-        /// Text, e.g. `waypoint 3 reached`.
-        message: String,
-    },
-    /// Link up or down.
-    Link {
-        /// New state.
-        state: LinkStateView,
-        /// Why, when down.
-        error: Option<String>,
-    },
-    /// The plan changed state.
-    Plan(PlanView),
-    /// A run ended.
-    Run(RunView),
-}
-
-struct ActiveRun {
-    view: RunView,
-    waypoints: Arc<Vec<Waypoint>>,
-    start: Waypoint,
-    start_time_ms: u32,
-    /// Robot clock of the run's last sample.
-    last_time_ms: u32,
-    metrics: RunMetrics,
-    v_r: f32,
-}
+use crate::serve::config::{RobotConfig, RobotKind};
+use crate::serve::mcap_log::{now_ns, Level, LogItem, LogSender};
+use crate::serve::plan_cache::PlanCache;
 
 #[derive(Clone)]
-struct PlanState {
-    view: PlanView,
-    waypoints: Arc<Vec<Waypoint>>,
+pub(super) struct PlanState {
+    pub(super) view: PlanView,
+    pub(super) waypoints: Arc<Vec<Waypoint>>,
 }
 
 /// Mutable state of one robot.
 pub struct RobotState {
-    link_state: LinkStateView,
-    link_error: Option<String>,
-    info: Option<RobotInfo>,
-    incompatible_version: Option<u8>,
-    telemetry: Option<Telemetry>,
-    plan: Option<PlanState>,
-    runs: Vec<RunView>,
-    active: Option<ActiveRun>,
-    next_run: u32,
-    params: ControllerParams,
-    pose_set: bool,
+    pub(super) link_state: LinkStateView,
+    pub(super) link_error: Option<String>,
+    pub(super) info: Option<RobotInfo>,
+    pub(super) incompatible_version: Option<u8>,
+    pub(super) telemetry: Option<Telemetry>,
+    pub(super) plan: Option<PlanState>,
+    pub(super) runs: Vec<RunView>,
+    pub(super) active: Option<ActiveRun>,
+    pub(super) next_run: u32,
+    pub(super) params: ControllerParams,
+    pub(super) pose_set: bool,
     /// The active run was ended by a link loss: the next running sample starts a new one.
-    run_ended_by_link_loss: bool,
+    pub(super) run_ended_by_link_loss: bool,
     /// Telemetry samples received so far, to tell whether the link came back.
-    telemetry_seen: u64,
+    pub(super) telemetry_seen: u64,
     /// Link losses so far, so that only the latest one's timer decides.
-    link_losses: u64,
+    pub(super) link_losses: u64,
     /// The link was lost during the active run (a hilare robot then faults
     /// the run itself, which is recorded as `link_lost`).
-    link_lost_in_run: bool,
+    pub(super) link_lost_in_run: bool,
     /// Boot id of the robot's last hello: a new one means it restarted.
-    boot_id: Option<u32>,
+    pub(super) boot_id: Option<u32>,
     /// The last upload.
-    last_upload: Option<UploadView>,
+    pub(super) last_upload: Option<UploadView>,
     /// The plan shown before the upload under way, shown again if it fails.
-    held_before_upload: Option<PlanState>,
-}
-
-/// A stream event with its place in the robot's stream, the SSE `id`.
-#[derive(Clone, Debug)]
-pub struct Published {
-    /// Counts from 1 per robot, one per event.
-    pub id: u64,
-    /// The event.
-    pub event: StreamEvent,
-}
-
-/// Events other than telemetry kept for clients that reconnect.
-pub const REPLAY_EVENTS: usize = 256;
-
-/// The stream's recent history, and the next id.
-struct History {
-    next_id: u64,
-    recent: std::collections::VecDeque<Published>,
+    pub(super) held_before_upload: Option<PlanState>,
 }
 
 /// One robot: its configuration, session, state and stream.
 pub struct Robot {
     /// Configuration.
     pub config: RobotConfig,
-    commands: tokio::sync::mpsc::Sender<SessionCommand>,
-    state: Mutex<RobotState>,
-    stream: broadcast::Sender<Published>,
-    history: Mutex<History>,
-    log: LogSender,
-    log_file: Arc<Mutex<String>>,
-    plans: PlanCache,
-    _emulator: Option<Emulator>,
+    pub(super) commands: tokio::sync::mpsc::Sender<SessionCommand>,
+    pub(super) state: Mutex<RobotState>,
+    pub(super) stream: broadcast::Sender<Published>,
+    pub(super) history: Mutex<History>,
+    pub(super) log: LogSender,
+    pub(super) log_file: Arc<Mutex<String>>,
+    pub(super) plans: PlanCache,
+    pub(super) _emulator: Option<Emulator>,
 }
 
 /// Why a request to a robot failed, for the API to map to a status.
@@ -449,7 +192,7 @@ impl Robot {
     }
 
     /// The link has stayed `connecting` (device open, hello unanswered) for `waited`: say why it may be.
-    fn hello_unanswered(&self, waited: Duration) {
+    pub(super) fn hello_unanswered(&self, waited: Duration) {
         let device = match &self.config.kind {
             RobotKind::Serial { device, .. } => device.as_str(),
             RobotKind::Emulated => "the emulated robot",
@@ -475,7 +218,7 @@ impl Robot {
         self.event_line(Level::Warning, message);
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, RobotState> {
+    pub(super) fn lock(&self) -> std::sync::MutexGuard<'_, RobotState> {
         // A panic while holding the lock would poison it; the state is still
         // consistent field by field, so carry on with it.
         self.state.lock().unwrap_or_else(|e| e.into_inner())
@@ -498,7 +241,7 @@ impl Robot {
         (missed, rx)
     }
 
-    fn publish(&self, mut event: StreamEvent) {
+    pub(super) fn publish(&self, mut event: StreamEvent) {
         if let StreamEvent::Plan(v) = &mut event {
             v.last_upload = self.lock().last_upload.clone();
         }
@@ -518,7 +261,7 @@ impl Robot {
         let _ = self.stream.send(p);
     }
 
-    fn event_line(&self, level: Level, message: String) {
+    pub(super) fn event_line(&self, level: Level, message: String) {
         self.log.log(LogItem::Event {
             robot: self.config.id.clone(),
             log_ns: now_ns(),
@@ -528,7 +271,7 @@ impl Robot {
         self.publish(StreamEvent::Event { message });
     }
 
-    async fn consume(self: Arc<Self>, mut session: Session) {
+    pub(super) async fn consume(self: Arc<Self>, mut session: Session) {
         while let Some(ev) = session.events.recv().await {
             match ev {
                 SessionEvent::DeviceUnavailable { error, retry_in }
@@ -605,82 +348,7 @@ impl Robot {
         }
     }
 
-    /// With `on_link_loss = "stop"` the robot ends its run when the link
-    /// goes. A stock robot's driver ends it at once, so the run is recorded
-    /// as ended by the link loss now. hilare's firmware ends it itself after
-    /// its link-loss timeout: the run is recorded so once that time has
-    /// passed without the link coming back, or when the robot reports the
-    /// fault; a link back sooner (a device that blinked) continues the run.
-    fn on_link_loss(self: &Arc<Self>) {
-        if self.config.on_link_loss != LinkLossPolicy::Stop {
-            return;
-        }
-        if self.config.protocol == crate::robot::emulate::RobotProtocol::Hilare {
-            let (seen, loss) = {
-                let mut s = self.lock();
-                if s.active.is_none() {
-                    return;
-                }
-                s.link_lost_in_run = true;
-                s.link_losses += 1;
-                (s.telemetry_seen, s.link_losses)
-            };
-            let me = self.clone();
-            tokio::spawn(async move {
-                tokio::time::sleep(LINK_LOSS_GRACE).await;
-                // Only the latest loss decides, and only if no sample came since.
-                let undecided = {
-                    let s = me.lock();
-                    s.telemetry_seen == seen && s.link_losses == loss
-                };
-                if undecided {
-                    me.end_run_by_link_loss();
-                }
-            });
-        } else {
-            self.end_run_by_link_loss();
-        }
-    }
-
-    fn end_run_by_link_loss(&self) {
-        let ended = {
-            let mut s = self.lock();
-            s.link_lost_in_run = false;
-            let ended = end_active(&mut s, "link_lost");
-            if ended.is_some() {
-                s.run_ended_by_link_loss = true;
-            }
-            ended
-        };
-        if let Some(run) = ended {
-            self.event_line(
-                Level::Warning,
-                format!(
-                    "run {} ended by the link loss after {:.1} s",
-                    run.run_id, run.duration_s
-                ),
-            );
-            self.publish(StreamEvent::Run(run));
-        }
-    }
-
-    /// A new boot id: the robot restarted, its run (and plan) are gone. The
-    /// run ends here, with the duration its old boot's clock measured.
-    fn on_restart(&self) {
-        let ended = end_active(&mut self.lock(), "robot_restarted");
-        if let Some(run) = ended {
-            self.event_line(
-                Level::Warning,
-                format!(
-                    "run {} ended: the robot restarted after {:.1} s of it",
-                    run.run_id, run.duration_s
-                ),
-            );
-            self.publish(StreamEvent::Run(run));
-        }
-    }
-
-    fn on_up(self: &Arc<Self>, info: RobotInfo) {
+    pub(super) fn on_up(self: &Arc<Self>, info: RobotInfo) {
         // Stock robots have no boot id (0): a restart shows as a clock gone back instead.
         let restarted = {
             let mut s = self.lock();
@@ -744,7 +412,7 @@ impl Robot {
     }
 
     /// Makes the plan shown agree with the plan the robot says it holds.
-    fn reconcile_plan(&self, held: Option<PlanInfo>) {
+    pub(super) fn reconcile_plan(&self, held: Option<PlanInfo>) {
         let shown = {
             let s = self.lock();
             match &s.plan {
@@ -806,7 +474,7 @@ impl Robot {
         }
     }
 
-    fn on_telemetry(&self, t: Telemetry) {
+    pub(super) fn on_telemetry(&self, t: Telemetry) {
         let log_ns = now_ns();
         let mut finished = None;
         let mut plan_changed = None;
@@ -1027,225 +695,6 @@ impl Robot {
             ))),
         }
     }
-
-    /// Starts an upload in the background; returns the plan id.
-    pub fn start_upload(
-        self: &Arc<Self>,
-        waypoints: Vec<Waypoint>,
-        params: Option<ControllerParams>,
-        start: bool,
-    ) -> Result<u32, RobotError> {
-        let plan_id = hilare_protocol::plan_crc32(&waypoints);
-        let waypoints = Arc::new(waypoints);
-        let (ptx, prx) = watch::channel((0usize, waypoints.len()));
-        let (rtx, rrx) = oneshot::channel();
-        let cmd = SessionCommand::Upload {
-            waypoints: waypoints.as_ref().clone(),
-            plan_id,
-            start,
-            params,
-            progress: ptx,
-            reply: rtx,
-        };
-        {
-            let mut s = self.lock();
-            if s.link_state != LinkStateView::Up {
-                return Err(RobotError::NotConnected(format!(
-                    "robot {} is not connected ({}); the plan was not sent",
-                    self.config.id,
-                    s.link_error.as_deref().unwrap_or("connecting")
-                )));
-            }
-            if let Some(cap) = s.info.as_ref().map(|i| i.plan_capacity) {
-                if waypoints.len() > cap as usize {
-                    return Err(RobotError::Invalid(format!(
-                        "the plan has {} waypoints but robot {} holds at most {cap}",
-                        waypoints.len(),
-                        self.config.id
-                    )));
-                }
-            }
-            if s.plan
-                .as_ref()
-                .is_some_and(|p| p.view.state == PlanStateView::Uploading)
-            {
-                return Err(RobotError::Conflict(format!(
-                    "a plan is already being uploaded to robot {}; wait for it to finish",
-                    self.config.id
-                )));
-            }
-            // Handed to the session before the API answers, so a Stop sent
-            // after this request is carried out after it and stops the plan
-            // (or abandons its upload) even when it starts the plan.
-            if self.commands.try_send(cmd).is_err() {
-                return Err(RobotError::Conflict(format!(
-                    "robot {} has too many commands waiting; try again",
-                    self.config.id
-                )));
-            }
-            s.held_before_upload = s
-                .plan
-                .take()
-                .filter(|p| p.view.state != PlanStateView::Failed);
-            s.last_upload = Some(UploadView {
-                plan_id,
-                state: UploadStateView::Uploading,
-                error: None,
-            });
-            s.plan = Some(PlanState {
-                view: PlanView {
-                    plan_id,
-                    state: PlanStateView::Uploading,
-                    waypoints_acked: 0,
-                    waypoints_total: waypoints.len(),
-                    current_waypoint: None,
-                    error: None,
-                    last_upload: None,
-                },
-                waypoints: waypoints.clone(),
-            });
-        }
-        let me = self.clone();
-        tokio::spawn(async move {
-            me.follow_upload(waypoints, plan_id, params, start, prx, rrx)
-                .await
-        });
-        Ok(plan_id)
-    }
-
-    /// Follows an upload the session carries out, and records how it ends.
-    async fn follow_upload(
-        self: Arc<Self>,
-        waypoints: Arc<Vec<Waypoint>>,
-        plan_id: u32,
-        params: Option<ControllerParams>,
-        start: bool,
-        mut prx: watch::Receiver<(usize, usize)>,
-        rrx: oneshot::Receiver<Result<crate::robot::link::UploadReport, CommandError>>,
-    ) {
-        let fail = |me: &Arc<Self>, error: String| {
-            let view = {
-                let mut s = me.lock();
-                s.last_upload = Some(UploadView {
-                    plan_id,
-                    state: UploadStateView::Failed,
-                    error: Some(error.clone()),
-                });
-                let held = s.held_before_upload.take();
-                match s.plan.as_mut() {
-                    Some(p) if p.view.plan_id == plan_id => {
-                        match held {
-                            // The robot still holds its previous plan: show it (runs are measured against it).
-                            Some(h) => *p = h,
-                            None => {
-                                p.view.state = PlanStateView::Failed;
-                                p.view.error = Some(error.clone());
-                            }
-                        }
-                        Some(p.view.clone())
-                    }
-                    _ => None,
-                }
-            };
-            me.event_line(
-                Level::Error,
-                format!("upload of plan {plan_id} failed: {error}"),
-            );
-            if let Some(v) = view {
-                me.publish(StreamEvent::Plan(v));
-            }
-            if params.is_some() {
-                // The robot may have taken the plan's parameters before the
-                // upload failed: give it back those the daemon shows, which
-                // the plan it kept was running with.
-                let (me, kept) = (me.clone(), me.lock().params);
-                tokio::spawn(async move {
-                    if let Err(e) = me.request(HostMsg::SetParams(kept)).await {
-                        me.event_line(
-                            Level::Warning,
-                            format!("restoring the controller parameters after the failed upload failed: {e}"),
-                        );
-                    }
-                });
-            }
-        };
-        let progress = {
-            let me = self.clone();
-            tokio::spawn(async move {
-                while prx.changed().await.is_ok() {
-                    let (acked, _) = *prx.borrow();
-                    let mut s = me.lock();
-                    if let Some(p) = s.plan.as_mut().filter(|p| p.view.plan_id == plan_id) {
-                        p.view.waypoints_acked = acked;
-                    }
-                }
-            })
-        };
-        let result = rrx
-            .await
-            .unwrap_or_else(|_| Err(CommandError::session_ended()));
-        progress.abort();
-        match result {
-            Ok(report) => {
-                if let Some(p) = params {
-                    // The robot took them before the first waypoint went out.
-                    self.lock().params = p;
-                }
-                // Kept before the plan shows as ready, so a daemon stopped
-                // right after still knows it; file I/O, off the runtime's threads.
-                let (plans, kept) = (self.plans.clone(), waypoints.clone());
-                let stored = tokio::task::spawn_blocking(move || plans.store(plan_id, &kept))
-                    .await
-                    .unwrap_or_else(|e| Err(std::io::Error::other(e)));
-                if let Err(e) = stored {
-                    // Only a restarted daemon misses it: it cannot show this plan again.
-                    tracing::warn!(robot = %self.config.id, "cannot keep a copy of plan {plan_id}: {e}");
-                }
-                let view = {
-                    let mut s = self.lock();
-                    s.held_before_upload = None;
-                    s.last_upload = Some(UploadView {
-                        plan_id,
-                        state: UploadStateView::Committed,
-                        error: None,
-                    });
-                    s.plan
-                        .as_mut()
-                        .filter(|p| p.view.plan_id == plan_id)
-                        .map(|p| {
-                            p.view.waypoints_acked = p.view.waypoints_total;
-                            p.view.state = if start {
-                                PlanStateView::Running
-                            } else {
-                                PlanStateView::Ready
-                            };
-                            p.view.clone()
-                        })
-                };
-                self.log.log(LogItem::Plan {
-                    robot: self.config.id.clone(),
-                    log_ns: now_ns(),
-                    plan_id,
-                    waypoints: waypoints.clone(),
-                });
-                self.event_line(
-                    Level::Info,
-                    format!(
-                        "plan {plan_id} {} ({} waypoints, {} bytes, {} retransmissions, {:.2} s)",
-                        report.outcome,
-                        report.waypoints,
-                        report.bytes_sent,
-                        report.retransmissions,
-                        report.elapsed_s
-                    ),
-                );
-                if let Some(v) = view {
-                    self.publish(StreamEvent::Plan(v));
-                }
-            }
-            Err(e) => fail(&self, e.to_string()),
-        }
-    }
 }
 
 /// How long a hello may go unanswered before the daemon says so.
@@ -1274,90 +723,9 @@ async fn watch_hello(robot: std::sync::Weak<Robot>) {
 }
 
 /// The plan as the API shows it, with the last upload beside it.
-fn plan_view(s: &RobotState) -> Option<PlanView> {
+pub(super) fn plan_view(s: &RobotState) -> Option<PlanView> {
     s.plan.as_ref().map(|p| PlanView {
         last_upload: s.last_upload.clone(),
         ..p.view.clone()
     })
 }
-
-/// Ends the active run, if any, as `end`, and keeps its record: the one place a run ends.
-fn end_active(s: &mut RobotState, end: &str) -> Option<RunView> {
-    s.link_lost_in_run = false;
-    let mut run = s.active.take()?;
-    run.view.active = false;
-    run.view.end_state = Some(end.to_string());
-    s.runs.push(run.view.clone());
-    Some(run.view)
-}
-
-/// How long after a link loss a run on hilare's firmware counts as ended by
-/// it: the robot's own link-loss timeout (1.5 s), and a second to spare.
-const LINK_LOSS_GRACE: Duration = Duration::from_millis(2_500);
-
-/// All robots, by id.
-pub struct Fleet {
-    /// The robots.
-    pub robots: BTreeMap<String, Arc<Robot>>,
-}
-
-impl Fleet {
-    /// Starts every configured robot.
-    pub fn start(
-        configs: &[RobotConfig],
-        runtime_dir: &Path,
-        log: LogSender,
-        log_file: Arc<Mutex<String>>,
-        plans: PlanCache,
-    ) -> anyhow::Result<Self> {
-        let mut robots = BTreeMap::new();
-        for c in configs {
-            let r = Robot::spawn(
-                c.clone(),
-                runtime_dir,
-                log.clone(),
-                log_file.clone(),
-                plans.clone(),
-            )?;
-            robots.insert(c.id.clone(), r);
-        }
-        Ok(Self { robots })
-    }
-
-    /// A robot by id.
-    pub fn get(&self, id: &str) -> Option<&Arc<Robot>> {
-        self.robots.get(id)
-    }
-
-    /// Ends every robot's session, each stopping its robot first unless its
-    /// `on_shutdown` says `continue`; waits at most `timeout` for them all.
-    pub async fn shutdown(&self, timeout: Duration) {
-        let deadline = tokio::time::Instant::now() + timeout;
-        // All at once: one robot that does not answer must not hold up the others' stop.
-        let mut all = tokio::task::JoinSet::new();
-        for r in self.robots.values() {
-            let r = r.clone();
-            all.spawn(async move {
-                let (done, wait) = oneshot::channel();
-                let sent = tokio::time::timeout_at(
-                    deadline,
-                    r.commands.send(SessionCommand::Shutdown { done }),
-                )
-                .await;
-                let ended = match sent {
-                    // A session that already ended has nothing left to stop.
-                    Ok(Err(_)) => true,
-                    Ok(Ok(())) => tokio::time::timeout_at(deadline, wait).await.is_ok(),
-                    Err(_) => false,
-                };
-                if !ended {
-                    tracing::warn!(robot = %r.config.id, "the robot's session did not end in time; it may still be moving");
-                }
-            });
-        }
-        while all.join_next().await.is_some() {}
-    }
-}
-
-/// How long the daemon waits for a robot to answer a request.
-pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);

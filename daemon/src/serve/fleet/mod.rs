@@ -1,0 +1,95 @@
+//! The robots the daemon serves: one session task and one event task each,
+//! so one robot's dead link never stalls another, nor the HTTP server.
+//!
+//! One file per concern: [`view`] is what the API shows, [`history`] the SSE
+//! replay, [`robot`] the robot's state and session, [`runs`] run bookkeeping,
+//! [`upload`] upload orchestration.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::oneshot;
+
+use super::config::RobotConfig;
+use super::mcap_log::LogSender;
+use super::plan_cache::PlanCache;
+use crate::robot::session::SessionCommand;
+
+mod history;
+mod robot;
+mod runs;
+mod upload;
+mod view;
+
+pub use history::{Published, REPLAY_EVENTS};
+pub use robot::{Robot, RobotError, RobotState, HELLO_PATIENCE};
+pub use view::{
+    LinkStateView, PlanStateView, PlanView, PoseView, RobotView, RunView, StreamEvent,
+    TelemetryView, UploadStateView, UploadView,
+};
+
+/// All robots, by id.
+pub struct Fleet {
+    /// The robots.
+    pub robots: BTreeMap<String, Arc<Robot>>,
+}
+
+impl Fleet {
+    /// Starts every configured robot.
+    pub fn start(
+        configs: &[RobotConfig],
+        runtime_dir: &Path,
+        log: LogSender,
+        log_file: Arc<Mutex<String>>,
+        plans: PlanCache,
+    ) -> anyhow::Result<Self> {
+        let mut robots = BTreeMap::new();
+        for c in configs {
+            let r = Robot::spawn(
+                c.clone(),
+                runtime_dir,
+                log.clone(),
+                log_file.clone(),
+                plans.clone(),
+            )?;
+            robots.insert(c.id.clone(), r);
+        }
+        Ok(Self { robots })
+    }
+
+    /// A robot by id.
+    pub fn get(&self, id: &str) -> Option<&Arc<Robot>> {
+        self.robots.get(id)
+    }
+
+    /// Ends every robot's session, each stopping its robot first unless its
+    /// `on_shutdown` says `continue`; waits at most `timeout` for them all.
+    pub async fn shutdown(&self, timeout: Duration) {
+        let deadline = tokio::time::Instant::now() + timeout;
+        // All at once: one robot that does not answer must not hold up the others' stop.
+        let mut all = tokio::task::JoinSet::new();
+        for r in self.robots.values() {
+            let r = r.clone();
+            all.spawn(async move {
+                let (done, wait) = oneshot::channel();
+                let sent = tokio::time::timeout_at(
+                    deadline,
+                    r.commands.send(SessionCommand::Shutdown { done }),
+                )
+                .await;
+                let ended = match sent {
+                    // A session that already ended has nothing left to stop.
+                    Ok(Err(_)) => true,
+                    Ok(Ok(())) => tokio::time::timeout_at(deadline, wait).await.is_ok(),
+                    Err(_) => false,
+                };
+                if !ended {
+                    tracing::warn!(robot = %r.config.id, "the robot's session did not end in time; it may still be moving");
+                }
+            });
+        }
+        while all.join_next().await.is_some() {}
+    }
+}
