@@ -3,12 +3,14 @@
 //! The tree follows the layers (see `ARCHITECTURE.md`): [`robot`] speaks to one robot over
 //! its serial link, [`serve`] is the daemon that runs a fleet of them behind HTTP, Foxglove and
 //! MCAP logs, [`tools`] are the offline commands (planning, simulation, tuning, reports), and
-//! [`bench`] measures all of it.
+//! [`bench`] measures all of it. [`run`] is what a run is and how it is measured, for the
+//! daemon's live records and `hilare report` alike.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod bench;
 pub mod cli;
 pub mod robot;
+pub mod run;
 pub mod serve;
 pub mod tools;

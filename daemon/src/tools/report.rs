@@ -4,16 +4,16 @@
 //! the first sample that is neither running nor paused); the plan is the one
 //! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan` messages
 //! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
-//! message before the run starts. Metrics are computed as the
-//! daemon computes them live, over telemetry samples.
+//! message before the run starts. What a run is and its metrics are
+//! [`crate::run`]'s, the definition the daemon's live run records use.
 
 use std::collections::BTreeSet;
 
-use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
-use hilare_protocol::{Pose, Waypoint};
-use serde::Serialize;
+use hilare_protocol::{Pose, RunState, Telemetry, Waypoint};
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::run::{Run, RunTracker};
 use crate::tools::svg::{Plot, Series};
 
 /// The paper's reference velocity, for logs that did not record theirs.
@@ -50,11 +50,12 @@ pub struct ReportRun {
     velocity_error: Vec<(f64, f64)>,
 }
 
+/// A run being measured: its number, start, and the series for its figures.
 struct Open {
-    run: ReportRun,
-    start: Waypoint,
-    t0_ms: u64,
-    metrics: RunMetrics,
+    run: u32,
+    start_log_ns: u64,
+    path: Vec<(f64, f64)>,
+    velocity_error: Vec<(f64, f64)>,
 }
 
 /// Robots with telemetry in a log.
@@ -74,14 +75,25 @@ pub fn robots(bytes: &[u8]) -> anyhow::Result<Vec<String>> {
     Ok(set.into_iter().collect())
 }
 
-fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>) {
-    let mut r = o.run;
-    r.avg_cross_track_error_mm = o.metrics.avg_cross_track_error_mm();
-    r.avg_linear_velocity_error_mm_s = o.metrics.avg_linear_velocity_error_mm_s();
-    r.max_cross_track_error_mm = o.metrics.max_cross_track_error_mm() as f64;
-    r.end_state = end.to_string();
-    r.reached_final_waypoint = end == "completed";
-    out.push(r);
+/// The report of a run, ended or (still active) cut short by the end of the log.
+fn finish(robot: &str, o: Open, run: &Run<Vec<Waypoint>>) -> ReportRun {
+    ReportRun {
+        robot: robot.to_string(),
+        run: o.run,
+        start_log_ns: o.start_log_ns,
+        waypoints: run.plan().len(),
+        avg_cross_track_error_mm: run.avg_cross_track_error_mm(),
+        avg_linear_velocity_error_mm_s: run.avg_linear_velocity_error_mm_s(),
+        max_cross_track_error_mm: run.max_cross_track_error_mm(),
+        duration_s: run.duration_s(),
+        reached_final_waypoint: run.reached_final_waypoint(),
+        end_state: run
+            .end()
+            .map_or_else(|| "unfinished".to_string(), |e| e.to_string()),
+        plan: run.plan().clone(),
+        path: o.path,
+        velocity_error: o.velocity_error,
+    }
 }
 
 /// Every run of `robot` in a log. Reads up to the first damaged record, so a
@@ -155,10 +167,10 @@ where
         }
     }
     let mut plan: Vec<Waypoint> = Vec::new();
+    let mut tracker: RunTracker<Vec<Waypoint>> = RunTracker::new();
     let mut open: Option<Open> = None;
     let mut out = Vec::new();
     let mut count = 0;
-    let mut skipping = false;
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
@@ -178,15 +190,22 @@ where
             plan = plan_waypoints(&v);
             continue;
         }
-        let state = v["state"].as_str().unwrap_or("");
-        let pose = Pose::new(
-            v["x_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["y_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["theta_rad"].as_f64().unwrap_or(0.0) as f32,
-        );
-        let t_ms = v["robot_time_ms"].as_u64().unwrap_or(0);
-        let speed = v["v_mm_s"].as_f64().unwrap_or(0.0);
-        let index = v["waypoint_index"].as_u64().unwrap_or(0) as usize;
+        // A sample whose state this daemon does not know tells nothing of a run.
+        let Ok(state) = RunState::deserialize(&v["state"]) else {
+            continue;
+        };
+        let sample = Telemetry {
+            time_ms: v["robot_time_ms"].as_u64().unwrap_or(0) as u32,
+            pose: Pose::new(
+                v["x_mm"].as_f64().unwrap_or(0.0) as f32,
+                v["y_mm"].as_f64().unwrap_or(0.0) as f32,
+                v["theta_rad"].as_f64().unwrap_or(0.0) as f32,
+            ),
+            v_mm_s: v["v_mm_s"].as_f64().unwrap_or(0.0) as f32,
+            waypoint_index: v["waypoint_index"].as_u64().unwrap_or(0) as u16,
+            state,
+            ..Telemetry::default()
+        };
         let v_r = v_r_mm_s
             .or_else(|| v["v_r_mm_s"].as_f64())
             .unwrap_or(PAPER_V_R_MM_S);
@@ -195,63 +214,38 @@ where
             .as_u64()
             .and_then(|id| by_id.get(&id))
             .unwrap_or(&plan);
-        let in_window = window.is_none_or(|w| m.log_time >= w.from_ns);
-        if skipping {
-            // A run before the window: counted, so later runs keep their numbers, not measured.
-            skipping = matches!(state, "running" | "paused");
-            continue;
-        }
-        if state == "running" && open.is_none() && !run_plan.is_empty() && !in_window {
+        let step = tracker.sample(&sample, Some(run_plan), v_r as f32);
+        if step.started {
             count += 1;
-            skipping = true;
-            continue;
-        }
-        if state == "running" && open.is_none() && !run_plan.is_empty() {
-            let plan = run_plan.clone();
-            count += 1;
-            open = Some(Open {
-                run: ReportRun {
-                    robot: robot.to_string(),
+            // A run before the window: counted, so later runs keep their numbers, not reported.
+            if window.is_none_or(|w| m.log_time >= w.from_ns) {
+                open = Some(Open {
                     run: count,
                     start_log_ns: m.log_time,
-                    waypoints: plan.len(),
-                    avg_cross_track_error_mm: 0.0,
-                    avg_linear_velocity_error_mm_s: 0.0,
-                    max_cross_track_error_mm: 0.0,
-                    duration_s: 0.0,
-                    reached_final_waypoint: false,
-                    end_state: String::new(),
-                    plan: plan.clone(),
                     path: Vec::new(),
                     velocity_error: Vec::new(),
-                },
-                start: Waypoint::new(pose.x_mm, pose.y_mm),
-                t0_ms: t_ms,
-                metrics: RunMetrics::new(),
-            });
-        }
-        let Some(o) = open.as_mut() else { continue };
-        let t = t_ms.saturating_sub(o.t0_ms) as f64 / 1000.0;
-        o.run.duration_s = t;
-        match state {
-            "running" => {
-                let i = index.min(o.run.plan.len() - 1);
-                let prev = if i == 0 { o.start } else { o.run.plan[i - 1] };
-                let xte = cross_track_error_mm(&pose, &prev, &o.run.plan[i]);
-                o.metrics.record(xte, speed as f32, v_r as f32);
-                o.run.path.push((pose.x_mm as f64, pose.y_mm as f64));
-                o.run.velocity_error.push((t, speed - v_r));
+                });
             }
-            "paused" => {}
-            end => {
-                if let Some(o) = open.take() {
-                    finish(o, end, &mut out);
-                }
+        }
+        if let (Some(o), Some(_)) = (open.as_mut(), step.cross_track_error_mm) {
+            let run = step.ended.as_ref().or(tracker.active());
+            if let Some(run) = run {
+                o.path
+                    .push((sample.pose.x_mm as f64, sample.pose.y_mm as f64));
+                o.velocity_error.push((
+                    run.elapsed_s(sample.time_ms),
+                    (sample.v_mm_s - run.v_r_mm_s()) as f64,
+                ));
+            }
+        }
+        if let Some(run) = &step.ended {
+            if let Some(o) = open.take() {
+                out.push(finish(robot, o, run));
             }
         }
     }
-    if let Some(o) = open.take() {
-        finish(o, "unfinished", &mut out);
+    if let (Some(o), Some(run)) = (open.take(), tracker.active()) {
+        out.push(finish(robot, o, run));
     }
     Ok(out)
 }
