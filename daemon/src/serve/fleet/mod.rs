@@ -1,9 +1,11 @@
 //! The robots the daemon serves: one session task and one event task each,
 //! so one robot's dead link never stalls another, nor the HTTP server.
 //!
-//! One file per concern: [`view`] is what the API shows, [`history`] the SSE
-//! replay, [`robot`] the robot's state and session, [`runs`] run bookkeeping,
-//! [`upload`] upload orchestration.
+//! One file per concern: `view` is what the API shows, `history` the SSE
+//! replay, `state` the robot's state machine (a pure function of events,
+//! tested without a robot), `runs` run bookkeeping, `upload` upload
+//! orchestration, and `robot` the shell that feeds the state machine its
+//! session's events and carries out what it decides.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -20,14 +22,16 @@ use crate::robot::session::SessionCommand;
 mod history;
 mod robot;
 mod runs;
+mod state;
 mod upload;
 mod view;
 
 pub use history::{Published, REPLAY_EVENTS};
-pub use robot::{Robot, RobotError, RobotState, HELLO_PATIENCE};
+pub use robot::{Robot, RobotError, HELLO_PATIENCE};
+pub use state::{Effect, Input, RobotState, LINK_LOSS_GRACE};
 pub use view::{
-    LinkStateView, PlanStateView, PlanView, PoseView, RobotView, RunView, StreamEvent,
-    TelemetryView, UploadStateView, UploadView,
+    LinkStateView, PlanStateView, PlanView, PoseView, RobotView, RunStateView, RunView,
+    StreamEvent, TelemetryView, UploadStateView, UploadView,
 };
 
 /// All robots, by id.

@@ -1,114 +1,119 @@
-//! Run bookkeeping: a run starts, is measured, and ends in one place.
+//! Run bookkeeping: the runs a robot made, numbered, with the log file each
+//! is in. What a run is and how it is measured is [`crate::run`]'s, shared
+//! with `hilare report`.
 
 use std::sync::Arc;
-use std::time::Duration;
 
-use hilare_firmware_link::metrics::RunMetrics;
-use hilare_protocol::Waypoint;
+use hilare_protocol::{Telemetry, Waypoint};
 
-use super::robot::{Robot, RobotState};
-use super::view::{RunView, StreamEvent};
-use crate::robot::session::LinkLossPolicy;
-use crate::serve::mcap_log::Level;
+use super::view::RunView;
+use crate::run::{Run, RunEnd, RunTracker};
 
-pub(super) struct ActiveRun {
-    pub(super) view: RunView,
-    pub(super) waypoints: Arc<Vec<Waypoint>>,
-    pub(super) start: Waypoint,
-    pub(super) start_time_ms: u32,
-    /// Robot clock of the run's last sample.
-    pub(super) last_time_ms: u32,
-    pub(super) metrics: RunMetrics,
-    pub(super) v_r: f32,
+/// What a run tracks, and how the API names it.
+#[derive(Clone, Debug, PartialEq)]
+struct RunLabel {
+    run_id: u32,
+    plan_id: u32,
+    waypoints: Arc<Vec<Waypoint>>,
+    log_file: String,
+    start_log_ns: u64,
 }
 
-impl Robot {
-    /// With `on_link_loss = "stop"` the robot ends its run when the link
-    /// goes. A stock robot's driver ends it at once, so the run is recorded
-    /// as ended by the link loss now. hilare's firmware ends it itself after
-    /// its link-loss timeout: the run is recorded so once that time has
-    /// passed without the link coming back, or when the robot reports the
-    /// fault; a link back sooner (a device that blinked) continues the run.
-    pub(super) fn on_link_loss(self: &Arc<Self>) {
-        if self.config.on_link_loss != LinkLossPolicy::Stop {
-            return;
-        }
-        if self.config.protocol == crate::robot::emulate::RobotProtocol::Hilare {
-            let (seen, loss) = {
-                let mut s = self.lock();
-                if s.active.is_none() {
-                    return;
-                }
-                s.link_lost_in_run = true;
-                s.link_losses += 1;
-                (s.telemetry_seen, s.link_losses)
-            };
-            let me = self.clone();
-            tokio::spawn(async move {
-                tokio::time::sleep(LINK_LOSS_GRACE).await;
-                // Only the latest loss decides, and only if no sample came since.
-                let undecided = {
-                    let s = me.lock();
-                    s.telemetry_seen == seen && s.link_losses == loss
-                };
-                if undecided {
-                    me.end_run_by_link_loss();
-                }
-            });
-        } else {
-            self.end_run_by_link_loss();
+impl AsRef<[Waypoint]> for RunLabel {
+    fn as_ref(&self) -> &[Waypoint] {
+        &self.waypoints
+    }
+}
+
+/// One robot's runs: those ended, oldest first, and the one under way.
+#[derive(Debug)]
+pub(super) struct Runs {
+    tracker: RunTracker<RunLabel>,
+    ended: Vec<RunView>,
+    next_run: u32,
+}
+
+impl Runs {
+    /// None yet; the first is run 1.
+    pub(super) fn new() -> Self {
+        Self {
+            tracker: RunTracker::new(),
+            ended: Vec::new(),
+            next_run: 1,
         }
     }
 
-    pub(super) fn end_run_by_link_loss(&self) {
-        let ended = {
-            let mut s = self.lock();
-            s.link_lost_in_run = false;
-            let ended = end_active(&mut s, "link_lost");
-            if ended.is_some() {
-                s.run_ended_by_link_loss = true;
-            }
-            ended
+    /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
+    /// a run starting here runs `plan` (id and waypoints) at `v_r_mm_s`.
+    /// Returns the run it ended, if any.
+    pub(super) fn sample(
+        &mut self,
+        t: &Telemetry,
+        plan: Option<(u32, &Arc<Vec<Waypoint>>)>,
+        v_r_mm_s: f32,
+        log_ns: u64,
+        log_file: &str,
+    ) -> Option<RunView> {
+        let label = match (self.tracker.active(), plan) {
+            (None, Some((plan_id, waypoints))) => Some(RunLabel {
+                run_id: self.next_run,
+                plan_id,
+                waypoints: waypoints.clone(),
+                log_file: log_file.to_string(),
+                start_log_ns: log_ns,
+            }),
+            _ => None,
         };
-        if let Some(run) = ended {
-            self.event_line(
-                Level::Warning,
-                format!(
-                    "run {} ended by the link loss after {:.1} s",
-                    run.run_id, run.duration_s
-                ),
-            );
-            self.publish(StreamEvent::Run(run));
+        let step = self.tracker.sample(t, label.as_ref(), v_r_mm_s);
+        if step.started {
+            self.next_run += 1;
         }
+        step.ended.map(|run| self.keep(run))
     }
 
-    /// A new boot id: the robot restarted, its run (and plan) are gone. The
-    /// run ends here, with the duration its old boot's clock measured.
-    pub(super) fn on_restart(&self) {
-        let ended = end_active(&mut self.lock(), "robot_restarted");
-        if let Some(run) = ended {
-            self.event_line(
-                Level::Warning,
-                format!(
-                    "run {} ended: the robot restarted after {:.1} s of it",
-                    run.run_id, run.duration_s
-                ),
-            );
-            self.publish(StreamEvent::Run(run));
-        }
+    /// The link went during the run under way (false: there is none).
+    pub(super) fn link_lost(&mut self) -> bool {
+        self.tracker.link_lost()
+    }
+
+    /// Ends the run under way, if any, as `end`.
+    pub(super) fn end(&mut self, end: RunEnd) -> Option<RunView> {
+        self.tracker.end(end).map(|run| self.keep(run))
+    }
+
+    /// The plan of the run under way.
+    pub(super) fn active_plan_id(&self) -> Option<u32> {
+        self.tracker.active().map(|r| r.plan().plan_id)
+    }
+
+    /// All runs, oldest first, the one under way last.
+    pub(super) fn all(&self) -> Vec<RunView> {
+        let mut v = self.ended.clone();
+        v.extend(self.tracker.active().map(view));
+        v
+    }
+
+    fn keep(&mut self, run: Run<RunLabel>) -> RunView {
+        let v = view(&run);
+        self.ended.push(v.clone());
+        v
     }
 }
 
-/// Ends the active run, if any, as `end`, and keeps its record: the one place a run ends.
-pub(super) fn end_active(s: &mut RobotState, end: &str) -> Option<RunView> {
-    s.link_lost_in_run = false;
-    let mut run = s.active.take()?;
-    run.view.active = false;
-    run.view.end_state = Some(end.to_string());
-    s.runs.push(run.view.clone());
-    Some(run.view)
+fn view(run: &Run<RunLabel>) -> RunView {
+    let label = run.plan();
+    RunView {
+        run_id: label.run_id,
+        plan_id: label.plan_id,
+        active: run.end().is_none(),
+        avg_cross_track_error_mm: run.avg_cross_track_error_mm(),
+        avg_linear_velocity_error_mm_s: run.avg_linear_velocity_error_mm_s(),
+        max_cross_track_error_mm: run.max_cross_track_error_mm(),
+        duration_s: run.duration_s(),
+        reached_final_waypoint: run.reached_final_waypoint(),
+        end_state: run.end(),
+        log_file: label.log_file.clone(),
+        samples: run.samples(),
+        start_log_ns: label.start_log_ns,
+    }
 }
-
-/// How long after a link loss a run on hilare's firmware counts as ended by
-/// it: the robot's own link-loss timeout (1.5 s), and a second to spare.
-pub(super) const LINK_LOSS_GRACE: Duration = Duration::from_millis(2_500);

@@ -4,6 +4,8 @@ use hilare_protocol::{Pose, RunState, Telemetry};
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use crate::run::RunEnd;
+
 /// State of the link as the API reports it.
 #[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -78,7 +80,7 @@ pub struct TelemetryView {
     /// Waypoint being tracked.
     pub waypoint_index: u16,
     /// Robot's run state.
-    pub state: String,
+    pub state: RunStateView,
 }
 
 impl From<&Telemetry> for TelemetryView {
@@ -91,20 +93,42 @@ impl From<&Telemetry> for TelemetryView {
             v_mm_s: t.v_mm_s as f64,
             omega_rad_s: t.omega_rad_s as f64,
             waypoint_index: t.waypoint_index,
-            state: run_state_name(t.state).to_string(),
+            state: t.state.into(),
         }
     }
 }
 
-fn run_state_name(s: RunState) -> &'static str {
-    match s {
-        RunState::NoPlan => "no_plan",
-        RunState::Ready => "ready",
-        RunState::Running => "running",
-        RunState::Paused => "paused",
-        RunState::Completed => "completed",
-        RunState::Stopped => "stopped",
-        RunState::Faulted => "faulted",
+/// The robot's run state, as the API names it.
+#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RunStateView {
+    /// No plan stored.
+    NoPlan,
+    /// A plan is stored and not running.
+    Ready,
+    /// Driving the plan.
+    Running,
+    /// Holding still in the middle of a run.
+    Paused,
+    /// Reached the final waypoint.
+    Completed,
+    /// Stopped on request before the end.
+    Stopped,
+    /// Stopped by a fault.
+    Faulted,
+}
+
+impl From<RunState> for RunStateView {
+    fn from(s: RunState) -> Self {
+        match s {
+            RunState::NoPlan => Self::NoPlan,
+            RunState::Ready => Self::Ready,
+            RunState::Running => Self::Running,
+            RunState::Paused => Self::Paused,
+            RunState::Completed => Self::Completed,
+            RunState::Stopped => Self::Stopped,
+            RunState::Faulted => Self::Faulted,
+        }
     }
 }
 
@@ -172,7 +196,7 @@ pub struct RunView {
     pub reached_final_waypoint: bool,
     /// How it ended, once it has: `completed`, `stopped`, `faulted`,
     /// `robot_restarted` (a new boot, or the robot's clock went back) or `link_lost`.
-    pub end_state: Option<String>,
+    pub end_state: Option<RunEnd>,
     /// MCAP file its telemetry is in.
     pub log_file: String,
     /// Telemetry samples averaged over.
@@ -211,7 +235,7 @@ pub struct RobotView {
 }
 
 /// Something sent on a robot's SSE stream.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, PartialEq)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum StreamEvent {
     /// A telemetry sample.
@@ -232,4 +256,67 @@ pub enum StreamEvent {
     Plan(PlanView),
     /// A run ended.
     Run(RunView),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_states_are_named_as_the_protocol_names_them() {
+        use RunState::*;
+        for s in [NoPlan, Ready, Running, Paused, Completed, Stopped, Faulted] {
+            assert_eq!(
+                serde_json::to_value(RunStateView::from(s)).expect("serializes"),
+                serde_json::to_value(s).expect("serializes"),
+            );
+        }
+    }
+
+    #[test]
+    fn the_api_document_lists_every_state_a_run_or_robot_can_be_in() {
+        use utoipa::OpenApi;
+        let doc = serde_json::to_value(crate::serve::api::ApiDoc::openapi()).expect("serializes");
+        let schemas = &doc["components"]["schemas"];
+        let names = |schema: &str| -> Vec<String> {
+            schemas[schema]["enum"]
+                .as_array()
+                .unwrap_or_else(|| panic!("{schema} lists its values: {}", schemas[schema]))
+                .iter()
+                .filter_map(|v| v.as_str().map(String::from))
+                .collect()
+        };
+        assert_eq!(
+            names("RunEnd"),
+            [
+                "completed",
+                "stopped",
+                "faulted",
+                "robot_restarted",
+                "link_lost"
+            ]
+        );
+        assert_eq!(
+            names("RunStateView"),
+            [
+                "no_plan",
+                "ready",
+                "running",
+                "paused",
+                "completed",
+                "stopped",
+                "faulted"
+            ]
+        );
+        let end_state = schemas["RunView"]["properties"]["end_state"].to_string();
+        assert!(
+            end_state.contains("#/components/schemas/RunEnd"),
+            "{end_state}"
+        );
+        let state = schemas["TelemetryView"]["properties"]["state"].to_string();
+        assert!(
+            state.contains("#/components/schemas/RunStateView"),
+            "{state}"
+        );
+    }
 }
