@@ -3,12 +3,13 @@
 //! The tree follows the layers (see `ARCHITECTURE.md`): [`robot`] speaks to one robot over
 //! its serial link, [`serve`] is the daemon that runs a fleet of them behind HTTP, Foxglove and
 //! MCAP logs, [`tools`] are the offline commands (planning, simulation, tuning, reports), and
-//! [`bench`] measures all of it.
+//! [`bench`] measures all of it. [`commands`] holds each subcommand's body, [`cli`] its flags.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod bench;
 pub mod cli;
+pub mod commands;
 pub mod robot;
 pub mod serve;
 pub mod tools;

@@ -1,0 +1,47 @@
+//! The bodies of `hilare`'s subcommands, one file each; `main.rs` only parses and reports.
+
+mod bench;
+mod emulate;
+mod plan;
+mod recover;
+mod report;
+mod serve;
+mod simulate;
+mod tune;
+mod upload;
+
+use anyhow::Context;
+
+use crate::cli::{Cli, Command};
+
+/// Runs the subcommand `cli` asks for.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Simulate(cmd) => simulate::run(cmd),
+        Command::Emulate(cmd) => runtime()?.block_on(emulate::run(cmd)),
+        Command::Serve(cmd) => serve::run(cmd),
+        Command::Upload(cmd) => runtime()?.block_on(upload::run(cmd)),
+        Command::Tune(cmd) => tune::run(cmd),
+        Command::Recover(cmd) => recover::run(cmd),
+        Command::Report(cmd) => report::run(cmd),
+        Command::Plan(cmd) => plan::run(cmd),
+        Command::Bench(cmd) => bench::run(cmd),
+    }
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}

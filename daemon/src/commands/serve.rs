@@ -1,0 +1,20 @@
+//! `hilare serve`.
+
+use crate::cli::ServeCmd;
+use crate::serve::config::{ServeConfig, ServeFlags};
+
+pub(super) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
+    super::init_tracing();
+    let cfg = ServeConfig::resolve(&ServeFlags {
+        config: cmd.config,
+        listen: cmd.listen,
+        log_dir: cmd.log_dir,
+        robots: cmd.robots,
+        emulated: cmd.emulated,
+        token_file: cmd.token_file,
+        env_token: std::env::var("HILARE_TOKEN").ok(),
+        foxglove: cmd.foxglove,
+        no_foxglove: cmd.no_foxglove,
+    })?;
+    super::runtime()?.block_on(crate::serve::run(cfg))
+}
