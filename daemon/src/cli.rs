@@ -69,7 +69,8 @@ pub struct EmulateCmd {
     /// Start pose of the robot.
     #[arg(long, value_name = "X,Y,THETA_RAD", default_value = "0,0,0", value_parser = parse_pose, allow_hyphen_values = true)]
     pub start: Pose,
-    /// Virtual seconds per wall-clock second.
+    /// Robot seconds per wall-clock second (for tests; the daemon it talks to must
+    /// run its link at the same scale: `hilare serve --time-scale`).
     #[arg(long, default_value_t = 1.0, value_parser = parse_time_scale)]
     pub time_scale: f64,
     /// Firmware to emulate: hilare's own, or the stock Advanced Sercom firmware.
@@ -235,6 +236,11 @@ pub struct ServeCmd {
     /// No Foxglove live view.
     #[arg(long)]
     pub no_foxglove: bool,
+    /// Tests only, hidden: every robot link's clock, and the emulated robots, run this many
+    /// times faster than the wall clock; a robot on a device must be a `hilare emulate
+    /// --time-scale` at the same scale (a real robot's link would time out).
+    #[arg(long, default_value_t = 1.0, value_parser = parse_time_scale, hide = true)]
+    pub time_scale: f64,
 }
 
 /// `hilare simulate`.

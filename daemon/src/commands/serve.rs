@@ -15,6 +15,7 @@ pub(super) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         env_token: std::env::var("HILARE_TOKEN").ok(),
         foxglove: cmd.foxglove,
         no_foxglove: cmd.no_foxglove,
+        time_scale: Some(cmd.time_scale),
     })?;
     super::runtime()?.block_on(crate::serve::run(cfg))
 }

@@ -1,7 +1,8 @@
 //! `hilare emulate`: the emulated robot behind a pseudo-terminal, in real time.
 //!
 //! The robot core of `hilare-firmware-link` runs in virtual time that follows
-//! the wall clock (times `time_scale`); the bytes between it and the pty pass
+//! the wall clock (times `time_scale`, which tests raise to run faster than
+//! real time), slipping behind it rather than leaping when starved; the bytes between it and the pty pass
 //! through two emulated radios, one each way, so the serial side sees what a
 //! Bluetooth link would give it: baud-rate pacing, latency, lost frames and
 //! flipped bits.
@@ -313,6 +314,9 @@ impl Drop for Emulator {
     }
 }
 
+/// Most robot time the emulator runs at once to catch up with the wall clock.
+const MAX_LEAP_MS: u64 = 50;
+
 fn sim_config(config: &EmulatorConfig, boot: u32) -> SimConfig {
     SimConfig {
         start: config.start,
@@ -344,6 +348,8 @@ fn run(
     };
     let started = Instant::now();
     let mut sim_ms: u64 = 0;
+    // Robot time given up rather than caught up on (see MAX_LEAP_MS).
+    let mut slipped_ms: u64 = 0;
     let mut buf = [0u8; 4096];
     let mut bytes = Vec::new();
     let mut pending_out: Vec<u8> = Vec::new();
@@ -373,7 +379,13 @@ fn run(
                 Control::ReplacePty(p) => pty = Some(p),
             }
         }
-        let target_ms = (started.elapsed().as_secs_f64() * 1000.0 * scale) as u64;
+        let clock_ms = (started.elapsed().as_secs_f64() * 1000.0 * scale) as u64;
+        // A starved emulator thread slips behind the wall clock rather than
+        // leaping: a leap is host silence the host never made, in robot time,
+        // and a long one stops the plan on a link loss that never happened
+        // (at ten times real time, 150 ms of a loaded machine's wall clock).
+        slipped_ms = slipped_ms.max(clock_ms.saturating_sub(sim_ms + MAX_LEAP_MS));
+        let target_ms = clock_ms - slipped_ms;
         if let Some(p) = pty.as_mut() {
             loop {
                 match p.master.read(&mut buf) {

@@ -1,6 +1,7 @@
 //! One robot over one serial link: the hilare link session, the stock-firmware driver, the
 //! emulated robots behind a pty, and the reconnect policy they share.
 
+pub mod clock;
 pub mod emulate;
 pub mod link;
 pub mod reconnect;

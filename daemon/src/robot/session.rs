@@ -55,6 +55,8 @@ pub struct SessionConfig {
     pub on_link_loss: LinkLossPolicy,
     /// What the daemon does with the robot when it shuts down.
     pub on_shutdown: ShutdownPolicy,
+    /// Link seconds per wall second (tests only: an emulated robot run faster than real time).
+    pub time_scale: f64,
 }
 
 impl SessionConfig {
@@ -67,6 +69,7 @@ impl SessionConfig {
             backoff_max: Duration::from_secs(5),
             on_link_loss: LinkLossPolicy::Stop,
             on_shutdown: ShutdownPolicy::Stop,
+            time_scale: 1.0,
         }
     }
 }
@@ -921,8 +924,8 @@ async fn drive(
     out: &mut Outbox,
     backoff: &mut Backoff,
 ) -> Option<LinkError> {
-    let epoch = Instant::now();
-    let now = || Millis::from_ms(epoch.elapsed().as_millis() as u32);
+    let clock = crate::robot::clock::LinkClock::start(cfg.time_scale);
+    let now = || Millis::from_ms(clock.ms() as u32);
     let mut core = SessionCore::new(cfg.link.host_config(), fresh_nonce(), now());
     let mut frame = [0u8; MAX_FRAME_LEN];
     let mut buf = vec![0u8; 1024];
@@ -961,8 +964,7 @@ async fn drive(
         if core.is_finished() {
             return None;
         }
-        let wake =
-            Instant::now() + Duration::from_millis(core.poll_timeout(t).saturating_since(t) as u64);
+        let wake = Instant::now() + clock.wall(core.poll_timeout(t).saturating_since(t) as u64);
         tokio::select! {
             // Commands first: a stop must not wait behind bytes or timers.
             biased;

@@ -19,7 +19,7 @@
 //! telemetry, MCAP, runs and metrics are the same for both kinds of robot.
 
 use std::collections::VecDeque;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use hilare_firmware_link::control::wheel_speeds;
 use hilare_firmware_link::odometry::Odometry;
@@ -41,6 +41,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_serial::{SerialPort, SerialPortBuilderExt};
 
+use crate::robot::clock::LinkClock;
 use crate::robot::link::UploadReport;
 use crate::robot::reconnect::{wait_refusing, Backoff, Waited};
 use crate::robot::session::{
@@ -797,7 +798,7 @@ async fn run(
     let mut events = Outbox::new(events);
     // The plan, pose and counters live here, so they survive a reconnect.
     let mut driver = Driver::new(geometry, cfg.on_link_loss, PIPELINE_DEPTH);
-    let clock = Instant::now();
+    let clock = LinkClock::start(cfg.time_scale);
     let mut backoff = Backoff::new(cfg.backoff_initial, cfg.backoff_max);
     loop {
         let port = tokio_serial::new(&cfg.device, cfg.link.baud).open_native_async();
@@ -857,8 +858,8 @@ async fn run(
     }
 }
 
-fn ms_since(clock: Instant) -> u64 {
-    clock.elapsed().as_millis() as u64
+fn ms_since(clock: LinkClock) -> u64 {
+    clock.ms()
 }
 
 /// Passes the driver's events on without waiting: telemetry may be dropped
@@ -895,7 +896,7 @@ async fn serve(
     events: &mut Outbox,
     backoff: &mut Backoff,
     cfg: &SessionConfig,
-    clock: Instant,
+    clock: LinkClock,
 ) -> Served {
     let mut buf = [0u8; 512];
     loop {
@@ -904,7 +905,7 @@ async fn serve(
         }
         forward(driver, events, backoff);
         let deadline = driver.next_deadline_ms();
-        let wake = clock + Duration::from_millis(deadline.min(ms_since(clock) + 1000));
+        let wake = clock.instant_at(deadline.min(ms_since(clock) + 1000));
         tokio::select! {
             // Commands first: a Stop must not wait behind bytes or timers.
             biased;

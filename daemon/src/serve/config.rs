@@ -181,6 +181,8 @@ pub struct RobotConfig {
     pub on_link_loss: LinkLossPolicy,
     /// What the daemon does with the robot when it shuts down.
     pub on_shutdown: ShutdownPolicy,
+    /// Link (and emulated robot) seconds per wall second: 1, but for tests (`--time-scale`).
+    pub time_scale: f64,
 }
 
 /// Everything `serve` needs, resolved.
@@ -281,6 +283,8 @@ pub struct ServeFlags {
     pub foxglove: Option<SocketAddr>,
     /// `--no-foxglove`.
     pub no_foxglove: bool,
+    /// `--time-scale` (tests only; `None` is real time).
+    pub time_scale: Option<f64>,
 }
 
 /// A `--robot` flag.
@@ -435,6 +439,7 @@ impl ServeConfig {
                 geometry: r.geometry()?,
                 on_link_loss: r.on_link_loss,
                 on_shutdown: r.on_shutdown,
+                time_scale: 1.0,
             });
         }
         for f in &flags.robots {
@@ -458,6 +463,7 @@ impl ServeConfig {
                     geometry: None,
                     on_link_loss: LinkLossPolicy::Stop,
                     on_shutdown: ShutdownPolicy::Stop,
+                    time_scale: 1.0,
                 }),
             }
         }
@@ -475,7 +481,13 @@ impl ServeConfig {
                 geometry: None,
                 on_link_loss: LinkLossPolicy::Stop,
                 on_shutdown: ShutdownPolicy::Stop,
+                time_scale: 1.0,
             });
+        }
+        // Every link, not only the emulated robots': a test's `hilare emulate
+        // --time-scale N` behind `--robot` runs on the same fast clock.
+        for r in &mut robots {
+            r.time_scale = flags.time_scale.unwrap_or(1.0);
         }
         let mut ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();
         ids.sort_unstable();

@@ -384,6 +384,7 @@ impl Robot {
                         start: config.start.unwrap_or_default(),
                         protocol: config.protocol,
                         seed: config.id.bytes().map(u64::from).sum(),
+                        time_scale: config.time_scale,
                         ..EmulatorConfig::default()
                     },
                     pty,
@@ -397,6 +398,7 @@ impl Robot {
         // hilare's firmware enforces this itself, told in the hello.
         scfg.link.stop_on_link_loss = config.on_link_loss == LinkLossPolicy::Stop;
         scfg.on_shutdown = config.on_shutdown;
+        scfg.time_scale = config.time_scale;
         let session = match config.protocol {
             crate::robot::emulate::RobotProtocol::Hilare => Session::spawn(scfg),
             crate::robot::emulate::RobotProtocol::Asercom => crate::robot::stock::spawn(
