@@ -1,6 +1,12 @@
 //! Workspace-level end-to-end tests of hilare; see `tests/` for the tests themselves.
 //!
-//! The helpers here build the fixtures those tests share.
+//! The helpers here build the fixtures those tests share and start the `hilare`
+//! binary under test ([`hilare_bin`]), its emulated robots and its links faster
+//! than real time ([`time_scale`]).
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::{Duration, SystemTime};
 
 use hilare_firmware_link::protocol::link::host::HostLinkConfig;
 use hilare_firmware_link::protocol::{Pose, Waypoint};
@@ -36,22 +42,95 @@ pub fn connected_harness() -> LinkHarness {
     h
 }
 
-/// The `hilare` binary, built by cargo if it is not up to date.
-pub fn hilare_bin() -> std::path::PathBuf {
-    escargot::CargoBuild::new()
-        .package("hilare-daemon")
-        .bin("hilare")
-        .run()
-        .expect("hilare builds")
-        .path()
-        .to_path_buf()
+/// The `hilare` binary under test: `HILARE_BIN` if set (to test another build), else the
+/// one cargo built beside these tests (`cargo test --workspace` builds it with them).
+///
+/// Never built from here: a `cargo build` inside a test waits on the one running the
+/// tests, and with other features rebuilds the daemon. A binary older than the sources
+/// is refused, so a test never passes against yesterday's daemon.
+pub fn hilare_bin() -> PathBuf {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(find_hilare_bin).clone()
 }
 
-/// Starts `hilare emulate --pty DEV` with `args` and waits until the device exists.
+fn find_hilare_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("HILARE_BIN") {
+        return PathBuf::from(p);
+    }
+    // target/<profile>/deps/<test>-<hash>: the binary is target/<profile>/hilare.
+    let exe = std::env::current_exe().expect("the test's own path");
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("tests run from target/<profile>/deps");
+    let bin = profile_dir.join(format!("hilare{}", std::env::consts::EXE_SUFFIX));
+    let how =
+        "cargo build -p hilare-daemon --bin hilare (or run the suite with cargo test --workspace)";
+    let built = std::fs::metadata(&bin)
+        .and_then(|m| m.modified())
+        .unwrap_or_else(|_| panic!("{} is missing: {how}", bin.display()));
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the workspace");
+    for dir in ["daemon/src", "protocol/src", "firmware-link/src", "web"] {
+        if let Some((path, _)) = newest_file(&root.join(dir)).filter(|(_, t)| *t > built) {
+            panic!(
+                "{} is older than {}: rebuild it: {how}",
+                bin.display(),
+                path.display()
+            );
+        }
+    }
+    bin
+}
+
+/// The most recently modified file under `dir`, with its time.
+fn newest_file(dir: &Path) -> Option<(PathBuf, SystemTime)> {
+    let mut newest: Option<(PathBuf, SystemTime)> = None;
+    for e in std::fs::read_dir(dir).ok()?.filter_map(Result::ok) {
+        let Ok(meta) = e.metadata() else { continue };
+        let found = if meta.is_dir() {
+            newest_file(&e.path())
+        } else {
+            meta.modified().ok().map(|t| (e.path(), t))
+        };
+        if let Some(f) = found.filter(|f| newest.as_ref().is_none_or(|n| f.1 > n.1)) {
+            newest = Some(f);
+        }
+    }
+    newest
+}
+
+/// How many times faster than real time the end-to-end tests run the emulated robots
+/// and the daemon's links to them: `HILARE_TEST_TIME_SCALE`, default 5 (1 is real time).
+///
+/// Robot physics, the firmware's control and link timers and the daemon's link timers
+/// all run in robot time, so every figure a test checks is the same in robot seconds.
+pub fn time_scale() -> f64 {
+    std::env::var("HILARE_TEST_TIME_SCALE")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .unwrap_or(5.0)
+}
+
+/// `--time-scale N`, for `hilare serve` and `hilare emulate` alike.
+pub fn time_scale_args() -> [String; 2] {
+    ["--time-scale".into(), time_scale().to_string()]
+}
+
+/// Waits `ms` of robot time: for a timer that runs on the robot, which no
+/// event the test can see marks (a link-loss timeout seen from a dead daemon).
+pub async fn robot_time_passes(ms: u64) {
+    tokio::time::sleep(Duration::from_secs_f64(ms as f64 / 1000.0 / time_scale())).await;
+}
+
+/// Starts `hilare emulate --pty DEV` with `args`, at [`time_scale`], and waits until the device exists.
 pub async fn emulate(dev: &std::path::Path, args: &[&str]) -> tokio::process::Child {
     use tokio::io::AsyncBufReadExt;
     let mut emu = tokio::process::Command::new(hilare_bin())
         .arg("emulate")
+        .args(time_scale_args())
         .args(args)
         .arg("--pty")
         .arg(dev)
@@ -79,6 +158,7 @@ pub async fn emulate_piped(
     use tokio::io::AsyncBufReadExt;
     let mut emu = tokio::process::Command::new(hilare_bin())
         .arg("emulate")
+        .args(time_scale_args())
         .args(args)
         .arg("--pty")
         .arg(dev)
@@ -110,11 +190,18 @@ pub async fn emulator_final_line(
     last
 }
 
-/// Starts `hilare serve` on a free loopback port with `args`; returns it and its base URL.
+/// Starts `hilare serve` on a free loopback port with `args`, its links at [`time_scale`]
+/// (for robots from [`emulate`]); returns it and its base URL.
 pub async fn serve(args: &[String]) -> (tokio::process::Child, String) {
+    serve_at(time_scale(), args).await
+}
+
+/// [`serve`] with its links at `scale` (1 for a robot in real time, as one in QEMU).
+pub async fn serve_at(scale: f64, args: &[String]) -> (tokio::process::Child, String) {
     use tokio::io::AsyncBufReadExt;
     let mut serve = tokio::process::Command::new(hilare_bin())
         .args(["serve", "--listen", "127.0.0.1:0", "--no-foxglove"])
+        .args(["--time-scale".to_string(), scale.to_string()])
         .args(args)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())

@@ -180,6 +180,14 @@ async fn start_driving(c: &reqwest::Client, base: &str) {
     robot_until(c, base, "the run", |v| v["telemetry"]["state"] == "running").await;
 }
 
+/// The robot's own clock, as its last telemetry gave it.
+async fn robot_ms(c: &reqwest::Client, base: &str) -> u64 {
+    let v = get_json(c, format!("{base}/api/v1/robots/r")).await;
+    v["telemetry"]["time_ms"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("robot time in {v}"))
+}
+
 /// Serves the robot again and says what state the last daemon left it in.
 async fn state_left_behind(c: &reqwest::Client, args: &[String], logs: &Path) -> Value {
     let (daemon, base) = serve_with(args, logs).await;
@@ -222,11 +230,24 @@ async fn a_robot_whose_daemon_vanishes_stops_by_itself_unless_told_to_continue()
         let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
         let (daemon, base) = serve_with(&args, &logs).await;
         start_driving(&c, &base).await;
-        // Killed outright: nothing is sent, the robot only notices the silence.
+        let killed_at = robot_ms(&c, &base).await;
+        // Killed outright: nothing is sent, the robot only notices the silence,
+        // after the 1.5 s the hello told it; twice that, and more, on its clock.
         stop(daemon, Signal::SIGKILL).await;
-        tokio::time::sleep(Duration::from_secs(3)).await;
-        let left = state_left_behind(&c, &args, &logs).await;
-        assert_eq!(left, expected, "on_link_loss = {on_link_loss}");
+        hilare_tests::robot_time_passes(4_000).await;
+        let (daemon, base) = serve_with(&args, &logs).await;
+        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+        stop(daemon, Signal::SIGKILL).await;
+        let back_at = v["telemetry"]["time_ms"].as_u64().expect("robot time");
+        assert!(
+            back_at > killed_at + 3_000,
+            "the robot heard a daemon again {} ms after the kill, before its link-loss timeout had surely passed: {v}",
+            back_at.saturating_sub(killed_at)
+        );
+        assert_eq!(
+            v["telemetry"]["state"], expected,
+            "on_link_loss = {on_link_loss}"
+        );
     }
 }
 

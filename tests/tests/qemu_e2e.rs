@@ -21,7 +21,7 @@ use serde_json::{json, Value};
 use tokio::io::AsyncBufReadExt;
 use tokio::process::Child;
 
-use hilare_tests::{hilare_bin, serve, stop};
+use hilare_tests::{hilare_bin, serve_at, stop};
 
 /// The firmware's GPIOE inputs of each motor, IN1..IN4 (pins.rs, from board.h).
 const LEFT_INPUTS: [u32; 4] = [9, 8, 11, 10];
@@ -145,12 +145,15 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
         ],
     )
     .await;
-    let (daemon, base) = serve(&[
-        "--robot".into(),
-        format!("q={}", pty.display()),
-        "--log-dir".into(),
-        dir.path().join("logs").display().to_string(),
-    ])
+    let (daemon, base) = serve_at(
+        1.0,
+        &[
+            "--robot".into(),
+            format!("q={}", pty.display()),
+            "--log-dir".into(),
+            dir.path().join("logs").display().to_string(),
+        ],
+    )
     .await;
     let c = reqwest::Client::new();
     let v = robot_until(&c, &base, "the link", Duration::from_secs(30), |v| {
@@ -298,12 +301,15 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
     monitor_arg.push(",server,nowait");
     let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), &monitor_arg]).await;
     let logs = dir.path().join("logs");
-    let (daemon, base) = serve(&[
-        "--robot".into(),
-        format!("q={}", pty.display()),
-        "--log-dir".into(),
-        logs.display().to_string(),
-    ])
+    let (daemon, base) = serve_at(
+        1.0,
+        &[
+            "--robot".into(),
+            format!("q={}", pty.display()),
+            "--log-dir".into(),
+            logs.display().to_string(),
+        ],
+    )
     .await;
     let c = reqwest::Client::new();
     let long = Duration::from_secs(30);
@@ -385,7 +391,7 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     ];
     let c = reqwest::Client::new();
     let long = Duration::from_secs(30);
-    let (daemon, base) = serve(&args).await;
+    let (daemon, base) = serve_at(1.0, &args).await;
     robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
     let plan =
         json!({"start": true, "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
@@ -408,7 +414,7 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
 
     // A new daemon opens the pty again and finds the robot stopped on its own,
     // its plan still held.
-    let (daemon, base) = serve(&args).await;
+    let (daemon, base) = serve_at(1.0, &args).await;
     let v = robot_until(&c, &base, "the robot's state", long, |v| {
         v["telemetry"]["state"].is_string() && v["plan"]["plan_id"] == plan_id
     })

@@ -33,6 +33,7 @@ async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
         "--log-dir",
     ])
     .arg(&log_dir)
+    .args(hilare_tests::time_scale_args())
     .args(extra)
     .stdout(Stdio::piped())
     .stderr(Stdio::null())
@@ -304,7 +305,8 @@ fn check_mcap(path: &Path, run_s: f64) {
     assert_eq!(topics["/sim-1/plan"], "foxglove.PosesInFrame");
     assert_eq!(topics["/sim-1/events"], "foxglove.Log");
     assert_eq!(topics["/sim-1/telemetry"], "hilare.Telemetry");
-    let mut odom_times = Vec::new();
+    let mut odom = 0usize;
+    let mut robot_times_ms = Vec::new();
     let mut plans = Vec::new();
     for m in mcap::MessageStream::new(&bytes).expect("messages") {
         let m = m.expect("message");
@@ -312,7 +314,10 @@ fn check_mcap(path: &Path, run_s: f64) {
         match m.channel.topic.as_str() {
             "/sim-1/odom" => {
                 assert_eq!(v["frame_id"], "arena");
-                odom_times.push(m.log_time);
+                odom += 1;
+            }
+            "/sim-1/telemetry" => {
+                robot_times_ms.push(v["robot_time_ms"].as_u64().expect("robot_time_ms"))
             }
             "/sim-1/plan" => plans.push(v),
             _ => {}
@@ -343,11 +348,24 @@ fn check_mcap(path: &Path, run_s: f64) {
             "{poses:?}"
         );
     }
-    // Odometry at the telemetry rate (50 Hz) for at least the run's duration.
-    let span_s = (odom_times.last().expect("odom") - odom_times[0]) as f64 / 1e9;
-    let rate = odom_times.len() as f64 / span_s;
+    // Odometry with every telemetry sample, one every 20 ms of robot time (50 Hz)
+    // for at least the run's duration: counted on the robot's clock, not the
+    // wall clock, which a loaded machine (or the time scale) stretches.
+    assert_eq!(odom, robot_times_ms.len(), "an odometry pose per sample");
+    let span_s = (robot_times_ms.last().expect("telemetry") - robot_times_ms[0]) as f64 / 1e3;
     assert!(span_s > run_s, "{span_s} s of odometry for a {run_s} s run");
-    assert!((rate - 50.0).abs() < 3.0, "odometry at {rate:.1} Hz");
+    let gaps: Vec<u64> = robot_times_ms.windows(2).map(|w| w[1] - w[0]).collect();
+    let off = gaps.iter().filter(|&&g| g != 20).count();
+    // A sample may be lost on the way (telemetry is newest-wins), not 1 in 100.
+    assert!(
+        off * 100 <= gaps.len(),
+        "{off} of {} samples not 20 ms after the one before: {:?}",
+        gaps.len(),
+        gaps.iter()
+            .filter(|&&g| g != 20)
+            .take(10)
+            .collect::<Vec<_>>()
+    );
 }
 
 /// Sends a request that must fail with `status`; returns the problem's detail.
@@ -704,22 +722,44 @@ async fn a_dead_robot_never_stalls_the_others_nor_the_server() {
         )
         .await;
     }
-    let started = Instant::now();
+    // The dead robot's retries hold up neither the list nor the live robots:
+    // between two answers both have driven on (how fast the server answers is
+    // `hilare bench serve`'s to measure, not a test's).
+    let before = driven_ms(&c, &server.url("/api/v1/robots")).await;
+    wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-2"),
+        Duration::from_secs(10),
+        |v| v["telemetry"]["time_ms"].as_u64() > Some(before[1] + 500),
+    )
+    .await;
+    let after = driven_ms(&c, &server.url("/api/v1/robots")).await;
+    assert!(
+        after[0] > before[0] && after[1] > before[1],
+        "{before:?} then {after:?}"
+    );
+    let (status, _, _) = server.stop().await;
+    assert!(status.success());
+}
+
+/// The robot list, which must answer while a robot is dead; sim-1's and sim-2's robot clocks.
+async fn driven_ms(c: &reqwest::Client, url: &str) -> [u64; 2] {
     let list: Value = c
-        .get(server.url("/api/v1/robots"))
+        .get(url)
+        .timeout(Duration::from_secs(10))
         .send()
         .await
-        .expect("list")
+        .expect("the list, while a robot is dead")
         .json()
         .await
         .expect("json");
-    assert!(
-        started.elapsed() < Duration::from_secs(1),
-        "the server answers at once"
-    );
-    assert_eq!(list.as_array().map(Vec::len), Some(3));
-    let (status, _, _) = server.stop().await;
-    assert!(status.success());
+    assert_eq!(list.as_array().map(Vec::len), Some(3), "{list}");
+    ["sim-1", "sim-2"].map(|id| {
+        list.as_array()
+            .and_then(|l| l.iter().find(|r| r["id"] == id))
+            .and_then(|r| r["telemetry"]["time_ms"].as_u64())
+            .unwrap_or_else(|| panic!("{id}'s telemetry in {list}"))
+    })
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -2,7 +2,6 @@
 //! cross-site requests, DNS rebinding, the live view's origins, the token,
 //! connection limits and slow readers.
 
-use std::path::PathBuf;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
@@ -10,13 +9,6 @@ use serde_json::Value;
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 use tokio::process::{Child, Command};
-
-/// The binary under test: `HILARE_BIN` if set (to run these against another build), else this one.
-fn bin() -> PathBuf {
-    std::env::var_os("HILARE_BIN")
-        .map(PathBuf::from)
-        .unwrap_or_else(hilare_tests::hilare_bin)
-}
 
 struct Server {
     child: Child,
@@ -30,11 +22,12 @@ async fn serve(config: &str, extra: &[&str]) -> Server {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = dir.path().join("hilare.toml");
     std::fs::write(&cfg, config).expect("config");
-    let mut child = Command::new(bin())
+    let mut child = Command::new(hilare_tests::hilare_bin())
         .args(["serve", "--listen", "127.0.0.1:0", "--config"])
         .arg(&cfg)
         .arg("--log-dir")
         .arg(dir.path().join("logs"))
+        .args(hilare_tests::time_scale_args())
         .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -387,7 +380,7 @@ async fn the_live_view_refuses_web_pages_but_not_native_clients() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_short_token_is_refused_and_the_scheme_is_case_insensitive() {
-    let run = Command::new(bin())
+    let run = Command::new(hilare_tests::hilare_bin())
         .args(["serve", "--listen", "0.0.0.0:0", "--no-foxglove"])
         .env("HILARE_TOKEN", "x")
         .stdout(Stdio::null())
@@ -403,7 +396,7 @@ async fn a_short_token_is_refused_and_the_scheme_is_case_insensitive() {
 
     let token = "s3cret-token-for-tests-only";
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut child = Command::new(bin())
+    let mut child = Command::new(hilare_tests::hilare_bin())
         .args([
             "serve",
             "--listen",

@@ -172,6 +172,14 @@ async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
     );
 }
 
+/// The link's clock, as the stock robot's last telemetry gave it.
+async fn link_ms(c: &reqwest::Client, base: &str) -> u64 {
+    let v = get_json(c, format!("{base}/api/v1/robots/stock")).await;
+    v["telemetry"]["time_ms"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("telemetry in {v}"))
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -194,8 +202,14 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_rectangle(&c, &base).await;
-    // Past the lost byte, the robot driving its plan.
-    tokio::time::sleep(Duration::from_secs(6)).await;
+    // Past the lost byte (4 s into the emulator's life, which began before
+    // the daemon's link clock), the robot driving its plan: 6 s on that clock.
+    let started_ms = link_ms(&c, &base).await;
+    let limit = Duration::from_secs(60);
+    hilare_tests::robot_until(&c, &base, "stock", "6 s of driving", limit, |v| {
+        v["telemetry"]["time_ms"].as_u64() > Some(started_ms + 6_000)
+    })
+    .await;
     let plan = get_json(&c, format!("{base}/api/v1/robots/stock/plan")).await;
     assert_eq!(plan["state"], "running", "{plan}");
     assert!(stop(daemon, Signal::SIGINT).await.success());

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn hilare(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_hilare"))
+    Command::new(hilare_tests::hilare_bin())
         .args(args)
         .output()
         .expect("hilare runs")

@@ -8,7 +8,7 @@ use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 
 fn hilare() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_hilare"))
+    Command::new(hilare_tests::hilare_bin())
 }
 
 struct Emulate(Child);
