@@ -202,9 +202,11 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
         .as_f64()
         .expect("verr");
     let duration = run["duration_s"].as_f64().expect("duration");
-    assert!(xte > 0.5 && xte < 10.0, "{run}");
-    assert!(verr > 0.5 && verr < 10.0, "{run}");
-    assert!(duration > 25.0 && duration < 35.0, "{run}");
+    // The figures the README and docs/benchmarks.md give for sim-1, to 10 %
+    // (the duration, in robot seconds whatever the time scale, to 2 %).
+    assert!((xte / 3.57 - 1.0).abs() < 0.10, "cross-track error: {run}");
+    assert!((verr / 4.34 - 1.0).abs() < 0.10, "velocity error: {run}");
+    assert!((duration / 28.86 - 1.0).abs() < 0.02, "duration: {run}");
     let runs: Value = c
         .get(server.url("/api/v1/robots/sim-1/runs"))
         .send()

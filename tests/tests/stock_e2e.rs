@@ -108,8 +108,19 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     start_rectangle(&c, &base).await;
     let run = wait_run_end(&c, &base).await;
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
-    let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
-    assert!(xte > 0.5 && xte < 10.0, "{run}");
+    // docs/benchmarks.md's figures for the stock robot, to 10 % (the
+    // duration, in the link's seconds whatever the time scale, to 2 %).
+    let figure = |key: &str| {
+        run[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} in {run}"))
+    };
+    let xte = figure("avg_cross_track_error_mm");
+    assert!((xte / 3.70 - 1.0).abs() < 0.10, "cross-track error: {run}");
+    let verr = figure("avg_linear_velocity_error_mm_s");
+    assert!((verr / 4.42 - 1.0).abs() < 0.10, "velocity error: {run}");
+    let duration = figure("duration_s");
+    assert!((duration / 28.96 - 1.0).abs() < 0.02, "duration: {run}");
     let pose = get_json(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         pose["pose"]["x_mm"].as_f64().expect("x"),
