@@ -95,7 +95,7 @@ pub struct EmulateCmd {
 pub struct ReportCmd {
     /// The MCAP file.
     pub file: PathBuf,
-    /// Only this robot (default: every robot in the file).
+    /// Only this robot [default: every robot in the file].
     #[arg(long)]
     pub robot: Option<String>,
     /// Reference velocity the velocity error is measured against [default: the one
@@ -201,7 +201,7 @@ pub struct UploadCmd {
     /// Print one JSON object instead of a progress bar and summary.
     #[arg(long)]
     pub json: bool,
-    /// Most frames in flight (1 = stop-and-wait, as MAVLink's mission protocol).
+    /// Most frames in flight (1 = stop-and-wait, as MAVLink's mission protocol) [default: as many as the robot allows].
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
     pub window: Option<u8>,
     /// Give up after this long.
@@ -215,22 +215,22 @@ pub struct ServeCmd {
     /// TOML configuration (robots and server settings); flags override it.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Address to listen on; anything but loopback needs a token.
+    /// Address to listen on; anything but loopback needs a token [default: 127.0.0.1:8080].
     #[arg(long, value_name = "ADDR:PORT")]
     pub listen: Option<std::net::SocketAddr>,
-    /// Directory for MCAP files.
+    /// Directory for MCAP files [default: logs].
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
     /// A robot on a serial device, e.g. epuck-4711=/dev/rfcomm0@115200, `:asercom` for a stock one (repeatable).
     #[arg(long = "robot", value_name = "ID=DEVICE[@BAUD][:asercom]", value_parser = crate::serve::config::parse_robot_flag)]
     pub robots: Vec<crate::serve::config::RobotFlag>,
-    /// Emulated robots to start, named sim-1, sim-2, … (default 1 when no robot is configured).
+    /// Emulated robots to start, named sim-1, sim-2, … [default: 1 when no robot is configured, else 0].
     #[arg(long, value_name = "N")]
     pub emulated: Option<u32>,
     /// File with the bearer token every request must carry (or set HILARE_TOKEN).
     #[arg(long, value_name = "FILE")]
     pub token_file: Option<PathBuf>,
-    /// Foxglove WebSocket live view address (loopback only; default 127.0.0.1:8765).
+    /// Foxglove WebSocket live view address, loopback only [default: 127.0.0.1:8765].
     #[arg(long, value_name = "ADDR:PORT", conflicts_with = "no_foxglove")]
     pub foxglove: Option<std::net::SocketAddr>,
     /// No Foxglove live view.
@@ -422,6 +422,22 @@ mod tests {
         assert!(parse_pose("1,2").is_err());
         assert!(parse_pose("1,2,x").is_err());
         assert!(parse_pose("1,2,inf").is_err());
+    }
+
+    #[test]
+    fn serve_help_shows_the_defaults_and_hides_the_test_only_flag() {
+        use clap::CommandFactory;
+        let mut cli = Cli::command();
+        let serve = cli.find_subcommand_mut("serve").expect("serve");
+        let help = serve.render_long_help().to_string();
+        for default in [
+            "[default: 127.0.0.1:8080]",
+            "[default: logs]",
+            "[default: 127.0.0.1:8765]",
+        ] {
+            assert!(help.contains(default), "{default} in {help}");
+        }
+        assert!(!help.contains("time-scale"), "{help}");
     }
 
     #[test]

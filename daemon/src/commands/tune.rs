@@ -1,5 +1,7 @@
 //! `hilare tune`.
 
+use std::io::IsTerminal;
+
 use anyhow::Context;
 
 use crate::cli::TuneCmd;
@@ -16,7 +18,24 @@ pub(super) fn run(cmd: TuneCmd) -> anyhow::Result<()> {
         particles: cmd.particles.max(2),
         seed: cmd.seed,
     };
-    let r = crate::tools::tune::tune(&cfg)?;
+    // A bar on a terminal (a run takes seconds to minutes); nothing when piped or with --json.
+    let bar = if cmd.json || !std::io::stderr().is_terminal() {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(cfg.evaluations as u64);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} evaluations {elapsed_precise} (about {eta} left)",
+        ) {
+            b.set_style(style);
+        }
+        b
+    };
+    let r = crate::tools::tune::tune_with_progress(&cfg, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    let r = r?;
     std::fs::create_dir_all(&cmd.out)
         .with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let write = |name: &str, text: String| -> anyhow::Result<()> {

@@ -22,8 +22,9 @@ use self::mcap_log::McapLogger;
 /// Runs the daemon until SIGINT or SIGTERM, then finishes the MCAP file.
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     run_until(cfg, shutdown(), |addr, _| {
-        // Printed for scripts and tests that asked for port 0.
+        // The first line is for scripts and tests that asked for port 0.
         println!("listening on http://{addr}");
+        println!("web UI on http://{addr}/ (API under /api/v1); Ctrl-C stops the daemon");
     })
     .await
 }

@@ -245,6 +245,14 @@ fn leader<'a>(archive: &'a [Point], rng: &mut ChaCha8Rng) -> &'a Point {
 
 /// Runs MOPSO.
 pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
+    tune_with_progress(cfg, |_, _| {})
+}
+
+/// Runs MOPSO, telling `progress` the evaluations done and planned after each generation.
+pub fn tune_with_progress(
+    cfg: &TuneConfig,
+    progress: impl Fn(usize, usize),
+) -> anyhow::Result<TuneResult> {
     anyhow::ensure!(!cfg.waypoints.is_empty(), "the trajectory has no waypoints");
     anyhow::ensure!(
         cfg.evaluations >= cfg.particles.max(2),
@@ -260,6 +268,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
     let mut v: Vec<[f64; 5]> = vec![[0.0; 5]; n];
     let mut points: Vec<Point> = x.par_iter().map(|xi| evaluate(xi, cfg)).collect();
     let mut evaluations = n;
+    progress(evaluations, generations * n);
     let mut pbest = points.clone();
     let mut archive: Vec<Point> = Vec::new();
     for p in &points {
@@ -296,6 +305,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
         }
         points = x.par_iter().map(|xi| evaluate(xi, cfg)).collect();
         evaluations += n;
+        progress(evaluations, generations * n);
         for i in 0..n {
             let (new, old) = (points[i].f(), pbest[i].f());
             if dominates(&new, &old) || (!dominates(&old, &new) && rng.random::<bool>()) {
