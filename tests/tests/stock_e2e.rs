@@ -108,8 +108,19 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     start_rectangle(&c, &base).await;
     let run = wait_run_end(&c, &base).await;
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
-    let xte = run["avg_cross_track_error_mm"].as_f64().expect("xte");
-    assert!(xte > 0.5 && xte < 10.0, "{run}");
+    // docs/benchmarks.md's figures for the stock robot, to 10 % (the
+    // duration, in the link's seconds whatever the time scale, to 2 %).
+    let figure = |key: &str| {
+        run[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} in {run}"))
+    };
+    let xte = figure("avg_cross_track_error_mm");
+    assert!((xte / 3.70 - 1.0).abs() < 0.10, "cross-track error: {run}");
+    let verr = figure("avg_linear_velocity_error_mm_s");
+    assert!((verr / 4.42 - 1.0).abs() < 0.10, "velocity error: {run}");
+    let duration = figure("duration_s");
+    assert!((duration / 28.96 - 1.0).abs() < 0.02, "duration: {run}");
     let pose = get_json(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         pose["pose"]["x_mm"].as_f64().expect("x"),
@@ -172,6 +183,14 @@ async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
     );
 }
 
+/// The link's clock, as the stock robot's last telemetry gave it.
+async fn link_ms(c: &reqwest::Client, base: &str) -> u64 {
+    let v = get_json(c, format!("{base}/api/v1/robots/stock")).await;
+    v["telemetry"]["time_ms"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("telemetry in {v}"))
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -194,8 +213,14 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_rectangle(&c, &base).await;
-    // Past the lost byte, the robot driving its plan.
-    tokio::time::sleep(Duration::from_secs(6)).await;
+    // Past the lost byte (4 s into the emulator's life, which began before
+    // the daemon's link clock), the robot driving its plan: 6 s on that clock.
+    let started_ms = link_ms(&c, &base).await;
+    let limit = Duration::from_secs(60);
+    hilare_tests::robot_until(&c, &base, "stock", "6 s of driving", limit, |v| {
+        v["telemetry"]["time_ms"].as_u64() > Some(started_ms + 6_000)
+    })
+    .await;
     let plan = get_json(&c, format!("{base}/api/v1/robots/stock/plan")).await;
     assert_eq!(plan["state"], "running", "{plan}");
     assert!(stop(daemon, Signal::SIGINT).await.success());

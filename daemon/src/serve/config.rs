@@ -168,6 +168,8 @@ pub struct RobotConfig {
     pub on_link_loss: LinkLossPolicy,
     /// What the daemon does with the robot when it shuts down.
     pub on_shutdown: ShutdownPolicy,
+    /// Link (and emulated robot) seconds per wall second: 1, but for tests (`--time-scale`).
+    pub time_scale: f64,
 }
 
 /// Everything `serve` needs, resolved.
@@ -268,6 +270,8 @@ pub struct ServeFlags {
     pub foxglove: Option<SocketAddr>,
     /// `--no-foxglove`.
     pub no_foxglove: bool,
+    /// `--time-scale` (tests only; `None` is real time).
+    pub time_scale: Option<f64>,
 }
 
 /// A `--robot` flag.
@@ -422,6 +426,7 @@ impl ServeConfig {
                 geometry: r.geometry()?,
                 on_link_loss: r.on_link_loss,
                 on_shutdown: r.on_shutdown,
+                time_scale: 1.0,
             });
         }
         for f in &flags.robots {
@@ -445,6 +450,7 @@ impl ServeConfig {
                     geometry: None,
                     on_link_loss: LinkLossPolicy::Stop,
                     on_shutdown: ShutdownPolicy::Stop,
+                    time_scale: 1.0,
                 }),
             }
         }
@@ -462,7 +468,13 @@ impl ServeConfig {
                 geometry: None,
                 on_link_loss: LinkLossPolicy::Stop,
                 on_shutdown: ShutdownPolicy::Stop,
+                time_scale: 1.0,
             });
+        }
+        // Every link, not only the emulated robots': a test's `hilare emulate
+        // --time-scale N` behind `--robot` runs on the same fast clock.
+        for r in &mut robots {
+            r.time_scale = flags.time_scale.unwrap_or(1.0);
         }
         let mut ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();
         ids.sort_unstable();

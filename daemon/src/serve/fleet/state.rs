@@ -744,6 +744,7 @@ mod tests {
             geometry: None,
             on_link_loss,
             on_shutdown: ShutdownPolicy::Stop,
+            time_scale: 1.0,
         }
     }
 
