@@ -252,6 +252,7 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
     let cfg = ServeConfig {
         listen: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
         log_dir: dir.clone(),
+        log_formats: vec![crate::serve::log::LogFormat::Foxglove],
         token: None,
         robots: (1..=robots)
             .map(|n| RobotConfig {

@@ -220,6 +220,9 @@ pub struct ServeCmd {
     /// Directory for MCAP files.
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
+    /// MCAP formats to write, one file each: foxglove, ros2, or foxglove,ros2 (default foxglove).
+    #[arg(long, value_name = "FORMAT", value_delimiter = ',', value_enum)]
+    pub log_format: Vec<crate::serve::log::LogFormat>,
     /// A robot on a serial device, e.g. epuck-4711=/dev/rfcomm0@115200, `:asercom` for a stock one (repeatable).
     #[arg(long = "robot", value_name = "ID=DEVICE[@BAUD][:asercom]", value_parser = crate::serve::config::parse_robot_flag)]
     pub robots: Vec<crate::serve::config::RobotFlag>,

@@ -69,6 +69,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 config: cmd.config,
                 listen: cmd.listen,
                 log_dir: cmd.log_dir,
+                log_formats: cmd.log_format,
                 robots: cmd.robots,
                 emulated: cmd.emulated,
                 token_file: cmd.token_file,

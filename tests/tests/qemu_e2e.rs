@@ -21,6 +21,7 @@ use serde_json::{json, Value};
 use tokio::io::AsyncBufReadExt;
 use tokio::process::Child;
 
+use hilare_daemon::serve::log::records;
 use hilare_tests::{hilare_bin, serve, stop};
 
 /// The firmware's GPIOE inputs of each motor, IN1..IN4 (pins.rs, from board.h).
@@ -277,8 +278,11 @@ fn event_lines(logs: &Path) -> Vec<String> {
         .map(|m| m.expect("message"))
         .filter(|m| m.channel.topic == "/q/events")
         .map(|m| {
-            let v: Value = serde_json::from_slice(&m.data).expect("JSON");
-            v["message"].as_str().expect("a message").to_string()
+            let schema = m.channel.schema.as_ref().expect("schema");
+            match records::decode(&schema.name, &m.channel.message_encoding, &m.data) {
+                Some(records::Record::Event { message, .. }) => message,
+                other => panic!("an event line: {other:?}"),
+            }
         })
         .collect()
 }

@@ -10,6 +10,7 @@ use serde_json::{json, Value};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 
+use hilare_daemon::serve::log::records;
 use hilare_tests::hilare_bin;
 
 struct Server {
@@ -304,31 +305,31 @@ fn check_mcap(path: &Path, run_s: f64) {
     assert_eq!(topics["/sim-1/plan"], "foxglove.PosesInFrame");
     assert_eq!(topics["/sim-1/events"], "foxglove.Log");
     assert_eq!(topics["/sim-1/telemetry"], "hilare.Telemetry");
+    assert_eq!(topics["/sim-1/plan_mm"], "hilare.Plan");
+    assert_eq!(topics["/tf"], "foxglove.FrameTransform");
     let mut odom_times = Vec::new();
     let mut plans = Vec::new();
     for m in mcap::MessageStream::new(&bytes).expect("messages") {
         let m = m.expect("message");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
+        let schema = m.channel.schema.as_ref().expect("schema");
         match m.channel.topic.as_str() {
             "/sim-1/odom" => {
-                assert_eq!(v["frame_id"], "arena");
+                assert_eq!(m.channel.message_encoding, "protobuf");
                 odom_times.push(m.log_time);
             }
-            "/sim-1/plan" => plans.push(v),
+            "/sim-1/plan_mm" => {
+                match records::decode(&schema.name, &m.channel.message_encoding, &m.data) {
+                    Some(records::Record::Plan { waypoints, .. }) => plans.push(waypoints),
+                    other => panic!("a plan: {other:?}"),
+                }
+            }
             _ => {}
         }
     }
     assert_eq!(plans.len(), 1);
-    let poses: Vec<(f64, f64)> = plans[0]["poses"]
-        .as_array()
-        .expect("poses")
+    let poses: Vec<(f64, f64)> = plans[0]
         .iter()
-        .map(|p| {
-            (
-                p["position"]["x"].as_f64().expect("x") * 1000.0,
-                p["position"]["y"].as_f64().expect("y") * 1000.0,
-            )
-        })
+        .map(|w| (w.x_mm as f64, w.y_mm as f64))
         .collect();
     let expected = [
         (200.0, 200.0),

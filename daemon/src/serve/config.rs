@@ -4,6 +4,7 @@
 //! [server]
 //! listen = "127.0.0.1:8080"
 //! log_dir = "logs"
+//! log_format = "foxglove"     # or "ros2", or ["foxglove", "ros2"] (one file each)
 //! emulated = 1
 //!
 //! [[robots]]
@@ -24,6 +25,7 @@ use hilare_firmware_link::Geometry;
 use hilare_protocol::{ControllerParams, Pose};
 use serde::Deserialize;
 
+use super::log::LogFormat;
 use crate::robot::session::{LinkLossPolicy, ShutdownPolicy};
 use crate::tools::plan_file::ParamsJson;
 
@@ -47,6 +49,8 @@ pub struct ServerSection {
     pub listen: Option<SocketAddr>,
     /// Where MCAP files go.
     pub log_dir: Option<PathBuf>,
+    /// Which MCAP formats to write: `"foxglove"`, `"ros2"`, or a list (one file each).
+    pub log_format: Option<OneOrMany<LogFormat>>,
     /// File holding the bearer token.
     pub token_file: Option<PathBuf>,
     /// Emulated robots to start (sim-1, sim-2, …).
@@ -71,6 +75,33 @@ pub struct ServerSection {
     pub body_timeout_s: Option<f64>,
     /// Seconds a response may wait on a client that does not read (default 30).
     pub send_timeout_s: Option<f64>,
+}
+
+/// A value or a list of them.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum OneOrMany<T> {
+    /// One.
+    One(T),
+    /// A list.
+    Many(Vec<T>),
+}
+
+impl<T: Ord + Clone> OneOrMany<T> {
+    /// The values, in order, each once.
+    pub fn to_vec(&self) -> Vec<T> {
+        let mut v = match self {
+            OneOrMany::One(t) => vec![t.clone()],
+            OneOrMany::Many(ts) => ts.clone(),
+        };
+        let mut seen = Vec::new();
+        v.retain(|t| {
+            let first = !seen.contains(t);
+            seen.push(t.clone());
+            first
+        });
+        v
+    }
 }
 
 /// A start pose in the file.
@@ -190,6 +221,8 @@ pub struct ServeConfig {
     pub listen: SocketAddr,
     /// Where MCAP files go.
     pub log_dir: PathBuf,
+    /// The MCAP formats written, one file each (never empty).
+    pub log_formats: Vec<LogFormat>,
     /// Bearer token every request must carry, if set.
     pub token: Option<String>,
     /// Robots.
@@ -269,6 +302,8 @@ pub struct ServeFlags {
     pub listen: Option<SocketAddr>,
     /// `--log-dir`.
     pub log_dir: Option<PathBuf>,
+    /// `--log-format`.
+    pub log_formats: Vec<LogFormat>,
     /// `--robot ID=DEVICE[@BAUD][:asercom]`.
     pub robots: Vec<RobotFlag>,
     /// `--emulated N`.
@@ -539,9 +574,22 @@ impl ServeConfig {
             "[server] max_connections = {} must be between 1 and 65536",
             limits.max_connections
         );
+        let log_formats = if !flags.log_formats.is_empty() {
+            OneOrMany::Many(flags.log_formats.clone()).to_vec()
+        } else {
+            match &file.server.log_format {
+                Some(f) => f.to_vec(),
+                None => vec![LogFormat::Foxglove],
+            }
+        };
+        anyhow::ensure!(
+            !log_formats.is_empty(),
+            "[server] log_format = [] writes no log: give \"foxglove\", \"ros2\" or both"
+        );
         Ok(Self {
             listen,
             log_dir,
+            log_formats,
             token,
             foxglove,
             web: WebSecurity {

@@ -1,6 +1,14 @@
 //! Live view over the Foxglove WebSocket protocol (the `foxglove` crate's
-//! server): the same topics, schemas and JSON messages as the MCAP file, so
-//! Foxglove connected to the daemon shows every robot live.
+//! server): the same topics, schemas and messages as the Foxglove-format MCAP
+//! file, so Foxglove connected to the daemon shows every robot live.
+//!
+//! Each robot's channels are advertised when the robot is configured, so a client
+//! sees them (and subscribes) before the first message; a client that subscribes to
+//! a latched channel (a plan) gets its latest message at once, as a ROS 2
+//! transient-local subscriber does.
+//!
+//! Clients that offer only the older `foxglove.websocket.v1` subprotocol name (the
+//! same protocol as the crate's `foxglove.sdk.v1`) are answered under that name.
 //!
 //! The crate's server accepts any client and has no hook to refuse one, so
 //! the address Foxglove connects to is our own listener: it reads the
@@ -14,11 +22,13 @@ use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use foxglove::{Context, RawChannel, Schema, WebSocketServerHandle};
+use foxglove::websocket::{ChannelView, Client, ServerListener};
+use foxglove::{ChannelId, Context, RawChannel, Schema, WebSocketServerHandle};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 
 use super::config::WebSecurity;
+use super::log::{self, Encoded, SchemaDef};
 use super::guard::{split_authority, Guard};
 
 /// Largest upgrade request read before deciding.
@@ -28,11 +38,32 @@ const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
 /// Most live-view clients at once.
 const MAX_CLIENTS: usize = 64;
 
-/// The WebSocket server and one raw JSON channel per topic.
+/// The latest message of each latched channel, for clients that subscribe later.
+#[derive(Default)]
+struct Latched(Mutex<HashMap<ChannelId, (Arc<RawChannel>, Vec<u8>, u64)>>);
+
+impl ServerListener for Latched {
+    fn on_subscribe(&self, client: Client, channel: ChannelView) {
+        let latest = self.0.lock().ok().and_then(|l| l.get(&channel.id()).cloned());
+        if let Some((raw, data, log_ns)) = latest {
+            // The client is subscribed by now: this goes to it alone.
+            raw.log_with_meta_to_sink(
+                &data,
+                foxglove::PartialMetadata {
+                    log_time: Some(log_ns),
+                },
+                client.sink_id(),
+            );
+        }
+    }
+}
+
+/// The WebSocket server and one raw channel per topic.
 pub struct LiveView {
     ctx: Arc<Context>,
     server: Mutex<Option<WebSocketServerHandle>>,
     channels: Mutex<HashMap<String, Arc<RawChannel>>>,
+    latched: Arc<Latched>,
     addr: SocketAddr,
     front: Mutex<Option<tokio::task::JoinHandle<()>>>,
 }
@@ -54,12 +85,14 @@ impl LiveView {
         })?;
         let bound = front.local_addr()?;
         let ctx = Context::new();
+        let latched = Arc::new(Latched::default());
         let mut server = None;
         // Not every system routes all of 127.0.0.0/8 (macOS has only 127.0.0.1).
         for ip in [internal_ip(), IpAddr::V4(Ipv4Addr::LOCALHOST)] {
             let started = foxglove::WebSocketServer::new()
                 .name("hilare")
                 .context(&ctx)
+                .listener(latched.clone())
                 .bind(ip.to_string(), 0)
                 .start()
                 .await;
@@ -83,6 +116,7 @@ impl LiveView {
             ctx,
             server: Mutex::new(Some(server)),
             channels: Mutex::new(HashMap::new()),
+            latched,
             addr: bound,
             front: Mutex::new(Some(task)),
         }))
@@ -93,47 +127,53 @@ impl LiveView {
         self.addr
     }
 
-    /// Publishes one JSON message on `topic`, advertising the channel on first use.
-    pub fn publish(
-        &self,
-        topic: &str,
-        schema_name: &str,
-        schema: impl FnOnce() -> String,
-        log_ns: u64,
-        json: &[u8],
-    ) {
-        let channel = {
-            let Ok(mut channels) = self.channels.lock() else {
-                return;
-            };
-            match channels.get(topic) {
-                Some(c) => c.clone(),
-                None => {
-                    let built = self
-                        .ctx
-                        .channel_builder(topic)
-                        .message_encoding("json")
-                        .schema(Schema::new(
-                            schema_name,
-                            "jsonschema",
-                            schema().into_bytes(),
-                        ))
-                        .build_raw();
-                    match built {
-                        Ok(c) => {
-                            channels.insert(topic.to_string(), c.clone());
-                            c
-                        }
-                        Err(e) => {
-                            tracing::warn!(topic, "cannot advertise a live channel: {e}");
-                            return;
-                        }
-                    }
-                }
+    /// Advertises a robot's channels, before any message comes.
+    pub fn advertise_robot(&self, robot: &str) {
+        for (topic, schema) in log::foxglove::robot_channels(robot) {
+            self.channel(&topic, schema);
+        }
+    }
+
+    /// The channel of `topic`, advertised on first use.
+    fn channel(&self, topic: &str, schema: &SchemaDef) -> Option<Arc<RawChannel>> {
+        let mut channels = self.channels.lock().ok()?;
+        if let Some(c) = channels.get(topic) {
+            return Some(c.clone());
+        }
+        let built = self
+            .ctx
+            .channel_builder(topic)
+            .message_encoding(schema.message_encoding)
+            .schema(Schema::new(
+                schema.name.to_string(),
+                schema.encoding,
+                schema.data.to_vec(),
+            ))
+            .build_raw();
+        match built {
+            Ok(c) => {
+                channels.insert(topic.to_string(), c.clone());
+                Some(c)
             }
+            Err(e) => {
+                tracing::warn!(topic, "cannot advertise a live channel: {e}");
+                None
+            }
+        }
+    }
+
+    /// Publishes one message; `log_ns` is its receive time.
+    pub fn publish(&self, m: &Encoded, log_ns: u64) {
+        let Some(channel) = self.channel(&m.topic, m.schema) else {
+            return;
         };
+        if m.latched {
+            if let Ok(mut l) = self.latched.0.lock() {
+                l.insert(channel.id(), (channel.clone(), m.data.clone(), log_ns));
+            }
+        }
         channel.log_with_meta(
-            json,
+            &m.data,
             foxglove::PartialMetadata {
                 log_time: Some(log_ns),
             },
@@ -251,10 +291,101 @@ async fn front_connection(
         client.write_all(answer.as_bytes()).await?;
         return client.shutdown().await;
     }
+    let legacy = offers_only_legacy(header(&text, "sec-websocket-protocol"));
     let mut server = TcpStream::connect(internal).await?;
     let _ = server.set_nodelay(true);
     let _ = client.set_nodelay(true);
-    server.write_all(&head).await?;
+    if legacy {
+        server
+            .write_all(&rename_protocol(&head, LEGACY_SUBPROTOCOL, SUBPROTOCOL))
+            .await?;
+        // The answer's head names the protocol too: the client hears the name it offered.
+        let mut answer = Vec::with_capacity(512);
+        let mut buf = [0u8; 1024];
+        let end = loop {
+            if let Some(i) = answer.windows(4).position(|w| w == b"\r\n\r\n") {
+                break i + 4;
+            }
+            if answer.len() > MAX_HEAD {
+                return Err(std::io::Error::other("upgrade answer too large"));
+            }
+            let n = server.read(&mut buf).await?;
+            if n == 0 {
+                return Err(std::io::Error::other("closed before its upgrade answer"));
+            }
+            answer.extend_from_slice(&buf[..n]);
+        };
+        client
+            .write_all(&rename_protocol(
+                &answer[..end],
+                SUBPROTOCOL,
+                LEGACY_SUBPROTOCOL,
+            ))
+            .await?;
+        client.write_all(&answer[end..]).await?;
+    } else {
+        server.write_all(&head).await?;
+    }
     tokio::io::copy_bidirectional(&mut client, &mut server).await?;
     Ok(())
+}
+
+/// The subprotocol the crate's server speaks.
+const SUBPROTOCOL: &str = "foxglove.sdk.v1";
+/// Its former name, which clients such as `@foxglove/ws-protocol` 0.8 still offer only.
+const LEGACY_SUBPROTOCOL: &str = "foxglove.websocket.v1";
+
+/// Whether a client offers the old subprotocol name and none the crate's server knows.
+fn offers_only_legacy(offered: Option<&str>) -> bool {
+    let names: Vec<&str> = offered
+        .unwrap_or("")
+        .split(',')
+        .map(str::trim)
+        .collect();
+    names.contains(&LEGACY_SUBPROTOCOL) && !names.iter().any(|n| n.starts_with("foxglove.sdk."))
+}
+
+/// A request or answer head with the subprotocol `from` renamed `to` in its
+/// `Sec-WebSocket-Protocol` header (and nowhere else).
+fn rename_protocol(head: &[u8], from: &str, to: &str) -> Vec<u8> {
+    let text = String::from_utf8_lossy(head);
+    let mut out = String::with_capacity(text.len());
+    for (i, line) in text.split("\r\n").enumerate() {
+        if i > 0 {
+            out.push_str("\r\n");
+        }
+        match line.split_once(':') {
+            Some((k, v)) if k.trim().eq_ignore_ascii_case("sec-websocket-protocol") => {
+                let names: Vec<&str> = v
+                    .split(',')
+                    .map(str::trim)
+                    .map(|n| if n == from { to } else { n })
+                    .collect();
+                out.push_str(k);
+                out.push_str(": ");
+                out.push_str(&names.join(", "));
+            }
+            _ => out.push_str(line),
+        }
+    }
+    out.into_bytes()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_client_that_knows_the_old_name_alone_is_renamed() {
+        assert!(offers_only_legacy(Some("foxglove.websocket.v1")));
+        assert!(!offers_only_legacy(Some("foxglove.websocket.v1, foxglove.sdk.v1")));
+        assert!(!offers_only_legacy(Some("foxglove.sdk.v1")));
+        assert!(!offers_only_legacy(None));
+        let head = b"GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: foxglove.websocket.v1\r\n\r\n";
+        let renamed = rename_protocol(head, LEGACY_SUBPROTOCOL, SUBPROTOCOL);
+        assert_eq!(
+            String::from_utf8(renamed).expect("utf8"),
+            "GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: foxglove.sdk.v1\r\n\r\n"
+        );
+    }
 }

@@ -4,8 +4,8 @@
 //! One file per daemon run, rotated by size and age. Chunks are zstd
 //! compressed and closed at least every second, so a daemon killed outright
 //! loses about a second and the rest is recoverable (`mcap recover`); a clean
-//! stop writes the summary and index. Topics per robot use Foxglove's
-//! well-known JSON schemas, so Foxglove shows them without set-up.
+//! stop writes the summary and index. One file per format at a time (Foxglove's
+//! schemas, ROS 2's, or both: see [`super::log`]).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -19,10 +19,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use hilare_protocol::{Telemetry, Waypoint};
-use serde_json::json;
 
-/// Frame id of every pose: the arena, in metres as Foxglove expects.
-pub const FRAME_ID: &str = "arena";
+use super::log::{self, clock::RobotClock, Encoded, LogFormat};
 
 /// Severity of a log line, as `foxglove.Log` numbers it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,6 +73,17 @@ pub enum LogItem {
         /// Text.
         message: String,
     },
+}
+
+impl LogItem {
+    /// When the daemon received it, ns since the epoch.
+    pub fn log_ns(&self) -> u64 {
+        match self {
+            LogItem::Telemetry { log_ns, .. }
+            | LogItem::Plan { log_ns, .. }
+            | LogItem::Event { log_ns, .. } => *log_ns,
+        }
+    }
 }
 
 /// What the logging thread receives.
@@ -143,16 +152,32 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
     ) -> anyhow::Result<Self> {
-        Self::start_inner(dir, rotate_bytes, rotate_age, live, None)
+        Self::start_formats(dir, &[LogFormat::Foxglove], rotate_bytes, rotate_age, live)
+    }
+
+    /// Starts logging into one new file per format in `dir` (the first one's name is
+    /// [`Self::current_file`]); the live view gets the Foxglove format whatever the files'.
+    pub fn start_formats(
+        dir: &Path,
+        formats: &[LogFormat],
+        rotate_bytes: u64,
+        rotate_age: Duration,
+        live: Option<Arc<super::live::LiveView>>,
+    ) -> anyhow::Result<Self> {
+        Self::start_inner(dir, formats, rotate_bytes, rotate_age, live, None)
     }
 
     fn start_inner(
         dir: &Path,
+        formats: &[LogFormat],
         rotate_bytes: u64,
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
         fault: Option<Arc<AtomicBool>>,
     ) -> anyhow::Result<Self> {
+        if formats.is_empty() {
+            anyhow::bail!("no log format: give at least one of \"foxglove\" and \"ros2\"");
+        }
         std::fs::create_dir_all(dir).map_err(|e| {
             anyhow::anyhow!("cannot create the log directory {}: {e}", dir.display())
         })?;
@@ -162,7 +187,19 @@ impl McapLogger {
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
         let (error_tx, error) = tokio::sync::watch::channel(None);
-        let mut state = Files::new(dir.to_path_buf(), current.clone(), live, fault)?;
+        let mut files = Vec::new();
+        for (i, &format) in formats.iter().enumerate() {
+            // Only the first format's file name is shown and given to runs.
+            let shown = (i == 0).then(|| current.clone());
+            files.push(Files::new(dir.to_path_buf(), format, shown, fault.clone())?);
+        }
+        let mut sinks = Sinks {
+            files,
+            live,
+            clocks: HashMap::new(),
+            scratch: Vec::new(),
+            error_tx,
+        };
         let thread = std::thread::Builder::new()
             .name("hilare-mcap".into())
             .spawn(move || -> anyhow::Result<()> {
@@ -170,39 +207,24 @@ impl McapLogger {
                 loop {
                     let wait = Duration::from_secs(1).saturating_sub(last_flush.elapsed());
                     match rx.recv_timeout(wait) {
-                        Ok(Msg::Item(item)) => {
-                            if state.writer.is_some() {
-                                if let Err(e) = state.write(&item) {
-                                    state.fail(&e, &error_tx);
-                                }
-                            } else {
-                                // Lost while the disk refuses; a plan is kept for the next file.
-                                state.remember(&item);
-                            }
-                        }
+                        Ok(Msg::Item(item)) => sinks.item(&item),
                         Ok(Msg::Finish) => break,
                         Err(RecvTimeoutError::Timeout) => {}
                         Err(RecvTimeoutError::Disconnected) => break,
                     }
                     if last_flush.elapsed() >= Duration::from_secs(1) {
                         last_flush = Instant::now();
-                        if state.writer.is_some() {
-                            let r = state.flush().and_then(|()| {
-                                if state.bytes() >= rotate_bytes || state.age() >= rotate_age {
-                                    state.rotate()
-                                } else {
-                                    Ok(())
-                                }
-                            });
-                            if let Err(e) = r {
-                                state.fail(&e, &error_tx);
-                            }
-                        } else {
-                            state.retry(&error_tx);
-                        }
+                        sinks.tick(rotate_bytes, rotate_age);
                     }
                 }
-                state.finish()
+                let mut result = Ok(());
+                for f in &mut sinks.files {
+                    let r = f.finish();
+                    if result.is_ok() {
+                        result = r;
+                    }
+                }
+                result
             })?;
         Ok(Self {
             _lock: lock,
@@ -302,12 +324,102 @@ impl LogSender {
     }
 }
 
+/// What the logging thread writes to: a file per format, and the live view.
+struct Sinks {
+    files: Vec<Files>,
+    live: Option<Arc<super::live::LiveView>>,
+    /// Each robot's clock, to stamp its samples with robot time.
+    clocks: HashMap<String, RobotClock>,
+    scratch: Vec<Encoded>,
+    error_tx: tokio::sync::watch::Sender<Option<String>>,
+}
+
+impl Sinks {
+    /// The time an item is about: for a sample, the robot's stamp on the host's clock.
+    fn stamp(&mut self, item: &LogItem) -> u64 {
+        match item {
+            LogItem::Telemetry {
+                robot,
+                log_ns,
+                telemetry,
+                ..
+            } => self
+                .clocks
+                .entry(robot.clone())
+                .or_default()
+                .stamp(telemetry.time_ms, *log_ns),
+            LogItem::Plan { log_ns, .. } | LogItem::Event { log_ns, .. } => *log_ns,
+        }
+    }
+
+    fn item(&mut self, item: &LogItem) {
+        let stamp_ns = self.stamp(item);
+        if let Some(live) = &self.live {
+            self.scratch.clear();
+            match log::foxglove::encode(item, stamp_ns, &mut self.scratch) {
+                Ok(()) => {
+                    for m in &self.scratch {
+                        live.publish(m, item.log_ns());
+                    }
+                }
+                Err(e) => tracing::warn!("cannot encode for the live view: {e:#}"),
+            }
+        }
+        for i in 0..self.files.len() {
+            if self.files[i].writer.is_some() {
+                if let Err(e) = self.files[i].write(item, stamp_ns) {
+                    self.files[i].fail(&e);
+                    self.report();
+                }
+            } else {
+                // Lost while the disk refuses; a plan is kept for the next file.
+                self.files[i].remember(item);
+            }
+        }
+    }
+
+    /// Each second: flush, rotate, or retry a file that could not be written.
+    fn tick(&mut self, rotate_bytes: u64, rotate_age: Duration) {
+        for i in 0..self.files.len() {
+            let f = &mut self.files[i];
+            if f.writer.is_some() {
+                let r = f.flush().and_then(|()| {
+                    if f.bytes() >= rotate_bytes || f.age() >= rotate_age {
+                        f.rotate()
+                    } else {
+                        Ok(())
+                    }
+                });
+                if let Err(e) = r {
+                    f.fail(&e);
+                }
+            } else {
+                f.retry();
+            }
+        }
+        self.report();
+    }
+
+    /// Says why the log is not written (the first failing file), or that all is well again.
+    fn report(&self) {
+        let now = self.files.iter().find_map(|f| f.failure.clone());
+        if *self.error_tx.borrow() != now {
+            self.error_tx.send_replace(now);
+        }
+    }
+}
+
+/// The files of one format, rotated.
 struct Files {
     dir: PathBuf,
-    current: Arc<Mutex<String>>,
+    format: LogFormat,
+    /// Where the name of the file being written is shown, for the first format.
+    current: Option<Arc<Mutex<String>>>,
     /// `None` while writes fail: the thread carries on and retries with a new file.
     writer: Option<mcap::Writer<BufWriter<LogFile>>>,
     fault: Option<Arc<AtomicBool>>,
+    /// Why writes fail, while they do.
+    failure: Option<String>,
     /// Items lost since writes began to fail.
     lost: u64,
     path: PathBuf,
@@ -318,7 +430,7 @@ struct Files {
     /// Last plan of each robot, written again at the top of every new file.
     plans: BTreeMap<String, LogItem>,
     index: u32,
-    live: Option<Arc<super::live::LiveView>>,
+    scratch: Vec<Encoded>,
 }
 
 /// The magic an MCAP file starts and, once finished, ends with.
@@ -390,12 +502,20 @@ pub fn recover(path: &Path) -> anyhow::Result<Recovered> {
     if !bytes.starts_with(MAGIC) {
         anyhow::bail!("{} is not an MCAP file", path.display());
     }
+    // Its profile stays: a ROS 2 log must stay one.
+    let profile = match mcap::read::LinearReader::new(&bytes)
+        .ok()
+        .and_then(|mut r| r.next())
+    {
+        Some(Ok(mcap::records::Record::Header(h))) => h.profile,
+        _ => String::new(),
+    };
     let tmp = path.with_extension("mcap.recovering");
     let out =
         File::create(&tmp).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", tmp.display()))?;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
-        .profile("")
+        .profile(profile)
         .library(concat!(
             "hilare ",
             env!("CARGO_PKG_VERSION"),
@@ -508,25 +628,31 @@ fn lock_dir(dir: &Path) -> anyhow::Result<nix::fcntl::Flock<File>> {
     Ok(lock)
 }
 
-fn file_name(index: u32) -> String {
+fn file_name(index: u32, format: LogFormat) -> String {
     let stamp = humantime::format_rfc3339_seconds(SystemTime::now())
         .to_string()
         .replace([':', '-'], "");
-    format!("hilare-{}-{index:03}.mcap", stamp.trim_end_matches('Z'))
+    format!(
+        "hilare-{}-{index:03}{}",
+        stamp.trim_end_matches('Z'),
+        format.file_suffix()
+    )
 }
 
 impl Files {
     fn new(
         dir: PathBuf,
-        current: Arc<Mutex<String>>,
-        live: Option<Arc<super::live::LiveView>>,
+        format: LogFormat,
+        current: Option<Arc<Mutex<String>>>,
         fault: Option<Arc<AtomicBool>>,
     ) -> anyhow::Result<Self> {
         let mut f = Self {
             dir,
+            format,
             current,
             writer: None,
             fault,
+            failure: None,
             lost: 0,
             path: PathBuf::new(),
             opened: Instant::now(),
@@ -535,15 +661,16 @@ impl Files {
             sequence: 0,
             plans: BTreeMap::new(),
             index: 0,
-            live,
+            scratch: Vec::new(),
         };
         f.open()?;
         Ok(f)
     }
 
     fn open(&mut self) -> anyhow::Result<()> {
-        let base = file_name(self.index);
+        let base = file_name(self.index, self.format);
         self.index += 1;
+        let stem = base.trim_end_matches(self.format.file_suffix()).to_string();
         // Never over an existing file: a daemon restarted within the same second gets `-1`, `-2`, ….
         let mut name = base.clone();
         let mut n = 0u32;
@@ -557,14 +684,14 @@ impl Files {
                 Ok(f) => break (path, f),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1000 => {
                     n += 1;
-                    name = format!("{}-{n}.mcap", base.trim_end_matches(".mcap"));
+                    name = format!("{stem}-{n}{}", self.format.file_suffix());
                 }
                 Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
             }
         };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
-            .profile("")
+            .profile(self.format.profile())
             .library(concat!("hilare ", env!("CARGO_PKG_VERSION")))
             // Chunks close on the 1 s timer, not by size.
             .chunk_size(Some(64 * 1024 * 1024))
@@ -577,19 +704,22 @@ impl Files {
         self.opened = Instant::now();
         self.schemas.clear();
         self.channels.clear();
-        if let Ok(mut c) = self.current.lock() {
-            *c = name;
+        if let Some(c) = &self.current {
+            if let Ok(mut c) = c.lock() {
+                *c = name;
+            }
         }
         let plans: Vec<LogItem> = self.plans.values().cloned().collect();
         for p in plans {
-            self.write(&p)?;
+            let stamp = p.log_ns();
+            self.write(&p, stamp)?;
         }
         Ok(())
     }
 
     /// Writes failed: say so at once (log, robots' views, `/healthz`), drop the
     /// file (what reached the disk stays recoverable) and carry on without one.
-    fn fail(&mut self, e: &anyhow::Error, error: &tokio::sync::watch::Sender<Option<String>>) {
+    fn fail(&mut self, e: &anyhow::Error) {
         // Dropping it tries to finish it, which may fail too: nothing more to do then.
         self.writer = None;
         self.lost = 1;
@@ -598,7 +728,7 @@ impl Files {
             self.path.display()
         );
         tracing::error!("{msg}");
-        error.send_replace(Some(msg));
+        self.failure = Some(msg);
     }
 
     /// Keeps what a new file needs from an item that cannot be written now.
@@ -610,7 +740,7 @@ impl Files {
     }
 
     /// Tries a new file; keeps it only if its first bytes reach the disk.
-    fn retry(&mut self, error: &tokio::sync::watch::Sender<Option<String>>) {
+    fn retry(&mut self) {
         if let Err(e) = self.open() {
             self.writer = None;
             tracing::debug!("the MCAP log still cannot be written: {e:#}");
@@ -620,7 +750,7 @@ impl Files {
             Ok(()) => {
                 tracing::info!(file = %self.path.display(), lost = self.lost, "the MCAP log is written again");
                 self.lost = 0;
-                error.send_replace(None);
+                self.failure = None;
             }
             Err(e) => {
                 tracing::debug!("the MCAP log still cannot be written: {e:#}");
@@ -660,179 +790,60 @@ impl Files {
         Ok(())
     }
 
-    fn channel(&mut self, topic: String, schema: &'static str) -> anyhow::Result<u16> {
-        if let Some(&id) = self.channels.get(&topic) {
+    fn channel(&mut self, m: &Encoded) -> anyhow::Result<u16> {
+        if let Some(&id) = self.channels.get(&m.topic) {
             return Ok(id);
         }
         let Some(w) = self.writer.as_mut() else {
             anyhow::bail!("the MCAP file is closed");
         };
-        let schema_id = match self.schemas.get(schema) {
+        let key: &'static str = &m.schema.name;
+        let schema_id = match self.schemas.get(key) {
             Some(&id) => id,
             None => {
-                let id = w.add_schema(schema, "jsonschema", schema_json(schema).as_bytes())?;
-                self.schemas.insert(schema, id);
+                let id = w.add_schema(key, m.schema.encoding, &m.schema.data)?;
+                self.schemas.insert(key, id);
                 id
             }
         };
-        let id = w.add_channel(schema_id, &topic, "json", &BTreeMap::new())?;
-        self.channels.insert(topic, id);
+        let metadata = match self.format {
+            LogFormat::Ros2 => log::ros2::channel_metadata(m.latched),
+            LogFormat::Foxglove => BTreeMap::new(),
+        };
+        let id = w.add_channel(schema_id, &m.topic, m.schema.message_encoding, &metadata)?;
+        self.channels.insert(m.topic.clone(), id);
         Ok(id)
     }
 
-    fn put(
-        &mut self,
-        topic: String,
-        schema: &'static str,
-        log_ns: u64,
-        body: &serde_json::Value,
-    ) -> anyhow::Result<()> {
-        let data = serde_json::to_vec(body)?;
-        if let Some(live) = &self.live {
-            live.publish(&topic, schema, || schema_json(schema), log_ns, &data);
+    fn write(&mut self, item: &LogItem, stamp_ns: u64) -> anyhow::Result<()> {
+        if let LogItem::Plan { robot, .. } = item {
+            self.plans.insert(robot.clone(), item.clone());
         }
-        let channel_id = self.channel(topic, schema)?;
-        self.sequence = self.sequence.wrapping_add(1);
-        let header = mcap::records::MessageHeader {
-            channel_id,
-            sequence: self.sequence,
-            log_time: log_ns,
-            publish_time: log_ns,
-        };
-        if let Some(w) = self.writer.as_mut() {
-            w.write_to_known_channel(&header, &data)?;
+        let mut out = std::mem::take(&mut self.scratch);
+        out.clear();
+        let r = match self.format {
+            LogFormat::Foxglove => log::foxglove::encode(item, stamp_ns, &mut out),
+            LogFormat::Ros2 => log::ros2::encode(item, stamp_ns, &mut out),
         }
-        Ok(())
-    }
-
-    fn write(&mut self, item: &LogItem) -> anyhow::Result<()> {
-        match item {
-            LogItem::Telemetry {
-                robot,
-                log_ns,
-                telemetry: t,
-                v_r_mm_s,
-                plan_id,
-            } => {
-                let half = t.pose.theta_rad as f64 / 2.0;
-                let odom = json!({
-                    "timestamp": stamp(*log_ns),
-                    "frame_id": FRAME_ID,
-                    "pose": {
-                        "position": {"x": t.pose.x_mm as f64 / 1000.0, "y": t.pose.y_mm as f64 / 1000.0, "z": 0.0},
-                        "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}
-                    }
-                });
-                self.put(
-                    format!("/{robot}/odom"),
-                    "foxglove.PoseInFrame",
-                    *log_ns,
-                    &odom,
-                )?;
-                let tel = json!({
-                    "timestamp": stamp(*log_ns),
-                    "robot_time_ms": t.time_ms,
-                    "x_mm": t.pose.x_mm,
-                    "y_mm": t.pose.y_mm,
-                    "theta_rad": t.pose.theta_rad,
-                    "steps_left": t.steps_left,
-                    "steps_right": t.steps_right,
-                    "v_mm_s": t.v_mm_s,
-                    "omega_rad_s": t.omega_rad_s,
-                    "waypoint_index": t.waypoint_index,
-                    "state": t.state,
-                    "v_r_mm_s": v_r_mm_s,
-                    "plan_id": plan_id,
-                });
-                self.put(
-                    format!("/{robot}/telemetry"),
-                    "hilare.Telemetry",
-                    *log_ns,
-                    &tel,
-                )
-            }
-            LogItem::Plan {
-                robot,
-                log_ns,
-                plan_id,
-                waypoints,
-            } => {
-                self.plans.insert(robot.clone(), item.clone());
-                let mut poses = Vec::with_capacity(waypoints.len());
-                for (i, w) in waypoints.iter().enumerate() {
-                    // Each waypoint faces the next, so the arrows show the direction of travel.
-                    let next = waypoints.get(i + 1).unwrap_or(w);
-                    let prev = if i > 0 { &waypoints[i - 1] } else { w };
-                    let (dx, dy) = if next != w {
-                        (next.x_mm - w.x_mm, next.y_mm - w.y_mm)
-                    } else {
-                        (w.x_mm - prev.x_mm, w.y_mm - prev.y_mm)
-                    };
-                    let half = (dy as f64).atan2(dx as f64) / 2.0;
-                    poses.push(json!({
-                        "position": {"x": w.x_mm as f64 / 1000.0, "y": w.y_mm as f64 / 1000.0, "z": 0.0},
-                        "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}
-                    }));
+        .and_then(|()| {
+            for m in &out {
+                let channel_id = self.channel(m)?;
+                self.sequence = self.sequence.wrapping_add(1);
+                let header = mcap::records::MessageHeader {
+                    channel_id,
+                    sequence: self.sequence,
+                    // Log time: when the daemon received it; publish time: when it happened.
+                    log_time: item.log_ns(),
+                    publish_time: m.publish_ns,
+                };
+                if let Some(w) = self.writer.as_mut() {
+                    w.write_to_known_channel(&header, &m.data)?;
                 }
-                // `plan_id` is hilare's, beside Foxglove's fields (which Foxglove ignores).
-                let plan = json!({
-                    "timestamp": stamp(*log_ns),
-                    "frame_id": FRAME_ID,
-                    "poses": poses,
-                    "plan_id": plan_id,
-                });
-                self.put(
-                    format!("/{robot}/plan"),
-                    "foxglove.PosesInFrame",
-                    *log_ns,
-                    &plan,
-                )
             }
-            LogItem::Event {
-                robot,
-                log_ns,
-                level,
-                message,
-            } => {
-                let log = json!({
-                    "timestamp": stamp(*log_ns),
-                    "level": *level as u8,
-                    "message": message,
-                    "name": robot,
-                    "file": "",
-                    "line": 0,
-                });
-                self.put(format!("/{robot}/events"), "foxglove.Log", *log_ns, &log)
-            }
-        }
-    }
-}
-
-fn stamp(ns: u64) -> serde_json::Value {
-    json!({"sec": ns / 1_000_000_000, "nsec": ns % 1_000_000_000})
-}
-
-const TIME: &str = r#"{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#;
-
-/// The JSON schema of each schema name used.
-pub fn schema_json(name: &str) -> String {
-    let vec3 = r#"{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}}"#;
-    let quat = r#"{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}"#;
-    let pose =
-        format!(r#"{{"type":"object","properties":{{"position":{vec3},"orientation":{quat}}}}}"#);
-    match name {
-        "foxglove.PoseInFrame" => format!(
-            r#"{{"title":"foxglove.PoseInFrame","description":"A timestamped pose for an object or reference frame in 3D space","type":"object","properties":{{"timestamp":{TIME},"frame_id":{{"type":"string"}},"pose":{pose}}}}}"#
-        ),
-        "foxglove.PosesInFrame" => format!(
-            r#"{{"title":"foxglove.PosesInFrame","description":"An array of timestamped poses for an object or reference frame in 3D space","type":"object","properties":{{"timestamp":{TIME},"frame_id":{{"type":"string"}},"poses":{{"type":"array","items":{pose}}}}}}}"#
-        ),
-        "foxglove.Log" => format!(
-            r#"{{"title":"foxglove.Log","description":"A log message","type":"object","properties":{{"timestamp":{TIME},"level":{{"type":"integer","description":"Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal","oneOf":[{{"const":0}},{{"const":1}},{{"const":2}},{{"const":3}},{{"const":4}},{{"const":5}}]}},"message":{{"type":"string"}},"name":{{"type":"string"}},"file":{{"type":"string"}},"line":{{"type":"integer","minimum":0}}}}}}"#
-        ),
-        _ => format!(
-            r#"{{"title":"hilare.Telemetry","description":"Full telemetry of a hilare robot; timestamp is the daemon's receive time, robot_time_ms the robot's own clock","type":"object","properties":{{"timestamp":{TIME},"robot_time_ms":{{"type":"integer"}},"x_mm":{{"type":"number"}},"y_mm":{{"type":"number"}},"theta_rad":{{"type":"number"}},"steps_left":{{"type":"integer"}},"steps_right":{{"type":"integer"}},"v_mm_s":{{"type":"number"}},"omega_rad_s":{{"type":"number"}},"waypoint_index":{{"type":"integer"}},"state":{{"type":"string","enum":["no_plan","ready","running","paused","completed","stopped","faulted"]}},"v_r_mm_s":{{"type":"number","description":"reference velocity of the controller parameters in force"}},"plan_id":{{"type":["integer","null"],"description":"the plan the robot runs, as in /ROBOT/plan"}}}}}}"#
-        ),
+            Ok(())
+        });
+        self.scratch = out;
+        r
     }
 }
 
@@ -858,6 +869,7 @@ mod tests {
         let full = Arc::new(AtomicBool::new(false));
         let log = McapLogger::start_inner(
             dir.path(),
+            &[LogFormat::Foxglove, LogFormat::Ros2],
             u64::MAX,
             Duration::from_secs(3600),
             None,

@@ -6,6 +6,7 @@ pub mod conn;
 pub mod fleet;
 pub mod guard;
 pub mod live;
+pub mod log;
 pub mod mcap_log;
 pub mod plan_cache;
 pub mod web;
@@ -49,7 +50,13 @@ pub async fn run_until(
         },
         None => None,
     };
-    let logger = McapLogger::start(&cfg.log_dir, cfg.rotate_bytes, cfg.rotate_age, live.clone())?;
+    let logger = McapLogger::start_formats(
+        &cfg.log_dir,
+        &cfg.log_formats,
+        cfg.rotate_bytes,
+        cfg.rotate_age,
+        live.clone(),
+    )?;
     tracing::info!(file = %logger.current_file(), dir = %cfg.log_dir.display(), "logging to MCAP");
     clean_stale_runtime_dirs(&std::env::temp_dir());
     let runtime_dir = std::env::temp_dir().join(format!("hilare-{}", std::process::id()));
@@ -64,6 +71,10 @@ pub async fn run_until(
     )?;
     for r in fleet.robots.values() {
         tracing::info!(robot = %r.config.id, kind = ?r.config.kind, "serving robot");
+        // Advertised now, so a client connected before the first message misses nothing.
+        if let Some(l) = &live {
+            l.advertise_robot(&r.config.id);
+        }
     }
     let (stopping, shutdown) = tokio::sync::watch::channel(false);
     let state = Arc::new(AppState {

@@ -1,8 +1,9 @@
 //! `hilare report`: the paper's metrics and figures (10–12) for every run in an MCAP log.
 //!
+//! Reads both log formats (Foxglove's and ROS 2's, see [`crate::serve::log`]).
 //! Runs are found in `/ROBOT/telemetry` (from the first `running` sample to
 //! the first sample that is neither running nor paused); the plan is the one
-//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan` messages
+//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan_mm` messages
 //! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
 //! message before the run starts. Metrics are computed as the
 //! daemon computes them live, over telemetry samples.
@@ -10,9 +11,10 @@
 use std::collections::BTreeSet;
 
 use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
-use hilare_protocol::{Pose, Waypoint};
+use hilare_protocol::{RunState, Waypoint};
 use serde::Serialize;
-use serde_json::Value;
+
+use crate::serve::log::records::{self, Record};
 
 use crate::tools::svg::{Plot, Series};
 
@@ -139,19 +141,24 @@ where
     I: Iterator<Item = mcap::McapResult<M>>,
     M: std::borrow::Borrow<mcap::Message<'a>>,
 {
-    let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
+    let (tel_topic, plan_topics) = (
+        format!("/{robot}/telemetry"),
+        [format!("/{robot}/plan_mm"), format!("/{robot}/plan")],
+    );
     // Every plan by id first: a run's first sample may come before its plan's message.
-    let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
+    let mut by_id: std::collections::HashMap<u32, Vec<Waypoint>> = Default::default();
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
-        if m.channel.topic != plan_topic {
+        if !plan_topics.contains(&m.channel.topic) {
             continue;
         }
-        if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
-            if let Some(id) = v["plan_id"].as_u64() {
-                by_id.insert(id, plan_waypoints(&v));
-            }
+        if let Some(Record::Plan {
+            plan_id: Some(id),
+            waypoints,
+        }) = decode_message(m)
+        {
+            by_id.insert(id, waypoints);
         }
     }
     let mut plan: Vec<Waypoint> = Vec::new();
@@ -168,31 +175,29 @@ where
                 break;
             }
         }
-        if topic != plan_topic && topic != tel_topic {
+        if topic != tel_topic && !plan_topics.iter().any(|t| t == topic) {
             continue;
         }
-        let Ok(v) = serde_json::from_slice::<Value>(&m.data) else {
-            continue;
+        let sample = match decode_message(m) {
+            Some(Record::Plan { waypoints, .. }) => {
+                plan = waypoints;
+                continue;
+            }
+            Some(Record::Telemetry(t)) if topic == tel_topic => t,
+            _ => continue,
         };
-        if topic == plan_topic {
-            plan = plan_waypoints(&v);
-            continue;
-        }
-        let state = v["state"].as_str().unwrap_or("");
-        let pose = Pose::new(
-            v["x_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["y_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["theta_rad"].as_f64().unwrap_or(0.0) as f32,
-        );
-        let t_ms = v["robot_time_ms"].as_u64().unwrap_or(0);
-        let speed = v["v_mm_s"].as_f64().unwrap_or(0.0);
-        let index = v["waypoint_index"].as_u64().unwrap_or(0) as usize;
+        let state = state_name(sample.state);
+        let state = state.as_str();
+        let pose = sample.pose();
+        let t_ms = sample.robot_time_ms as u64;
+        let speed = sample.v_mm_s as f64;
+        let index = sample.waypoint_index as usize;
         let v_r = v_r_mm_s
-            .or_else(|| v["v_r_mm_s"].as_f64())
+            .or(sample.v_r_mm_s.map(f64::from))
             .unwrap_or(PAPER_V_R_MM_S);
         // The run's own plan when the log says which (logs from before it: the last plan message).
-        let run_plan = v["plan_id"]
-            .as_u64()
+        let run_plan = sample
+            .plan_id
             .and_then(|id| by_id.get(&id))
             .unwrap_or(&plan);
         let in_window = window.is_none_or(|w| m.log_time >= w.from_ns);
@@ -256,18 +261,16 @@ where
     Ok(out)
 }
 
-fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
-    v["poses"]
-        .as_array()
-        .map(|ps| {
-            ps.iter()
-                .filter_map(|p| {
-                    let x = p["position"]["x"].as_f64()? * 1000.0;
-                    let y = p["position"]["y"].as_f64()? * 1000.0;
-                    Some(Waypoint::new(x as f32, y as f32))
-                })
-                .collect()
-        })
+/// One of hilare's records, whichever format the file is in.
+fn decode_message(m: &mcap::Message<'_>) -> Option<Record> {
+    let schema = m.channel.schema.as_ref()?;
+    records::decode(&schema.name, &m.channel.message_encoding, &m.data)
+}
+
+fn state_name(s: RunState) -> String {
+    serde_json::to_value(s)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
         .unwrap_or_default()
 }
 
@@ -341,16 +344,39 @@ mod tests {
     use std::sync::Arc;
     use std::time::Duration;
 
-    use hilare_protocol::{RunState, Telemetry};
+    use hilare_protocol::{Pose, RunState, Telemetry};
 
     use super::*;
+    use crate::serve::log::LogFormat;
     use crate::serve::mcap_log::{LogItem, McapLogger};
 
+    /// The files of a log written in both formats: Foxglove's, then ROS 2's.
+    fn both_files(dir: &std::path::Path, log: McapLogger) -> [Vec<u8>; 2] {
+        let fox = dir.join(log.current_file());
+        log.finish().expect("finishes");
+        let name = fox.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let ros = dir.join(name.replace(".mcap", "-ros2.mcap"));
+        [
+            std::fs::read(fox).expect("foxglove file"),
+            std::fs::read(ros).expect("ros2 file"),
+        ]
+    }
+
+    fn both_formats(dir: &std::path::Path) -> McapLogger {
+        McapLogger::start_formats(
+            dir,
+            &[LogFormat::Foxglove, LogFormat::Ros2],
+            u64::MAX / 2,
+            Duration::from_secs(3600),
+            None,
+        )
+        .expect("starts")
+    }
+
     /// A log of one run at a steady 30 mm/s along x, with `v_r_mm_s` recorded.
-    fn log_of_a_run(v_r_mm_s: f32) -> Vec<u8> {
+    fn log_of_a_run(v_r_mm_s: f32) -> [Vec<u8>; 2] {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         log.log(LogItem::Plan {
             robot: "r".into(),
             log_ns: 1,
@@ -378,16 +404,25 @@ mod tests {
                 plan_id: Some(1),
             });
         }
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        std::fs::read(file).expect("log file")
+        both_files(dir.path(), log)
+    }
+
+    #[test]
+    fn both_formats_of_a_run_give_the_same_report() {
+        let [fox, ros] = log_of_a_run(35.0);
+        let a = runs(&fox, "r", None).expect("foxglove report");
+        let b = runs(&ros, "r", None).expect("ros2 report");
+        assert_eq!(a.len(), 1);
+        assert_eq!(a, b);
+        assert_eq!(a[0].waypoints, 2);
+        assert!((a[0].avg_linear_velocity_error_mm_s - 5.0).abs() < 1e-6);
+        assert_eq!(robots(&ros).expect("robots"), ["r"]);
     }
 
     #[test]
     fn a_run_is_matched_to_its_own_plan_even_when_its_message_comes_late() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         let plan = |log_ns, plan_id, n: usize| LogItem::Plan {
             robot: "r".into(),
             log_ns,
@@ -416,15 +451,14 @@ mod tests {
         log.log(plan(1_000 + 40_000_000, 22, 5));
         log.log(sample(2, RunState::Running));
         log.log(sample(3, RunState::Completed));
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        let bytes = std::fs::read(file).expect("log file");
-        let found = runs(&bytes, "r", None).expect("report");
-        assert_eq!(found.len(), 1);
-        assert_eq!(
-            found[0].waypoints, 5,
-            "plan 22's five waypoints, not plan 11's two"
-        );
+        for bytes in both_files(dir.path(), log) {
+            let found = runs(&bytes, "r", None).expect("report");
+            assert_eq!(found.len(), 1);
+            assert_eq!(
+                found[0].waypoints, 5,
+                "plan 22's five waypoints, not plan 11's two"
+            );
+        }
     }
 
     #[test]
@@ -478,7 +512,7 @@ mod tests {
 
     #[test]
     fn velocity_error_is_measured_against_the_recorded_reference() {
-        let bytes = log_of_a_run(30.0);
+        let [bytes, _] = log_of_a_run(30.0);
         let recorded = runs(&bytes, "r", None).expect("report");
         assert_eq!(recorded.len(), 1);
         assert!(

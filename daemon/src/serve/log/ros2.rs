@@ -1,0 +1,629 @@
+//! The ROS 2 format, as rosbag2 writes MCAP: profile `ros2`, CDR messages (little-endian,
+//! with the 4-byte encapsulation header), `ros2msg` schemas holding each type's definition
+//! followed by those of every type it depends on, and `offered_qos_profiles` on each channel.
+//!
+//! | topic | type |
+//! | --- | --- |
+//! | `/ROBOT/odom` | `nav_msgs/msg/Odometry` (`arena` → `ROBOT/base_link`, twist in the body frame) |
+//! | `/tf` | `tf2_msgs/msg/TFMessage` |
+//! | `/ROBOT/telemetry` | `hilare_msgs/msg/Telemetry` |
+//! | `/ROBOT/plan` | `nav_msgs/msg/Path` (transient local) |
+//! | `/ROBOT/plan_mm` | `hilare_msgs/msg/Plan` (transient local) |
+//! | `/rosout` | `rcl_interfaces/msg/Log` (levels 10–50, `name` the robot) |
+//!
+//! hilare's own types are the files in `docs/ros2/hilare_msgs/msg/` (included here as they
+//! are), a package a ROS 2 workspace builds.
+
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::sync::LazyLock;
+
+use byteorder::LittleEndian;
+use hilare_protocol::{RunState, Waypoint};
+use serde::ser::SerializeTuple;
+use serde::{Deserialize, Serialize, Serializer};
+
+use super::records::TelemetryRecord;
+use super::{base_frame, split_ns, waypoint_headings, yaw_quaternion, Encoded, SchemaDef, ARENA_FRAME};
+use crate::serve::mcap_log::{Level, LogItem};
+
+/// The CDR encapsulation header: CDR, little-endian, no options.
+const CDR_LE: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
+
+/// `hilare_msgs/msg/Telemetry`, as in `docs/ros2/hilare_msgs/msg/Telemetry.msg`.
+pub const TELEMETRY_MSG: &str = include_str!("../../../../docs/ros2/hilare_msgs/msg/Telemetry.msg");
+/// `hilare_msgs/msg/Plan`, as in `docs/ros2/hilare_msgs/msg/Plan.msg`.
+pub const PLAN_MSG: &str = include_str!("../../../../docs/ros2/hilare_msgs/msg/Plan.msg");
+
+/// Every `.msg` definition used, by full name.
+fn definition(name: &str) -> Option<&'static str> {
+    Some(match name {
+        "builtin_interfaces/msg/Time" => "int32 sec\nuint32 nanosec\n",
+        "std_msgs/msg/Header" => "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "geometry_msgs/msg/Point" => "float64 x\nfloat64 y\nfloat64 z\n",
+        "geometry_msgs/msg/Vector3" => "float64 x\nfloat64 y\nfloat64 z\n",
+        "geometry_msgs/msg/Quaternion" => "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+        "geometry_msgs/msg/Pose" => "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n",
+        "geometry_msgs/msg/PoseWithCovariance" => "geometry_msgs/Pose pose\nfloat64[36] covariance\n",
+        "geometry_msgs/msg/Twist" => "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+        "geometry_msgs/msg/TwistWithCovariance" => "geometry_msgs/Twist twist\nfloat64[36] covariance\n",
+        "geometry_msgs/msg/PoseStamped" => "std_msgs/Header header\ngeometry_msgs/Pose pose\n",
+        "geometry_msgs/msg/Transform" => "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n",
+        "geometry_msgs/msg/TransformStamped" => "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform\n",
+        "nav_msgs/msg/Odometry" => "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n",
+        "nav_msgs/msg/Path" => "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
+        "tf2_msgs/msg/TFMessage" => "geometry_msgs/TransformStamped[] transforms\n",
+        "rcl_interfaces/msg/Log" => "byte DEBUG=10\nbyte INFO=20\nbyte WARN=30\nbyte ERROR=40\nbyte FATAL=50\n\nbuiltin_interfaces/Time stamp\nuint8 level\nstring name\nstring msg\nstring file\nstring function\nuint32 line\n",
+        "hilare_msgs/msg/Telemetry" => TELEMETRY_MSG,
+        "hilare_msgs/msg/Plan" => PLAN_MSG,
+        _ => return None,
+    })
+}
+
+/// The types a definition's fields name, as full names (`pkg/msg/Type`).
+fn field_types(text: &str) -> Vec<String> {
+    text.lines()
+        .filter_map(|l| {
+            let l = l.split('#').next()?.trim();
+            let ty = l.split_whitespace().next()?;
+            let base = ty.split('[').next()?;
+            let (pkg, name) = base.split_once('/')?;
+            Some(format!("{pkg}/msg/{name}"))
+        })
+        .collect()
+}
+
+/// A complete `ros2msg` definition as rosbag2 writes it: the type's own, then each type it
+/// depends on (depth first, once each) after a line of 80 `=` and `MSG: pkg/msg/Type`.
+pub fn full_definition(name: &str) -> String {
+    fn visit(name: &str, seen: &mut Vec<String>, out: &mut String) {
+        for dep in field_types(definition(name).unwrap_or("")) {
+            if seen.contains(&dep) {
+                continue;
+            }
+            seen.push(dep.clone());
+            out.push_str(&"=".repeat(80));
+            out.push_str("\nMSG: ");
+            out.push_str(&dep);
+            out.push('\n');
+            out.push_str(definition(&dep).unwrap_or(""));
+            visit(&dep, seen, out);
+        }
+    }
+    let mut out = definition(name).unwrap_or("").to_string();
+    visit(name, &mut vec![name.to_string()], &mut out);
+    out
+}
+
+fn schema(name: &'static str) -> SchemaDef {
+    SchemaDef {
+        name: Cow::Borrowed(name),
+        encoding: "ros2msg",
+        data: Cow::Owned(full_definition(name).into_bytes()),
+        message_encoding: "cdr",
+    }
+}
+
+/// `nav_msgs/msg/Odometry`.
+pub static ODOMETRY: LazyLock<SchemaDef> = LazyLock::new(|| schema("nav_msgs/msg/Odometry"));
+/// `nav_msgs/msg/Path`.
+pub static PATH: LazyLock<SchemaDef> = LazyLock::new(|| schema("nav_msgs/msg/Path"));
+/// `tf2_msgs/msg/TFMessage`.
+pub static TF_MESSAGE: LazyLock<SchemaDef> = LazyLock::new(|| schema("tf2_msgs/msg/TFMessage"));
+/// `rcl_interfaces/msg/Log`.
+pub static LOG: LazyLock<SchemaDef> = LazyLock::new(|| schema("rcl_interfaces/msg/Log"));
+/// `hilare_msgs/msg/Telemetry`.
+pub static TELEMETRY: LazyLock<SchemaDef> = LazyLock::new(|| schema("hilare_msgs/msg/Telemetry"));
+/// `hilare_msgs/msg/Plan`.
+pub static PLAN: LazyLock<SchemaDef> = LazyLock::new(|| schema("hilare_msgs/msg/Plan"));
+
+/// QoS a topic is offered with, written as rosbag2 writes `offered_qos_profiles` (YAML).
+pub fn offered_qos_profiles(latched: bool) -> String {
+    // history 1 = keep last; reliability 1 = reliable; durability 1 = transient local, 2 = volatile.
+    let (depth, durability) = if latched { (1, 1) } else { (10, 2) };
+    let never = "\n    sec: 9223372036\n    nsec: 854775807";
+    format!(
+        "- history: 1\n  depth: {depth}\n  reliability: 1\n  durability: {durability}\n  deadline:{never}\n  lifespan:{never}\n  liveliness: 1\n  liveliness_lease_duration:{never}\n  avoid_ros_namespace_conventions: false"
+    )
+}
+
+/// The channel metadata of a topic in this format.
+pub fn channel_metadata(latched: bool) -> BTreeMap<String, String> {
+    BTreeMap::from([(
+        "offered_qos_profiles".to_string(),
+        offered_qos_profiles(latched),
+    )])
+}
+
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+struct Time {
+    sec: i32,
+    nanosec: u32,
+}
+
+impl Time {
+    fn from_ns(ns: u64) -> Self {
+        let (sec, nanosec) = split_ns(ns);
+        Self {
+            sec: sec.min(i32::MAX as u32) as i32,
+            nanosec,
+        }
+    }
+
+    fn to_ns(self) -> u64 {
+        (self.sec.max(0) as u64) * 1_000_000_000 + self.nanosec as u64
+    }
+}
+
+#[derive(Serialize)]
+struct Header<'a> {
+    stamp: Time,
+    frame_id: &'a str,
+}
+
+#[derive(Serialize, Clone, Copy)]
+struct Vector3 {
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Serialize, Clone, Copy)]
+struct Quaternion {
+    x: f64,
+    y: f64,
+    z: f64,
+    w: f64,
+}
+
+#[derive(Serialize, Clone, Copy)]
+struct Pose {
+    position: Vector3,
+    orientation: Quaternion,
+}
+
+/// `float64[36]`: a fixed array, written without a length (serde has no `[f64; 36]`).
+struct Covariance([f64; 36]);
+
+impl Serialize for Covariance {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+#[derive(Serialize)]
+struct PoseWithCovariance {
+    pose: Pose,
+    covariance: Covariance,
+}
+
+#[derive(Serialize)]
+struct Twist {
+    linear: Vector3,
+    angular: Vector3,
+}
+
+#[derive(Serialize)]
+struct TwistWithCovariance {
+    twist: Twist,
+    covariance: Covariance,
+}
+
+#[derive(Serialize)]
+struct Odometry<'a> {
+    header: Header<'a>,
+    child_frame_id: &'a str,
+    pose: PoseWithCovariance,
+    twist: TwistWithCovariance,
+}
+
+#[derive(Serialize)]
+struct PoseStamped<'a> {
+    header: Header<'a>,
+    pose: Pose,
+}
+
+#[derive(Serialize)]
+struct Path<'a> {
+    header: Header<'a>,
+    poses: Vec<PoseStamped<'a>>,
+}
+
+#[derive(Serialize)]
+struct Transform {
+    translation: Vector3,
+    rotation: Quaternion,
+}
+
+#[derive(Serialize)]
+struct TransformStamped<'a> {
+    header: Header<'a>,
+    child_frame_id: &'a str,
+    transform: Transform,
+}
+
+#[derive(Serialize)]
+struct TfMessage<'a> {
+    transforms: Vec<TransformStamped<'a>>,
+}
+
+#[derive(Serialize)]
+struct RosLog<'a> {
+    stamp: Time,
+    level: u8,
+    name: &'a str,
+    msg: &'a str,
+    file: &'a str,
+    function: &'a str,
+    line: u32,
+}
+
+#[derive(Deserialize)]
+struct RosLogOwned {
+    _stamp: Time,
+    _level: u8,
+    name: String,
+    msg: String,
+}
+
+/// Reads an `rcl_interfaces/msg/Log` message: its name and text.
+pub fn decode_log(data: &[u8]) -> Option<(String, String)> {
+    let l: RosLogOwned = from_cdr(data)?;
+    Some((l.name, l.msg))
+}
+
+/// `hilare_msgs/msg/Telemetry` on the wire.
+#[derive(Serialize, Deserialize, Debug, PartialEq)]
+struct Telemetry {
+    stamp: Time,
+    robot_time_ms: u32,
+    x_mm: f32,
+    y_mm: f32,
+    theta_rad: f32,
+    steps_left: i32,
+    steps_right: i32,
+    v_mm_s: f32,
+    omega_rad_s: f32,
+    waypoint_index: u16,
+    state: String,
+    v_r_mm_s: f32,
+    has_plan_id: bool,
+    plan_id: u32,
+}
+
+/// `hilare_msgs/msg/Plan` on the wire.
+#[derive(Serialize, Deserialize, Debug, PartialEq)]
+struct Plan {
+    stamp: Time,
+    plan_id: u32,
+    x_mm: Vec<f32>,
+    y_mm: Vec<f32>,
+}
+
+/// A message as CDR with its encapsulation header.
+fn cdr<T: Serialize>(m: &T) -> anyhow::Result<Vec<u8>> {
+    let mut buf = CDR_LE.to_vec();
+    // Alignment counts from after the encapsulation header, as the serializer counts from 0.
+    cdr_encoding::to_writer::<T, LittleEndian, _>(&mut buf, m)
+        .map_err(|e| anyhow::anyhow!("cannot encode CDR: {e}"))?;
+    Ok(buf)
+}
+
+fn from_cdr<'de, T: Deserialize<'de>>(data: &'de [u8]) -> Option<T> {
+    let body = data.strip_prefix(&CDR_LE[..])?;
+    cdr_encoding::from_bytes::<T, LittleEndian>(body)
+        .ok()
+        .map(|(t, _)| t)
+}
+
+fn state_name(s: RunState) -> String {
+    serde_json::to_value(s)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default()
+}
+
+/// Reads a `hilare_msgs/msg/Telemetry` message.
+pub fn decode_telemetry(data: &[u8]) -> Option<TelemetryRecord> {
+    let t: Telemetry = from_cdr(data)?;
+    let state: RunState = serde_json::from_value(serde_json::Value::String(t.state)).ok()?;
+    Some(TelemetryRecord {
+        timestamp: super::records::Time::from_ns(t.stamp.to_ns()),
+        robot_time_ms: t.robot_time_ms,
+        x_mm: t.x_mm,
+        y_mm: t.y_mm,
+        theta_rad: t.theta_rad,
+        steps_left: t.steps_left,
+        steps_right: t.steps_right,
+        v_mm_s: t.v_mm_s,
+        omega_rad_s: t.omega_rad_s,
+        waypoint_index: t.waypoint_index,
+        state,
+        v_r_mm_s: Some(t.v_r_mm_s),
+        plan_id: t.has_plan_id.then_some(t.plan_id),
+    })
+}
+
+/// Reads a `hilare_msgs/msg/Plan` message: its id and waypoints.
+pub fn decode_plan(data: &[u8]) -> Option<(u32, Vec<Waypoint>)> {
+    let p: Plan = from_cdr(data)?;
+    if p.x_mm.len() != p.y_mm.len() {
+        return None;
+    }
+    let w = p
+        .x_mm
+        .iter()
+        .zip(&p.y_mm)
+        .map(|(&x, &y)| Waypoint::new(x, y))
+        .collect();
+    Some((p.plan_id, w))
+}
+
+fn pose(x_mm: f32, y_mm: f32, theta_rad: f64) -> Pose {
+    let [x, y, z, w] = yaw_quaternion(theta_rad);
+    Pose {
+        position: Vector3 {
+            x: x_mm as f64 / 1000.0,
+            y: y_mm as f64 / 1000.0,
+            z: 0.0,
+        },
+        orientation: Quaternion { x, y, z, w },
+    }
+}
+
+/// ROS 2's severity for a hilare event.
+fn ros_level(level: Level) -> u8 {
+    match level {
+        Level::Info => 20,
+        Level::Warning => 30,
+        Level::Error => 40,
+    }
+}
+
+/// Encodes an item; `stamp_ns` is the time it is about (robot time mapped to the host's
+/// for telemetry), which goes in the header stamps.
+pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::Result<()> {
+    match item {
+        LogItem::Telemetry {
+            robot,
+            telemetry: t,
+            v_r_mm_s,
+            plan_id,
+            ..
+        } => {
+            let stamp = Time::from_ns(stamp_ns);
+            let child = base_frame(robot);
+            let p = pose(t.pose.x_mm, t.pose.y_mm, t.pose.theta_rad as f64);
+            let odom = Odometry {
+                header: Header {
+                    stamp,
+                    frame_id: ARENA_FRAME,
+                },
+                child_frame_id: &child,
+                pose: PoseWithCovariance {
+                    pose: p,
+                    covariance: Covariance([0.0; 36]),
+                },
+                // ROS's odometry twist is in the child frame: forward and about +z.
+                twist: TwistWithCovariance {
+                    twist: Twist {
+                        linear: Vector3 {
+                            x: t.v_mm_s as f64 / 1000.0,
+                            y: 0.0,
+                            z: 0.0,
+                        },
+                        angular: Vector3 {
+                            x: 0.0,
+                            y: 0.0,
+                            z: t.omega_rad_s as f64,
+                        },
+                    },
+                    covariance: Covariance([0.0; 36]),
+                },
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/odom"),
+                schema: &ODOMETRY,
+                latched: false,
+                data: cdr(&odom)?,
+                publish_ns: stamp_ns,
+            });
+            let tf = TfMessage {
+                transforms: vec![TransformStamped {
+                    header: Header {
+                        stamp,
+                        frame_id: ARENA_FRAME,
+                    },
+                    child_frame_id: &child,
+                    transform: Transform {
+                        translation: p.position,
+                        rotation: p.orientation,
+                    },
+                }],
+            };
+            out.push(Encoded {
+                topic: "/tf".into(),
+                schema: &TF_MESSAGE,
+                latched: false,
+                data: cdr(&tf)?,
+                publish_ns: stamp_ns,
+            });
+            let tel = Telemetry {
+                stamp,
+                robot_time_ms: t.time_ms,
+                x_mm: t.pose.x_mm,
+                y_mm: t.pose.y_mm,
+                theta_rad: t.pose.theta_rad,
+                steps_left: t.steps_left,
+                steps_right: t.steps_right,
+                v_mm_s: t.v_mm_s,
+                omega_rad_s: t.omega_rad_s,
+                waypoint_index: t.waypoint_index,
+                state: state_name(t.state),
+                v_r_mm_s: *v_r_mm_s,
+                has_plan_id: plan_id.is_some(),
+                plan_id: plan_id.unwrap_or(0),
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/telemetry"),
+                schema: &TELEMETRY,
+                latched: false,
+                data: cdr(&tel)?,
+                publish_ns: stamp_ns,
+            });
+        }
+        LogItem::Plan {
+            robot,
+            log_ns,
+            plan_id,
+            waypoints,
+        } => {
+            let stamp = Time::from_ns(*log_ns);
+            let header = || Header {
+                stamp,
+                frame_id: ARENA_FRAME,
+            };
+            let path = Path {
+                header: header(),
+                poses: waypoints
+                    .iter()
+                    .zip(waypoint_headings(waypoints))
+                    .map(|(w, h)| PoseStamped {
+                        header: header(),
+                        pose: pose(w.x_mm, w.y_mm, h),
+                    })
+                    .collect(),
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/plan"),
+                schema: &PATH,
+                latched: true,
+                data: cdr(&path)?,
+                publish_ns: *log_ns,
+            });
+            let plan = Plan {
+                stamp,
+                plan_id: *plan_id,
+                x_mm: waypoints.iter().map(|w| w.x_mm).collect(),
+                y_mm: waypoints.iter().map(|w| w.y_mm).collect(),
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/plan_mm"),
+                schema: &PLAN,
+                latched: true,
+                data: cdr(&plan)?,
+                publish_ns: *log_ns,
+            });
+        }
+        LogItem::Event {
+            robot,
+            log_ns,
+            level,
+            message,
+        } => {
+            let log = RosLog {
+                stamp: Time::from_ns(*log_ns),
+                level: ros_level(*level),
+                name: robot,
+                msg: message,
+                file: "",
+                function: "",
+                line: 0,
+            };
+            out.push(Encoded {
+                topic: "/rosout".into(),
+                schema: &LOG,
+                latched: false,
+                data: cdr(&log)?,
+                publish_ns: *log_ns,
+            });
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hilare_protocol::Pose as RobotPose;
+
+    #[test]
+    fn odometry_carries_its_dependencies_once_each_in_rosbag2s_layout() {
+        let d = full_definition("nav_msgs/msg/Odometry");
+        assert!(d.starts_with("std_msgs/Header header\n"), "{d}");
+        let deps: Vec<&str> = d
+            .lines()
+            .filter_map(|l| l.strip_prefix("MSG: "))
+            .collect();
+        assert_eq!(
+            deps,
+            [
+                "std_msgs/msg/Header",
+                "builtin_interfaces/msg/Time",
+                "geometry_msgs/msg/PoseWithCovariance",
+                "geometry_msgs/msg/Pose",
+                "geometry_msgs/msg/Point",
+                "geometry_msgs/msg/Quaternion",
+                "geometry_msgs/msg/TwistWithCovariance",
+                "geometry_msgs/msg/Twist",
+                "geometry_msgs/msg/Vector3",
+            ]
+        );
+        assert_eq!(
+            d.lines().filter(|l| *l == "=".repeat(80)).count(),
+            deps.len()
+        );
+        // Constants are not types.
+        assert!(!full_definition("rcl_interfaces/msg/Log").contains("MSG: byte"));
+    }
+
+    #[test]
+    fn telemetry_and_plans_read_back_as_written() {
+        let t = hilare_protocol::Telemetry {
+            time_ms: 77,
+            pose: RobotPose::new(1.5, 2.5, -0.25),
+            steps_left: -4,
+            steps_right: 9,
+            v_mm_s: 31.0,
+            omega_rad_s: -0.5,
+            waypoint_index: 2,
+            state: RunState::Paused,
+        };
+        let item = LogItem::Telemetry {
+            robot: "r".into(),
+            log_ns: 5_000_000_000,
+            telemetry: t,
+            v_r_mm_s: 40.0,
+            plan_id: Some(3),
+        };
+        let mut out = Vec::new();
+        encode(&item, 4_999_000_000, &mut out).expect("encodes");
+        let tel = out
+            .iter()
+            .find(|e| e.topic == "/r/telemetry")
+            .expect("telemetry");
+        assert_eq!(&tel.data[..4], &CDR_LE);
+        let back = decode_telemetry(&tel.data).expect("decodes");
+        assert_eq!(
+            back,
+            TelemetryRecord::new(&t, 4_999_000_000, 40.0, Some(3))
+        );
+        let plan = LogItem::Plan {
+            robot: "r".into(),
+            log_ns: 1,
+            plan_id: 8,
+            waypoints: std::sync::Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(100.0, 50.0)]),
+        };
+        out.clear();
+        encode(&plan, 1, &mut out).expect("encodes");
+        let p = out.iter().find(|e| e.topic == "/r/plan_mm").expect("plan");
+        assert_eq!(
+            decode_plan(&p.data),
+            Some((8, vec![Waypoint::new(0.0, 0.0), Waypoint::new(100.0, 50.0)]))
+        );
+    }
+}
