@@ -3,9 +3,9 @@
 Usage: python3 tests/mcap_check.py LOG_DIR ROBOT_ID
 
 For every Foxglove-format file in LOG_DIR (`*.mcap`, not `*-ros2.mcap`), with the Python `mcap`
-package, `mcap-protobuf-support` and Foxglove's own published schemas (`foxglove-schemas-protobuf`):
+package, `mcap-protobuf-support`, `jsonschema` and Foxglove's own published schemas (`foxglove-schemas-protobuf`):
 - a summary, ROBOT_ID's topics with their schemas, odometry at about the telemetry rate;
-- every protobuf message decodes, every JSON message parses;
+- every protobuf message decodes, every JSON message is valid against its JSON Schema;
 - each Foxglove schema in the file is the official one: the message it names has the fields
   (names, numbers, types, labels) of Foxglove's published `.proto`, and so do the types it uses.
 """
@@ -14,7 +14,9 @@ import json
 import os
 import sys
 
+import jsonschema
 from google.protobuf import descriptor_pb2
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -25,6 +27,22 @@ EXPECTED = {
     "events": "foxglove.Log",
     "telemetry": "hilare.Telemetry",
 }
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """JSON messages, each validated against its channel's JSON Schema."""
+
+    def decoder_for(self, message_encoding, schema):
+        if message_encoding != "json" or schema is None or schema.encoding != "jsonschema":
+            return None
+        validator = jsonschema.Draft202012Validator(json.loads(schema.data))
+
+        def decode(data):
+            body = json.loads(data)
+            validator.validate(body)
+            return body
+
+        return decode
 
 
 def fields(msg):
@@ -72,7 +90,7 @@ def main() -> int:
     assert files, f"no MCAP file in {log_dir}"
     for name in files:
         with open(os.path.join(log_dir, name), "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
             summary = reader.get_summary()
             assert summary is not None, f"{name} has no summary"
             topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
@@ -88,8 +106,6 @@ def main() -> int:
                     official.append(s.name)
             odom = []
             for schema, channel, message, decoded in reader.iter_decoded_messages():
-                if channel.message_encoding == "json":
-                    json.loads(message.data)
                 if channel.topic == f"/{robot}/odom":
                     assert decoded.frame_id == "arena"
                     odom.append(message.log_time)

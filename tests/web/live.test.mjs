@@ -7,8 +7,10 @@ import { mkdtempSync, existsSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { join, dirname } from "node:path";
 import { fileURLToPath } from "node:url";
-import { FoxgloveClient } from "@foxglove/ws-protocol";
+import wsProtocol from "@foxglove/ws-protocol";
 import WebSocket from "ws";
+
+const { FoxgloveClient } = wsProtocol;
 
 const root = join(dirname(fileURLToPath(import.meta.url)), "..", "..");
 const bin = process.env.HILARE_BIN || [join(root, "target", "release", "hilare"), join(root, "target", "debug", "hilare")].find(existsSync);
@@ -84,7 +86,7 @@ test("a client gets the plan whether it subscribed before the upload or after it
   assert.equal(early.got.channels.get("/tf").schemaName, "foxglove.FrameTransform");
 
   const rectangle = [[200, 200], [600, 200], [600, 500], [200, 500]].map(([x_mm, y_mm]) => ({ x_mm, y_mm }));
-  const put = await fetch(`${base}/api/v1/robots/sim-1/plan`, { method: "PUT", headers: { "content-type": "application/json" }, body: JSON.stringify(rectangle) });
+  const put = await fetch(`${base}/api/v1/robots/sim-1/plan`, { method: "PUT", headers: { "content-type": "application/json" }, body: JSON.stringify({ waypoints: rectangle }) });
   assert.equal(put.status, 202);
   const { plan_id } = await put.json();
   await until("the plan committed", async () => (await getJson("/api/v1/robots/sim-1/plan")).state === "ready");

@@ -28,8 +28,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 
 use super::config::WebSecurity;
-use super::log::{self, Encoded, SchemaDef};
 use super::guard::{split_authority, Guard};
+use super::log::{self, Encoded, SchemaDef};
 
 /// Largest upgrade request read before deciding.
 const MAX_HEAD: usize = 16 * 1024;
@@ -44,7 +44,11 @@ struct Latched(Mutex<HashMap<ChannelId, (Arc<RawChannel>, Vec<u8>, u64)>>);
 
 impl ServerListener for Latched {
     fn on_subscribe(&self, client: Client, channel: ChannelView) {
-        let latest = self.0.lock().ok().and_then(|l| l.get(&channel.id()).cloned());
+        let latest = self
+            .0
+            .lock()
+            .ok()
+            .and_then(|l| l.get(&channel.id()).cloned());
         if let Some((raw, data, log_ns)) = latest {
             // The client is subscribed by now: this goes to it alone.
             raw.log_with_meta_to_sink(
@@ -337,11 +341,7 @@ const LEGACY_SUBPROTOCOL: &str = "foxglove.websocket.v1";
 
 /// Whether a client offers the old subprotocol name and none the crate's server knows.
 fn offers_only_legacy(offered: Option<&str>) -> bool {
-    let names: Vec<&str> = offered
-        .unwrap_or("")
-        .split(',')
-        .map(str::trim)
-        .collect();
+    let names: Vec<&str> = offered.unwrap_or("").split(',').map(str::trim).collect();
     names.contains(&LEGACY_SUBPROTOCOL) && !names.iter().any(|n| n.starts_with("foxglove.sdk."))
 }
 
@@ -378,10 +378,13 @@ mod tests {
     #[test]
     fn only_a_client_that_knows_the_old_name_alone_is_renamed() {
         assert!(offers_only_legacy(Some("foxglove.websocket.v1")));
-        assert!(!offers_only_legacy(Some("foxglove.websocket.v1, foxglove.sdk.v1")));
+        assert!(!offers_only_legacy(Some(
+            "foxglove.websocket.v1, foxglove.sdk.v1"
+        )));
         assert!(!offers_only_legacy(Some("foxglove.sdk.v1")));
         assert!(!offers_only_legacy(None));
-        let head = b"GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: foxglove.websocket.v1\r\n\r\n";
+        let head =
+            b"GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: foxglove.websocket.v1\r\n\r\n";
         let renamed = rename_protocol(head, LEGACY_SUBPROTOCOL, SUBPROTOCOL);
         assert_eq!(
             String::from_utf8(renamed).expect("utf8"),

@@ -123,9 +123,16 @@ mod tests {
         c.stamp(500_000, BOOT_NS + 10_000_000);
         // Rebooted: robot time 100 ms, received later.
         let s = c.stamp(100, BOOT_NS + 20_000_000);
-        assert_eq!(s, BOOT_NS + 20_000_000, "the first sample of a new boot is its own estimate");
+        assert_eq!(
+            s,
+            BOOT_NS + 20_000_000,
+            "the first sample of a new boot is its own estimate"
+        );
         // The old offset would have put this far in the past.
-        assert_eq!(c.offset_ns(), Some((BOOT_NS + 20_000_000 - 100_000_000) as i128));
+        assert_eq!(
+            c.offset_ns(),
+            Some((BOOT_NS + 20_000_000 - 100_000_000) as i128)
+        );
     }
 
     #[test]

@@ -20,7 +20,9 @@ use foxglove::schemas::{
 use foxglove::Encode;
 
 use super::records::{PlanRecord, TelemetryRecord, PLAN_JSON, TELEMETRY_JSON};
-use super::{base_frame, split_ns, waypoint_headings, yaw_quaternion, Encoded, SchemaDef, ARENA_FRAME};
+use super::{
+    base_frame, split_ns, waypoint_headings, yaw_quaternion, Encoded, SchemaDef, ARENA_FRAME,
+};
 use crate::serve::mcap_log::{Level, LogItem};
 
 fn official<T: Encode>() -> SchemaDef {

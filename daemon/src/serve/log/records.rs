@@ -33,6 +33,7 @@ impl Time {
 pub struct TelemetryRecord {
     /// The robot's clock mapped onto the host's (the MCAP log time is the receive time).
     #[serde(default)]
+    #[schema(inline)]
     pub timestamp: Time,
     /// The robot's own clock, ms since it booted.
     pub robot_time_ms: u32,
@@ -102,10 +103,12 @@ pub struct PointMm {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct PlanRecord {
     /// Receive time of the plan.
+    #[schema(inline)]
     pub timestamp: Time,
     /// The plan's id, as telemetry's `plan_id` names it.
     pub plan_id: u32,
     /// Its waypoints.
+    #[schema(inline)]
     pub waypoints: Vec<PointMm>,
 }
 
@@ -138,7 +141,10 @@ impl PlanRecord {
 fn json_schema<T: PartialSchema>(title: &str, description: &str) -> Vec<u8> {
     let mut v = serde_json::to_value(T::schema()).unwrap_or_default();
     if let Some(o) = v.as_object_mut() {
-        o.insert("$schema".into(), "https://json-schema.org/draft/2020-12/schema".into());
+        o.insert(
+            "$schema".into(),
+            "https://json-schema.org/draft/2020-12/schema".into(),
+        );
         o.insert("title".into(), title.into());
         o.insert("description".into(), description.into());
     }
@@ -146,7 +152,8 @@ fn json_schema<T: PartialSchema>(title: &str, description: &str) -> Vec<u8> {
 }
 
 /// Schema of `/ROBOT/telemetry` in the Foxglove format.
-pub static TELEMETRY_JSON: LazyLock<SchemaDef> = LazyLock::new(|| SchemaDef {
+pub static TELEMETRY_JSON: LazyLock<SchemaDef> = LazyLock::new(|| {
+    SchemaDef {
     name: Cow::Borrowed("hilare.Telemetry"),
     encoding: "jsonschema",
     data: Cow::Owned(json_schema::<TelemetryRecord>(
@@ -154,6 +161,7 @@ pub static TELEMETRY_JSON: LazyLock<SchemaDef> = LazyLock::new(|| SchemaDef {
         "Full telemetry of a hilare robot; timestamp is the robot clock mapped to the host's, the log time the receive time",
     )),
     message_encoding: "json",
+}
 });
 
 /// Schema of `/ROBOT/plan_mm` in the Foxglove format.
@@ -298,6 +306,11 @@ mod tests {
             assert!(fields.contains_key(k), "{k} is in the schema");
         }
         assert_eq!(schema["title"], "hilare.Telemetry");
+        // Self-contained: a reference would point into an OpenAPI document the file lacks.
+        for s in [&TELEMETRY_JSON, &PLAN_JSON] {
+            let text = String::from_utf8_lossy(&s.data);
+            assert!(!text.contains("$ref"), "{text}");
+        }
     }
 
     #[test]
@@ -306,6 +319,9 @@ mod tests {
         let Some(Record::Telemetry(r)) = decode("hilare.Telemetry", "json", old) else {
             panic!("decodes");
         };
-        assert_eq!((r.v_r_mm_s, r.plan_id, r.state), (None, None, RunState::Ready));
+        assert_eq!(
+            (r.v_r_mm_s, r.plan_id, r.state),
+            (None, None, RunState::Ready)
+        );
     }
 }

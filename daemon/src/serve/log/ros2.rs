@@ -24,7 +24,9 @@ use serde::ser::SerializeTuple;
 use serde::{Deserialize, Serialize, Serializer};
 
 use super::records::TelemetryRecord;
-use super::{base_frame, split_ns, waypoint_headings, yaw_quaternion, Encoded, SchemaDef, ARENA_FRAME};
+use super::{
+    base_frame, split_ns, waypoint_headings, yaw_quaternion, Encoded, SchemaDef, ARENA_FRAME,
+};
 use crate::serve::mcap_log::{Level, LogItem};
 
 /// The CDR encapsulation header: CDR, little-endian, no options.
@@ -555,10 +557,7 @@ mod tests {
     fn odometry_carries_its_dependencies_once_each_in_rosbag2s_layout() {
         let d = full_definition("nav_msgs/msg/Odometry");
         assert!(d.starts_with("std_msgs/Header header\n"), "{d}");
-        let deps: Vec<&str> = d
-            .lines()
-            .filter_map(|l| l.strip_prefix("MSG: "))
-            .collect();
+        let deps: Vec<&str> = d.lines().filter_map(|l| l.strip_prefix("MSG: ")).collect();
         assert_eq!(
             deps,
             [
@@ -608,15 +607,15 @@ mod tests {
             .expect("telemetry");
         assert_eq!(&tel.data[..4], &CDR_LE);
         let back = decode_telemetry(&tel.data).expect("decodes");
-        assert_eq!(
-            back,
-            TelemetryRecord::new(&t, 4_999_000_000, 40.0, Some(3))
-        );
+        assert_eq!(back, TelemetryRecord::new(&t, 4_999_000_000, 40.0, Some(3)));
         let plan = LogItem::Plan {
             robot: "r".into(),
             log_ns: 1,
             plan_id: 8,
-            waypoints: std::sync::Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(100.0, 50.0)]),
+            waypoints: std::sync::Arc::new(vec![
+                Waypoint::new(0.0, 0.0),
+                Waypoint::new(100.0, 50.0),
+            ]),
         };
         out.clear();
         encode(&plan, 1, &mut out).expect("encodes");
