@@ -38,9 +38,12 @@ const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
 /// Most live-view clients at once.
 const MAX_CLIENTS: usize = 64;
 
+/// A latched channel's latest message: the channel, the bytes, their receive time.
+type Latest = (Arc<RawChannel>, Vec<u8>, u64);
+
 /// The latest message of each latched channel, for clients that subscribe later.
 #[derive(Default)]
-struct Latched(Mutex<HashMap<ChannelId, (Arc<RawChannel>, Vec<u8>, u64)>>);
+struct Latched(Mutex<HashMap<ChannelId, Latest>>);
 
 impl ServerListener for Latched {
     fn on_subscribe(&self, client: Client, channel: ChannelView) {
@@ -246,23 +249,12 @@ async fn front_connection(
     guard: &Guard,
 ) -> std::io::Result<()> {
     let mut head = Vec::with_capacity(1024);
-    let read = async {
-        let mut buf = [0u8; 2048];
-        while !head.windows(4).any(|w| w == b"\r\n\r\n") {
-            if head.len() > MAX_HEAD {
-                return Err(std::io::Error::other("upgrade request too large"));
-            }
-            let n = client.read(&mut buf).await?;
-            if n == 0 {
-                return Err(std::io::Error::other("closed before its upgrade request"));
-            }
-            head.extend_from_slice(&buf[..n]);
-        }
-        Ok(())
-    };
-    tokio::time::timeout(HEAD_TIMEOUT, read)
-        .await
-        .map_err(|_| std::io::Error::other("no upgrade request in time"))??;
+    tokio::time::timeout(
+        HEAD_TIMEOUT,
+        read_head(&mut client, &mut head, "upgrade request"),
+    )
+    .await
+    .map_err(|_| std::io::Error::other("no upgrade request in time"))??;
     let text = String::from_utf8_lossy(&head);
     let host = header(&text, "host");
     let origin = header(&text, "origin");
@@ -305,20 +297,7 @@ async fn front_connection(
             .await?;
         // The answer's head names the protocol too: the client hears the name it offered.
         let mut answer = Vec::with_capacity(512);
-        let mut buf = [0u8; 1024];
-        let end = loop {
-            if let Some(i) = answer.windows(4).position(|w| w == b"\r\n\r\n") {
-                break i + 4;
-            }
-            if answer.len() > MAX_HEAD {
-                return Err(std::io::Error::other("upgrade answer too large"));
-            }
-            let n = server.read(&mut buf).await?;
-            if n == 0 {
-                return Err(std::io::Error::other("closed before its upgrade answer"));
-            }
-            answer.extend_from_slice(&buf[..n]);
-        };
+        let end = read_head(&mut server, &mut answer, "upgrade answer").await?;
         client
             .write_all(&rename_protocol(
                 &answer[..end],
@@ -332,6 +311,28 @@ async fn front_connection(
     }
     tokio::io::copy_bidirectional(&mut client, &mut server).await?;
     Ok(())
+}
+
+/// Reads an HTTP head (and maybe bytes after it) into `into`; returns where the head ends.
+async fn read_head(
+    stream: &mut TcpStream,
+    into: &mut Vec<u8>,
+    what: &str,
+) -> std::io::Result<usize> {
+    let mut buf = [0u8; 2048];
+    loop {
+        if let Some(i) = into.windows(4).position(|w| w == b"\r\n\r\n") {
+            return Ok(i + 4);
+        }
+        if into.len() > MAX_HEAD {
+            return Err(std::io::Error::other(format!("{what} too large")));
+        }
+        let n = stream.read(&mut buf).await?;
+        if n == 0 {
+            return Err(std::io::Error::other(format!("closed before its {what}")));
+        }
+        into.extend_from_slice(&buf[..n]);
+    }
 }
 
 /// The subprotocol the crate's server speaks.

@@ -925,8 +925,13 @@ mod tests {
 
     /// A log as a daemon killed outright leaves it: complete chunks, then half of one.
     fn killed_log(dir: &Path) -> PathBuf {
+        killed_log_of(dir, LogFormat::Foxglove)
+    }
+
+    fn killed_log_of(dir: &Path, format: LogFormat) -> PathBuf {
         let log =
-            McapLogger::start(dir, u64::MAX, Duration::from_secs(3600), None).expect("starts");
+            McapLogger::start_formats(dir, &[format], u64::MAX, Duration::from_secs(3600), None)
+                .expect("starts");
         let live = dir.join(log.current_file());
         let t0 = Instant::now();
         // Past the first 1 s flush, so at least one chunk is on disk.
@@ -949,6 +954,31 @@ mod tests {
         std::fs::write(&killed, bytes).expect("write");
         log.finish().expect("finishes");
         killed
+    }
+
+    #[test]
+    fn a_recovered_ros2_log_is_still_a_ros2_log() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let killed = killed_log_of(dir.path(), LogFormat::Ros2);
+        let r = recover(&killed).expect("recovers");
+        assert!(r.messages > 0, "{r:?}");
+        let bytes = std::fs::read(&killed).expect("read");
+        let header = mcap::read::LinearReader::new(&bytes)
+            .expect("mcap")
+            .next()
+            .expect("a record")
+            .expect("readable");
+        match header {
+            mcap::records::Record::Header(h) => assert_eq!(h.profile, "ros2"),
+            other => panic!("starts with {other:?}"),
+        }
+        let summary = mcap::Summary::read(&bytes)
+            .expect("valid")
+            .expect("summary");
+        assert!(summary
+            .channels
+            .values()
+            .all(|c| c.metadata.contains_key("offered_qos_profiles")));
     }
 
     #[test]

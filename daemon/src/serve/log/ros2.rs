@@ -329,6 +329,27 @@ fn state_name(s: RunState) -> String {
         .unwrap_or_default()
 }
 
+impl From<&TelemetryRecord> for Telemetry {
+    fn from(r: &TelemetryRecord) -> Self {
+        Self {
+            stamp: Time::from_ns(r.timestamp.sec as u64 * 1_000_000_000 + r.timestamp.nsec as u64),
+            robot_time_ms: r.robot_time_ms,
+            x_mm: r.x_mm,
+            y_mm: r.y_mm,
+            theta_rad: r.theta_rad,
+            steps_left: r.steps_left,
+            steps_right: r.steps_right,
+            v_mm_s: r.v_mm_s,
+            omega_rad_s: r.omega_rad_s,
+            waypoint_index: r.waypoint_index,
+            state: state_name(r.state),
+            v_r_mm_s: r.v_r_mm_s.unwrap_or(f32::NAN),
+            has_plan_id: r.plan_id.is_some(),
+            plan_id: r.plan_id.unwrap_or(0),
+        }
+    }
+}
+
 /// Reads a `hilare_msgs/msg/Telemetry` message.
 pub fn decode_telemetry(data: &[u8]) -> Option<TelemetryRecord> {
     let t: Telemetry = from_cdr(data)?;
@@ -345,7 +366,7 @@ pub fn decode_telemetry(data: &[u8]) -> Option<TelemetryRecord> {
         omega_rad_s: t.omega_rad_s,
         waypoint_index: t.waypoint_index,
         state,
-        v_r_mm_s: Some(t.v_r_mm_s),
+        v_r_mm_s: Some(t.v_r_mm_s).filter(|v| !v.is_nan()),
         plan_id: t.has_plan_id.then_some(t.plan_id),
     })
 }
@@ -454,22 +475,7 @@ pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::
                 data: cdr(&tf)?,
                 publish_ns: stamp_ns,
             });
-            let tel = Telemetry {
-                stamp,
-                robot_time_ms: t.time_ms,
-                x_mm: t.pose.x_mm,
-                y_mm: t.pose.y_mm,
-                theta_rad: t.pose.theta_rad,
-                steps_left: t.steps_left,
-                steps_right: t.steps_right,
-                v_mm_s: t.v_mm_s,
-                omega_rad_s: t.omega_rad_s,
-                waypoint_index: t.waypoint_index,
-                state: state_name(t.state),
-                v_r_mm_s: *v_r_mm_s,
-                has_plan_id: plan_id.is_some(),
-                plan_id: plan_id.unwrap_or(0),
-            };
+            let tel = Telemetry::from(&TelemetryRecord::new(t, stamp_ns, *v_r_mm_s, *plan_id));
             out.push(Encoded {
                 topic: format!("/{robot}/telemetry"),
                 schema: &TELEMETRY,
