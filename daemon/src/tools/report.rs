@@ -1,17 +1,19 @@
 //! `hilare report`: the paper's metrics and figures (10–12) for every run in an MCAP log.
 //!
+//! Reads both log formats (Foxglove's and ROS 2's, see [`crate::serve::log`]).
 //! Runs are found in `/ROBOT/telemetry` (from the first `running` sample to
 //! the first sample that is neither running nor paused); the plan is the one
-//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan` messages
+//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan_mm` messages
 //! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
 //! message before the run starts. What a run is and its metrics are
 //! [`crate::run`]'s, the definition the daemon's live run records use.
 
 use std::collections::BTreeSet;
 
-use hilare_protocol::{Pose, RunState, Telemetry, Waypoint};
-use serde::{Deserialize, Serialize};
-use serde_json::Value;
+use hilare_protocol::{Pose, Telemetry, Waypoint};
+use serde::Serialize;
+
+use crate::serve::log::records::{self, Record};
 
 use crate::run::{Run, RunTracker};
 use crate::tools::svg::{Plot, Series};
@@ -151,19 +153,24 @@ where
     I: Iterator<Item = mcap::McapResult<M>>,
     M: std::borrow::Borrow<mcap::Message<'a>>,
 {
-    let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
+    let (tel_topic, plan_topics) = (
+        format!("/{robot}/telemetry"),
+        [format!("/{robot}/plan_mm"), format!("/{robot}/plan")],
+    );
     // Every plan by id first: a run's first sample may come before its plan's message.
-    let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
+    let mut by_id: std::collections::HashMap<u32, Vec<Waypoint>> = Default::default();
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
-        if m.channel.topic != plan_topic {
+        if !plan_topics.contains(&m.channel.topic) {
             continue;
         }
-        if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
-            if let Some(id) = v["plan_id"].as_u64() {
-                by_id.insert(id, plan_waypoints(&v));
-            }
+        if let Some(Record::Plan {
+            plan_id: Some(id),
+            waypoints,
+        }) = decode_message(m)
+        {
+            by_id.insert(id, waypoints);
         }
     }
     let mut plan: Vec<Waypoint> = Vec::new();
@@ -180,40 +187,31 @@ where
                 break;
             }
         }
-        if topic != plan_topic && topic != tel_topic {
+        if topic != tel_topic && !plan_topics.iter().any(|t| t == topic) {
             continue;
         }
-        let Ok(v) = serde_json::from_slice::<Value>(&m.data) else {
-            continue;
-        };
-        if topic == plan_topic {
-            plan = plan_waypoints(&v);
-            continue;
-        }
-        // A sample whose state this daemon does not know tells nothing of a run.
-        let Ok(state) = RunState::deserialize(&v["state"]) else {
-            continue;
+        let rec = match decode_message(m) {
+            Some(Record::Plan { waypoints, .. }) => {
+                plan = waypoints;
+                continue;
+            }
+            Some(Record::Telemetry(t)) if topic == tel_topic => t,
+            _ => continue,
         };
         let sample = Telemetry {
-            time_ms: v["robot_time_ms"].as_u64().unwrap_or(0) as u32,
-            pose: Pose::new(
-                v["x_mm"].as_f64().unwrap_or(0.0) as f32,
-                v["y_mm"].as_f64().unwrap_or(0.0) as f32,
-                v["theta_rad"].as_f64().unwrap_or(0.0) as f32,
-            ),
-            v_mm_s: v["v_mm_s"].as_f64().unwrap_or(0.0) as f32,
-            waypoint_index: v["waypoint_index"].as_u64().unwrap_or(0) as u16,
-            state,
+            time_ms: rec.robot_time_ms,
+            pose: Pose::new(rec.x_mm, rec.y_mm, rec.theta_rad),
+            v_mm_s: rec.v_mm_s,
+            omega_rad_s: rec.omega_rad_s,
+            waypoint_index: rec.waypoint_index,
+            state: rec.state,
             ..Telemetry::default()
         };
         let v_r = v_r_mm_s
-            .or_else(|| v["v_r_mm_s"].as_f64())
+            .or(rec.v_r_mm_s.map(f64::from))
             .unwrap_or(PAPER_V_R_MM_S);
         // The run's own plan when the log says which (logs from before it: the last plan message).
-        let run_plan = v["plan_id"]
-            .as_u64()
-            .and_then(|id| by_id.get(&id))
-            .unwrap_or(&plan);
+        let run_plan = rec.plan_id.and_then(|id| by_id.get(&id)).unwrap_or(&plan);
         let step = tracker.sample(&sample, Some(run_plan), v_r as f32);
         if step.started {
             count += 1;
@@ -250,19 +248,10 @@ where
     Ok(out)
 }
 
-fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
-    v["poses"]
-        .as_array()
-        .map(|ps| {
-            ps.iter()
-                .filter_map(|p| {
-                    let x = p["position"]["x"].as_f64()? * 1000.0;
-                    let y = p["position"]["y"].as_f64()? * 1000.0;
-                    Some(Waypoint::new(x as f32, y as f32))
-                })
-                .collect()
-        })
-        .unwrap_or_default()
+/// One of hilare's records, whichever format the file is in.
+fn decode_message(m: &mcap::Message<'_>) -> Option<Record> {
+    let schema = m.channel.schema.as_ref()?;
+    records::decode(&schema.name, &m.channel.message_encoding, &m.data)
 }
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).
@@ -335,16 +324,39 @@ mod tests {
     use std::sync::Arc;
     use std::time::Duration;
 
-    use hilare_protocol::{RunState, Telemetry};
+    use hilare_protocol::{Pose, RunState, Telemetry};
 
     use super::*;
+    use crate::serve::log::LogFormat;
     use crate::serve::mcap_log::{LogItem, McapLogger};
 
+    /// The files of a log written in both formats: Foxglove's, then ROS 2's.
+    fn both_files(dir: &std::path::Path, log: McapLogger) -> [Vec<u8>; 2] {
+        let fox = dir.join(log.current_file());
+        log.finish().expect("finishes");
+        let name = fox.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let ros = dir.join(name.replace(".mcap", "-ros2.mcap"));
+        [
+            std::fs::read(fox).expect("foxglove file"),
+            std::fs::read(ros).expect("ros2 file"),
+        ]
+    }
+
+    fn both_formats(dir: &std::path::Path) -> McapLogger {
+        McapLogger::start_formats(
+            dir,
+            &[LogFormat::Foxglove, LogFormat::Ros2],
+            u64::MAX / 2,
+            Duration::from_secs(3600),
+            None,
+        )
+        .expect("starts")
+    }
+
     /// A log of one run at a steady 30 mm/s along x, with `v_r_mm_s` recorded.
-    fn log_of_a_run(v_r_mm_s: f32) -> Vec<u8> {
+    fn log_of_a_run(v_r_mm_s: f32) -> [Vec<u8>; 2] {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         log.log(LogItem::Plan {
             robot: "r".into(),
             log_ns: 1,
@@ -372,16 +384,25 @@ mod tests {
                 plan_id: Some(1),
             });
         }
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        std::fs::read(file).expect("log file")
+        both_files(dir.path(), log)
+    }
+
+    #[test]
+    fn both_formats_of_a_run_give_the_same_report() {
+        let [fox, ros] = log_of_a_run(35.0);
+        let a = runs(&fox, "r", None).expect("foxglove report");
+        let b = runs(&ros, "r", None).expect("ros2 report");
+        assert_eq!(a.len(), 1);
+        assert_eq!(a, b);
+        assert_eq!(a[0].waypoints, 2);
+        assert!((a[0].avg_linear_velocity_error_mm_s - 5.0).abs() < 1e-6);
+        assert_eq!(robots(&ros).expect("robots"), ["r"]);
     }
 
     #[test]
     fn a_run_is_matched_to_its_own_plan_even_when_its_message_comes_late() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         let plan = |log_ns, plan_id, n: usize| LogItem::Plan {
             robot: "r".into(),
             log_ns,
@@ -410,15 +431,14 @@ mod tests {
         log.log(plan(1_000 + 40_000_000, 22, 5));
         log.log(sample(2, RunState::Running));
         log.log(sample(3, RunState::Completed));
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        let bytes = std::fs::read(file).expect("log file");
-        let found = runs(&bytes, "r", None).expect("report");
-        assert_eq!(found.len(), 1);
-        assert_eq!(
-            found[0].waypoints, 5,
-            "plan 22's five waypoints, not plan 11's two"
-        );
+        for bytes in both_files(dir.path(), log) {
+            let found = runs(&bytes, "r", None).expect("report");
+            assert_eq!(found.len(), 1);
+            assert_eq!(
+                found[0].waypoints, 5,
+                "plan 22's five waypoints, not plan 11's two"
+            );
+        }
     }
 
     #[test]
@@ -472,7 +492,7 @@ mod tests {
 
     #[test]
     fn velocity_error_is_measured_against_the_recorded_reference() {
-        let bytes = log_of_a_run(30.0);
+        let [bytes, _] = log_of_a_run(30.0);
         let recorded = runs(&bytes, "r", None).expect("report");
         assert_eq!(recorded.len(), 1);
         assert!(
