@@ -236,6 +236,43 @@ async fn get_plan(
     })
 }
 
+/// The waypoints of a robot's plan.
+#[derive(Serialize, ToSchema)]
+pub struct PlanWaypoints {
+    /// Id of the plan (the CRC-32 of its waypoints), as in `GET …/plan`.
+    pub plan_id: u32,
+    /// Its waypoints, in order.
+    pub waypoints: Vec<WaypointJson>,
+}
+
+fn waypoints_json(wps: &[hilare_protocol::Waypoint]) -> Vec<WaypointJson> {
+    wps.iter()
+        .map(|w| WaypointJson {
+            x_mm: w.x_mm as f64,
+            y_mm: w.y_mm as f64,
+        })
+        .collect()
+}
+
+/// The waypoints of the robot's plan, whoever uploaded it (while an upload is under way, the plan being sent).
+#[utoipa::path(get, path = "/api/v1/robots/{id}/plan/waypoints", params(("id" = String, Path, description = "Robot id")),
+    responses((status = 200, body = PlanWaypoints), (status = 404, body = Problem)))]
+async fn get_plan_waypoints(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Json<PlanWaypoints>, ApiError> {
+    let (plan_id, wps) = robot(&s, &id)?.plan_waypoints().ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no plan has been uploaded to robot {id} by this daemon"),
+        )
+    })?;
+    Ok(Json(PlanWaypoints {
+        plan_id,
+        waypoints: waypoints_json(&wps),
+    }))
+}
+
 /// Answer to a command.
 #[derive(Serialize, ToSchema)]
 pub struct Done {
@@ -469,6 +506,45 @@ async fn run_figure(
     Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
 }
 
+/// Where a run went, read back from its MCAP log.
+#[derive(Serialize, ToSchema)]
+pub struct RunTrail {
+    /// The plan run.
+    pub planned: Vec<WaypointJson>,
+    /// The driven path (odometry), one point per logged sample, up to what is on disk (about 1 s behind a run still going).
+    pub driven: Vec<WaypointJson>,
+}
+
+/// A run's planned waypoints and driven path, as JSON (what `path.svg` draws).
+#[utoipa::path(get, path = "/api/v1/robots/{id}/runs/{run_id}/trail",
+    params(("id" = String, Path, description = "Robot id"), ("run_id" = u32, Path, description = "Run id")),
+    responses((status = 200, body = RunTrail), (status = 404, body = Problem)))]
+async fn run_trail(
+    State(s): State<Arc<AppState>>,
+    Path((id, run_id)): Path<(String, String)>,
+) -> Result<Json<RunTrail>, ApiError> {
+    let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
+    let path = s.log_dir.join(&run.log_file);
+    let found = tokio::task::spawn_blocking(move || -> Result<RunTrail, String> {
+        let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
+            .map_err(|e| format!("{e:#}"))?
+            .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
+        let xy = |p: &[(f64, f64)]| {
+            p.iter()
+                .map(|&(x_mm, y_mm)| WaypointJson { x_mm, y_mm })
+                .collect()
+        };
+        Ok(RunTrail {
+            planned: xy(&found.planned_mm()),
+            driven: xy(found.driven_mm()),
+        })
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))?;
+    Ok(Json(found))
+}
+
 /// An MCAP file.
 #[derive(Serialize, ToSchema)]
 pub struct LogFile {
@@ -561,7 +637,10 @@ async fn get_log(
         list_logs,
         get_log,
         plan_path,
-        run_figure
+        run_figure,
+        run_trail,
+        get_plan_waypoints,
+        super::reference::get_reference
     ),
     components(schemas(
         Problem,
@@ -580,7 +659,11 @@ async fn get_log(
         ParamsJson,
         PlanPathRequest,
         crate::tools::prm::PlannedPath,
-        crate::tools::prm::Arena
+        crate::tools::prm::Arena,
+        PlanWaypoints,
+        RunTrail,
+        super::reference::Reference,
+        super::reference::PaperRow
     )),
     modifiers(&ProblemResponses)
 )]
@@ -725,6 +808,12 @@ pub fn router(state: Arc<AppState>) -> Router {
             "/api/v1/robots/{id}/runs/{run_id}/{figure}",
             get(run_figure),
         )
+        .route("/api/v1/robots/{id}/runs/{run_id}/trail", get(run_trail))
+        .route(
+            "/api/v1/robots/{id}/plan/waypoints",
+            get(get_plan_waypoints),
+        )
+        .route("/api/v1/reference", get(super::reference::get_reference))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .merge(super::web::router())

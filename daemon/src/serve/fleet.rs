@@ -996,6 +996,14 @@ impl Robot {
         plan_view(&self.lock())
     }
 
+    /// The plan's id and waypoints, if any (the waypoints the robot tracks, or is being sent).
+    pub fn plan_waypoints(&self) -> Option<(u32, Arc<Vec<Waypoint>>)> {
+        let s = self.lock();
+        s.plan
+            .as_ref()
+            .map(|p| (p.view.plan_id, p.waypoints.clone()))
+    }
+
     /// Runs, oldest first, the active one last.
     pub fn runs(&self) -> Vec<RunView> {
         let s = self.lock();

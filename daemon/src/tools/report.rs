@@ -50,6 +50,21 @@ pub struct ReportRun {
     velocity_error: Vec<(f64, f64)>,
 }
 
+impl ReportRun {
+    /// The plan run, as (x, y) in mm.
+    pub fn planned_mm(&self) -> Vec<(f64, f64)> {
+        self.plan
+            .iter()
+            .map(|w| (w.x_mm as f64, w.y_mm as f64))
+            .collect()
+    }
+
+    /// The driven path (odometry), as (x, y) in mm.
+    pub fn driven_mm(&self) -> &[(f64, f64)] {
+        &self.path
+    }
+}
+
 struct Open {
     run: ReportRun,
     start: Waypoint,
@@ -273,11 +288,7 @@ fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).
 pub fn path_svg(r: &ReportRun) -> String {
-    let plan: Vec<(f64, f64)> = r
-        .plan
-        .iter()
-        .map(|w| (w.x_mm as f64, w.y_mm as f64))
-        .collect();
+    let plan = r.planned_mm();
     let title = format!(
         "{} run {}: average cross-track error {:.2} mm",
         r.robot, r.run, r.avg_cross_track_error_mm

@@ -1,0 +1,114 @@
+//! Domain constants clients draw and compare with, served so the web UI keeps no copies:
+//! the robot's radius and the paper's Table 3 with the trajectories it was measured on.
+
+use axum::Json;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::tools::plan_file::{PlanFile, WaypointJson};
+
+/// A plan matches one of the paper's trajectories when every waypoint is this close to its counterpart.
+pub const MATCH_TOLERANCE_MM: f64 = 5.0;
+
+/// One row of the paper's Table 3 (experiments on a real e-puck, camera-measured).
+#[derive(Serialize, ToSchema)]
+pub struct PaperRow {
+    /// The paper's name for the trajectory.
+    pub trajectory: &'static str,
+    /// Waypoints the paper gives for it.
+    pub paper_waypoints: u32,
+    /// The paper's average cross-track error.
+    pub avg_cross_track_error_mm: f64,
+    /// The paper's average linear velocity error.
+    pub avg_linear_velocity_error_mm_s: f64,
+    /// The trajectory as hilare runs it (`docs/trajectories/`); a plan is compared with
+    /// this row only when it is these waypoints, each within `match_tolerance_mm`.
+    pub waypoints: Vec<WaypointJson>,
+    /// Where hilare's waypoints come from, when they are not the paper's own numbers.
+    pub note: Option<&'static str>,
+}
+
+/// `GET /api/v1/reference` answer.
+#[derive(Serialize, ToSchema)]
+pub struct Reference {
+    /// Radius of the robot (an e-puck), the planner's default inflation of obstacles.
+    pub robot_radius_mm: f64,
+    /// How close each waypoint of a plan must be to a trajectory's to count as it.
+    pub match_tolerance_mm: f64,
+    /// The paper's Table 3.
+    pub paper_table3: Vec<PaperRow>,
+}
+
+fn waypoints(text: &str, origin: &str) -> Vec<WaypointJson> {
+    // The files are compiled in and checked by the test below; an unreadable one gives no match.
+    PlanFile::parse(text, origin)
+        .map(|p| p.waypoints)
+        .unwrap_or_default()
+}
+
+/// The constants, built from the files the docs and tests use.
+pub fn reference() -> Reference {
+    Reference {
+        robot_radius_mm: crate::tools::prm::EPUCK_RADIUS_MM,
+        match_tolerance_mm: MATCH_TOLERANCE_MM,
+        paper_table3: vec![
+            PaperRow {
+                trajectory: "Path-planner-generated",
+                paper_waypoints: 28,
+                avg_cross_track_error_mm: 12.88,
+                avg_linear_velocity_error_mm_s: 1.24,
+                waypoints: waypoints(
+                    include_str!("../../../docs/trajectories/planner.json"),
+                    "planner.json",
+                ),
+                note: Some("the paper does not print its 28 waypoints: these are hilare's planner's path of docs/arenas/paper.json from (200, 200) to (700, 1400)"),
+            },
+            PaperRow {
+                trajectory: "Rectangular",
+                paper_waypoints: 4,
+                avg_cross_track_error_mm: 6.75,
+                avg_linear_velocity_error_mm_s: 2.91,
+                waypoints: waypoints(
+                    include_str!("../../../docs/trajectories/rectangle.json"),
+                    "rectangle.json",
+                ),
+                note: None,
+            },
+            PaperRow {
+                trajectory: "Cursive script",
+                paper_waypoints: 43,
+                avg_cross_track_error_mm: 9.45,
+                avg_linear_velocity_error_mm_s: 2.46,
+                waypoints: waypoints(
+                    include_str!("../../../docs/trajectories/so.json"),
+                    "so.json",
+                ),
+                note: Some("the paper's \"So\" is drawn, not printed: these are hilare's 43 waypoints of it"),
+            },
+        ],
+    }
+}
+
+/// Domain constants: the robot's radius and the paper's Table 3 with its trajectories.
+#[utoipa::path(get, path = "/api/v1/reference", responses((status = 200, body = Reference)))]
+pub async fn get_reference() -> Json<Reference> {
+    Json(reference())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_trajectory_file_parses_with_the_paper_s_count_where_it_is_the_paper_s() {
+        let r = reference();
+        for row in &r.paper_table3 {
+            assert!(!row.waypoints.is_empty(), "{}", row.trajectory);
+            if row.note.is_none() {
+                assert_eq!(row.waypoints.len() as u32, row.paper_waypoints);
+            }
+        }
+        let so = &r.paper_table3[2];
+        assert_eq!(so.waypoints.len(), 43);
+    }
+}
