@@ -21,6 +21,29 @@ export class ApiError extends Error {
   }
 }
 
+/** Path of a robot's resource: `/api/v1/robots/ID` and `rest` (e.g. "/plan"). */
+export function robotPath(id, rest = "") {
+  return `/api/v1/robots/${encodeURIComponent(id)}${rest}`;
+}
+
+/** Whether requests carry a token (links then need it too, see openWithToken). */
+export function hasToken() {
+  return Boolean(token);
+}
+
+/** Opens a guarded file (a figure or log) in a new tab with the token sent, as a plain link cannot. */
+export async function openWithToken(path, filename) {
+  const resp = await fetch(path, { headers: headers({}) });
+  if (!resp.ok) throw new ApiError(resp.status, `${resp.status}: ${await resp.text()}`);
+  const url = URL.createObjectURL(await resp.blob());
+  const a = document.createElement("a");
+  a.href = url;
+  if (filename) a.download = filename; else a.target = "_blank";
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 60000);
+}
+
+/** Calls the API; a problem+json answer becomes an ApiError with the API's own message. */
 export async function call(method, path, body) {
   const init = { method, headers: headers(body === undefined ? {} : { "content-type": "application/json" }) };
   if (body !== undefined) init.body = JSON.stringify(body);

@@ -79,13 +79,35 @@ export function crossTrack(p, a, b) {
   return Math.abs(dx * (p.y_mm - a.y_mm) - dy * (p.x_mm - a.x_mm)) / len;
 }
 
-/** The paper's Table 3, and the kind of trajectory closest to a plan by waypoint count. */
-export const PAPER = [
-  { kind: "Path-planner-generated", waypoints: 28, xte: 12.88, verr: 1.24 },
-  { kind: "Rectangular", waypoints: 4, xte: 6.75, verr: 2.91 },
-  { kind: "Cursive script", waypoints: 43, xte: 9.45, verr: 2.46 },
-];
+/** The trajectory of `rows` (each with `waypoints`) that `plan` is, each waypoint within
+ *  `toleranceMm` of its counterpart, or null: a plan is compared with the paper only when
+ *  it is one of the paper's trajectories, not because it has as many waypoints. */
+export function matchTrajectory(plan, rows, toleranceMm) {
+  if (!plan || !plan.length) return null;
+  return rows.find((r) => r.waypoints.length === plan.length
+    && r.waypoints.every((w, i) => Math.hypot(w.x_mm - plan[i].x_mm, w.y_mm - plan[i].y_mm) <= toleranceMm)) || null;
+}
 
-export function closestPaperRow(count) {
-  return PAPER.reduce((best, r) => (Math.abs(r.waypoints - count) < Math.abs(best.waypoints - count) ? r : best));
+/** Heading (rad) from `from` along the first segment of `points` that leaves it: the way a run
+ *  begins, so a start placed by hand does not open with a U-turn. A waypoint within `minMm`
+ *  counts as where the robot already is (27 mm: the paper's d_T, within which the controller
+ *  takes a waypoint as reached). Null without such a segment. */
+export function firstHeading(from, points, minMm = 27) {
+  let prev = from;
+  for (const p of points) {
+    if (Math.hypot(p.x_mm - prev.x_mm, p.y_mm - prev.y_mm) >= minMm) return Math.atan2(p.y_mm - prev.y_mm, p.x_mm - prev.x_mm);
+    prev = p;
+  }
+  return null;
+}
+
+/** The smallest box holding every point, or null. */
+export function bounds(points) {
+  if (!points.length) return null;
+  let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+  for (const p of points) {
+    x0 = Math.min(x0, p.x_mm); y0 = Math.min(y0, p.y_mm);
+    x1 = Math.max(x1, p.x_mm); y1 = Math.max(y1, p.y_mm);
+  }
+  return { x0, y0, x1, y1 };
 }

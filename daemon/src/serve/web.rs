@@ -20,6 +20,11 @@ const ASSETS: &[(&str, &str, &str)] = &[
         include_str!("../../../web/style.css"),
     ),
     (
+        "favicon.svg",
+        "image/svg+xml",
+        include_str!("../../../web/favicon.svg"),
+    ),
+    (
         "app.js",
         "text/javascript; charset=utf-8",
         include_str!("../../../web/app.js"),
@@ -33,6 +38,31 @@ const ASSETS: &[(&str, &str, &str)] = &[
         "path.js",
         "text/javascript; charset=utf-8",
         include_str!("../../../web/path.js"),
+    ),
+    (
+        "view.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../web/view.js"),
+    ),
+    (
+        "editor.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../web/editor.js"),
+    ),
+    (
+        "robots.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../web/robots.js"),
+    ),
+    (
+        "runs.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../web/runs.js"),
+    ),
+    (
+        "ui.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../web/ui.js"),
     ),
 ];
 

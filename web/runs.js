@@ -1,0 +1,83 @@
+// The runs of the selected robot: the table (live figures while one is going, links to its
+// figures and log) and "Last run", compared with the paper only on the paper's trajectories.
+
+import { call, robotPath, hasToken, openWithToken } from "./api.js";
+import { $, el, fmt } from "./ui.js";
+import { matchTrajectory } from "./path.js";
+
+/** A link to a guarded file; with a token set it is fetched with it, as a plain link cannot. */
+function fileLink(label, href, filename, onError) {
+  return el("a", {
+    href,
+    download: filename || null,
+    target: filename ? null : "_blank",
+    onclick: (e) => {
+      if (!hasToken()) return;
+      e.preventDefault();
+      openWithToken(href, filename).catch((err) => onError(err.message));
+    },
+  }, label);
+}
+
+/** Figures of a run still going, or of one that ended; nothing before its first sample. */
+function figure(run, x, d) {
+  return run.samples > 0 ? fmt(x, d) : "–";
+}
+
+export class Runs {
+  constructor(hooks) {
+    this.hooks = hooks; // error(message), reference() → the API's constants or null
+    this.loading = null;
+    this.shownFor = null;
+  }
+
+  /** Reloads the table of robot `r`; shows its last finished run (or `ended`, just ended). */
+  async load(r, ended) {
+    if (!r) return;
+    const runs = await call("GET", robotPath(r.id, "/runs"));
+    if (this.hooks.selectedId() !== r.id) return;
+    const body = $("runs");
+    body.replaceChildren(...runs.slice().reverse().map((run) => this.row(r, run)));
+    this.active = runs.some((run) => run.active);
+    const last = ended || runs.filter((run) => !run.active).pop();
+    if (last) this.showLast(r, last);
+    else { $("result").hidden = true; }
+  }
+
+  row(r, run) {
+    const base = robotPath(r.id, `/runs/${run.run_id}`);
+    const links = run.samples > 0
+      ? [fileLink("path", `${base}/path.svg`, null, this.hooks.error), " · ",
+        fileLink("velocity", `${base}/velocity.svg`, null, this.hooks.error), " · "]
+      : [];
+    return el("tr", { class: run.active ? "active" : null },
+      el("td", { text: String(run.run_id) }),
+      el("td", { text: figure(run, run.avg_cross_track_error_mm, 2) }),
+      el("td", { text: figure(run, run.avg_linear_velocity_error_mm_s, 2) }),
+      el("td", { text: figure(run, run.duration_s, 1) }),
+      el("td", { text: run.active ? "running" : run.end_state || "–" }),
+      el("td", {}, ...links, fileLink("MCAP", `/api/v1/logs/${encodeURIComponent(run.log_file)}`, run.log_file, this.hooks.error)));
+  }
+
+  /** The run's figures, and the paper's for the same trajectory when the plan run is one of them. */
+  showLast(r, run) {
+    const ref = this.hooks.reference();
+    const plan = r.plan && r.plan.plan_id === run.plan_id ? r.plan.waypoints : null;
+    const paper = ref && plan ? matchTrajectory(plan, ref.paper_table3, ref.match_tolerance_mm) : null;
+    const rows = [el("tr", { class: "ours" },
+      el("td", { text: `This run (#${run.run_id}, ${run.end_state || "running"})` }),
+      el("td", { text: `${fmt(run.avg_cross_track_error_mm, 2)} mm` }),
+      el("td", { text: `${fmt(run.avg_linear_velocity_error_mm_s, 2)} mm/s` }))];
+    if (paper) {
+      rows.push(el("tr", {},
+        el("td", { text: `Paper: ${paper.trajectory} (${paper.paper_waypoints} waypoints)` }),
+        el("td", { text: `${paper.avg_cross_track_error_mm} mm` }),
+        el("td", { text: `${paper.avg_linear_velocity_error_mm_s} mm/s` })));
+    }
+    $("result-body").replaceChildren(...rows);
+    $("result-note").textContent = paper
+      ? `The plan is the paper's ${paper.trajectory.toLowerCase()} trajectory: Table 3 measured it on a real e-puck with a camera.${paper.note ? ` (${paper.note})` : ""}`
+      : "The plan is none of the paper's trajectories, so there is nothing in the paper to compare with.";
+    $("result").hidden = false;
+  }
+}
