@@ -38,10 +38,16 @@ function scene() {
     obstacles: editor.drawnObstacles(),
     robots,
     draft: editor.waypoints,
+    draftHeld: Boolean(sel && sel.plan && sameWaypoints(sel.plan.waypoints, editor.waypoints)),
     hover: editor.hover,
     stroke: editor.stroke,
     start: canPlace() ? editor.start : null,
   };
+}
+
+/** Whether two paths are the same waypoints (to 0.01 mm: the wire carries f32). */
+function sameWaypoints(a, b) {
+  return a.length === b.length && a.every((p, i) => Math.abs(p.x_mm - b[i].x_mm) < 0.01 && Math.abs(p.y_mm - b[i].y_mm) < 0.01);
 }
 
 function canPlace() {

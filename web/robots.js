@@ -212,7 +212,6 @@ export function controlReasons(r, draftCount, streamUp = true) {
   const unknown = run === null || !streamUp;
   if (!draftCount) why.upload = "draw or load a path first";
   else if (uploading) why.upload = "an upload is under way";
-  else if (MOVING.includes(run)) why.upload = "stop the run first";
   if (!plan) why.start = "upload a plan first";
   else if (plan.state === "failed") why.start = "the upload failed; upload again";
   else if (uploading) why.start = "wait for the upload to finish";

@@ -81,7 +81,7 @@ export class View {
     const robots = [...scene.robots].sort((a, b) => Number(a.selected) - Number(b.selected));
     for (const r of robots) this.plan(r.plan, r.color, r.selected);
     for (const r of robots) this.polyline(r.trail, r.color, r.selected ? 2.5 : 1.5);
-    this.draft(scene.draft, scene.hover);
+    this.draft(scene.draft, scene.hover, scene.draftHeld);
     if (scene.stroke) this.polyline(scene.stroke, "#f97316", 2);
     for (const r of robots) if (r.pose) this.robot(r.pose, r.color, r.selected, r.live, scene.radiusMm, r.id);
     if (scene.start) this.headingHandle(scene.start, scene.radiusMm);
@@ -165,11 +165,12 @@ export class View {
     }
   }
 
-  /** The path being edited: numbered, the hovered waypoint in red. */
-  draft(points, hover) {
+  /** The path being edited: numbered, the hovered waypoint in red. When it is the plan the
+   *  robot holds (`held`), only its points are drawn, so the plan's own line shows. */
+  draft(points, hover, held) {
     if (!points.length) return;
     const { ctx } = this;
-    this.polyline(points, DRAFT, 1.5);
+    if (!held) this.polyline(points, DRAFT, 1.5);
     points.forEach((p, i) => {
       const [x, y] = this.toScreen(p.x_mm, p.y_mm);
       ctx.fillStyle = i === hover ? "#dc2626" : DRAFT;

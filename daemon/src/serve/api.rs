@@ -481,29 +481,41 @@ async fn run_figure(
     State(s): State<Arc<AppState>>,
     Path((id, run_id, figure)): Path<(String, String, String)>,
 ) -> Result<Response, ApiError> {
+    let draw = match figure.as_str() {
+        "path.svg" => crate::tools::report::path_svg,
+        "velocity.svg" => crate::tools::report::velocity_svg,
+        _ => {
+            // The run is looked up first, so an unknown run is reported as such.
+            let _ = get_run(State(s.clone()), Path((id, run_id))).await?;
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("no figure {figure:?}; there are path.svg and velocity.svg"),
+            ));
+        }
+    };
+    let svg = read_run(&s, id, run_id, move |found| draw(&found)).await?;
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+}
+
+/// Reads a run back from its MCAP log and makes `out` of it. Streamed on a blocking thread,
+/// up to the run's end: a log of hundreds of MiB is never held whole.
+async fn read_run<T: Send + 'static>(
+    s: &Arc<AppState>,
+    id: String,
+    run_id: String,
+    out: impl FnOnce(crate::tools::report::ReportRun) -> T + Send + 'static,
+) -> Result<T, ApiError> {
     let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
-    if figure != "path.svg" && figure != "velocity.svg" {
-        return Err(ApiError::new(
-            StatusCode::NOT_FOUND,
-            format!("no figure {figure:?}; there are path.svg and velocity.svg"),
-        ));
-    }
     let path = s.log_dir.join(&run.log_file);
-    // Streamed on a blocking thread, up to the run's end: a log of hundreds of MiB is never held whole.
-    let svg = tokio::task::spawn_blocking(move || -> Result<String, String> {
+    tokio::task::spawn_blocking(move || -> Result<T, String> {
         let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
             .map_err(|e| format!("{e:#}"))?
             .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
-        Ok(if figure == "path.svg" {
-            crate::tools::report::path_svg(&found)
-        } else {
-            crate::tools::report::velocity_svg(&found)
-        })
+        Ok(out(found))
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))?;
-    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))
 }
 
 /// Where a run went, read back from its MCAP log.
@@ -523,26 +535,17 @@ async fn run_trail(
     State(s): State<Arc<AppState>>,
     Path((id, run_id)): Path<(String, String)>,
 ) -> Result<Json<RunTrail>, ApiError> {
-    let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
-    let path = s.log_dir.join(&run.log_file);
-    let found = tokio::task::spawn_blocking(move || -> Result<RunTrail, String> {
-        let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
-            .map_err(|e| format!("{e:#}"))?
-            .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
-        let xy = |p: &[(f64, f64)]| {
-            p.iter()
-                .map(|&(x_mm, y_mm)| WaypointJson { x_mm, y_mm })
-                .collect()
-        };
-        Ok(RunTrail {
-            planned: xy(&found.planned_mm()),
-            driven: xy(found.driven_mm()),
-        })
+    let xy = |p: &[(f64, f64)]| {
+        p.iter()
+            .map(|&(x_mm, y_mm)| WaypointJson { x_mm, y_mm })
+            .collect()
+    };
+    let trail = read_run(&s, id, run_id, move |found| RunTrail {
+        planned: xy(&found.planned_mm()),
+        driven: xy(found.driven_mm()),
     })
-    .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))?;
-    Ok(Json(found))
+    .await?;
+    Ok(Json(trail))
 }
 
 /// An MCAP file.
