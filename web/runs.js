@@ -66,8 +66,8 @@ export class Runs {
     const paper = ref && plan ? matchTrajectory(plan, ref.paper_table3, ref.match_tolerance_mm) : null;
     const rows = [el("tr", { class: "ours" },
       el("td", { text: `This run (#${run.run_id}, ${run.end_state || "running"})` }),
-      el("td", { text: `${fmt(run.avg_cross_track_error_mm, 2)} mm` }),
-      el("td", { text: `${fmt(run.avg_linear_velocity_error_mm_s, 2)} mm/s` }))];
+      el("td", { text: `${figure(run, run.avg_cross_track_error_mm, 2)} mm` }),
+      el("td", { text: `${figure(run, run.avg_linear_velocity_error_mm_s, 2)} mm/s` }))];
     if (paper) {
       rows.push(el("tr", {},
         el("td", { text: `Paper: ${paper.trajectory} (${paper.paper_waypoints} waypoints)` }),

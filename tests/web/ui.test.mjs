@@ -214,6 +214,11 @@ test("a plan uploaded through the API, not the UI, is drawn and tracked", { time
   // Started by someone else too: the cross-track error is measured against this plan.
   assert.equal((await page.request.post(`${base}/api/v1/robots/sim-1/start`)).status(), 200);
   await page.waitForFunction(() => /^\d+\.\d\d mm$/.test(document.getElementById("xte").textContent), null, { timeout: 20000 });
+  // A new run, a new trail: drawn as the robot drives to the first corner.
+  await page.waitForFunction(() => {
+    const t = window.hilare.scene().robots[0].trail;
+    return t.length > 20 && t[t.length - 1].y_mm > 540;
+  }, null, { timeout: 30000 });
   assert.equal((await page.request.post(`${base}/api/v1/robots/sim-1/stop`)).status(), 200);
   await page.waitForFunction(() => document.getElementById("stop").disabled, null, { timeout: 10000 });
   // Not one of the paper's trajectories: its own figures, no comparison.
