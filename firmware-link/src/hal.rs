@@ -1,7 +1,5 @@
 //! The hardware the core needs, as small traits.
 
-use hilare_protocol::Millis;
-
 /// One of the two driven wheels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Wheel {
@@ -17,13 +15,6 @@ pub trait Steppers {
     fn step(&mut self, wheel: Wheel, forward: bool);
 }
 
-/// A millisecond clock, free-running from boot; it wraps after 49.7 days,
-/// which [`Millis`] is made for.
-pub trait Clock {
-    /// The time now.
-    fn now(&self) -> Millis;
-}
-
 /// A byte stream to the host (UART, Bluetooth SPP, a pty in the emulator).
 pub trait ByteLink {
     /// Reads the bytes available now into `buf` without blocking; returns how many.
@@ -34,7 +25,7 @@ pub trait ByteLink {
 
 /// Steppers that do nothing, for runs where only the core's arithmetic matters.
 #[derive(Default, Debug)]
-pub struct NoSteppers;
+pub(crate) struct NoSteppers;
 
 impl Steppers for NoSteppers {
     fn step(&mut self, _wheel: Wheel, _forward: bool) {}

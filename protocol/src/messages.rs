@@ -26,13 +26,19 @@ impl Waypoint {
 }
 
 /// Position and heading of the robot's axle centre in the arena frame.
+///
+/// The one pose type: on the wire, in telemetry, in configuration files and
+/// in JSON output. In a self-describing format (TOML, JSON) the heading may
+/// be left out (0) and unknown fields are refused; neither changes postcard.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
 pub struct Pose {
     /// X coordinate, millimetres.
     pub x_mm: f32,
     /// Y coordinate, millimetres.
     pub y_mm: f32,
     /// Heading from the X axis, radians, counter-clockwise positive.
+    #[serde(default)]
     pub theta_rad: f32,
 }
 
@@ -231,7 +237,7 @@ pub enum Param {
 
 impl Param {
     /// Every numeric parameter, in the order they are checked.
-    pub const ALL: [Param; 13] = [
+    pub(crate) const ALL: [Param; 13] = [
         Param::K1,
         Param::K2,
         Param::K3,
@@ -488,7 +494,7 @@ pub fn geometry_length_ok(mm: f32) -> bool {
 
 impl HostMsg {
     /// Whether the message travels on the reliable channel.
-    pub fn is_reliable(&self) -> bool {
+    pub(crate) fn is_reliable(&self) -> bool {
         !matches!(self, Self::Hello { .. } | Self::Ping { .. } | Self::AckOnly)
     }
 }
@@ -719,7 +725,7 @@ pub enum RobotMsg {
 
 impl RobotMsg {
     /// Whether the message travels on the reliable channel.
-    pub fn is_reliable(&self) -> bool {
+    pub(crate) fn is_reliable(&self) -> bool {
         matches!(
             self,
             Self::Done { .. } | Self::Refused { .. } | Self::Event(_)

@@ -73,19 +73,6 @@ pub struct ServerSection {
     pub send_timeout_s: Option<f64>,
 }
 
-/// A start pose in the file.
-#[derive(Debug, Clone, Copy, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PoseToml {
-    /// X, mm.
-    pub x_mm: f32,
-    /// Y, mm.
-    pub y_mm: f32,
-    /// Heading, rad.
-    #[serde(default)]
-    pub theta_rad: f32,
-}
-
 /// `[[robots]]`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,7 +84,7 @@ pub struct RobotSection {
     /// Serial speed.
     pub baud: Option<u32>,
     /// Pose set when the daemon first reaches the robot.
-    pub start: Option<PoseToml>,
+    pub start: Option<Pose>,
     /// Controller parameters sent when the robot connects.
     pub params: Option<ParamsJson>,
     /// A parameters file, e.g. the `params.json` that `hilare tune` writes; `params` override it.
@@ -330,7 +317,7 @@ pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
 }
 
 /// Robot ids appear in URLs and MCAP topics: letters, digits, `-` and `_`, at most 32.
-pub fn check_id(id: &str) -> Result<(), String> {
+pub(crate) fn check_id(id: &str) -> Result<(), String> {
     let ok = !id.is_empty()
         && id.len() <= 32
         && id
@@ -346,9 +333,9 @@ pub fn check_id(id: &str) -> Result<(), String> {
 }
 
 /// Largest `log_rotate_mib`: 1 TiB per file.
-pub const MAX_ROTATE_MIB: u64 = 1024 * 1024;
+pub(crate) const MAX_ROTATE_MIB: u64 = 1024 * 1024;
 /// Largest `log_rotate_minutes`: a year per file.
-pub const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
+pub(crate) const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
 
 /// `value` (at least 1) times `unit`, refused above `max` rather than wrapped.
 fn scaled(name: &str, value: u64, unit: u64, max: u64) -> anyhow::Result<u64> {
@@ -429,7 +416,7 @@ impl ServeConfig {
                     device: r.device.clone(),
                     baud: r.baud.unwrap_or(115_200),
                 },
-                start: r.start.map(|s| Pose::new(s.x_mm, s.y_mm, s.theta_rad)),
+                start: r.start,
                 params,
                 protocol: r.protocol,
                 geometry: r.geometry()?,

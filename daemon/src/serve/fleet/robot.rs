@@ -1,0 +1,361 @@
+//! One robot: its session task, and the shell around its state machine
+//! ([`super::state`]): session events go in, the effects come out here as
+//! stream events, log records, timers and requests to the robot.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use hilare_protocol::link::host::LinkEvent;
+use hilare_protocol::{ControllerParams, HostMsg};
+use tokio::sync::{broadcast, oneshot};
+
+use super::history::{History, Published};
+use super::state::{Effect, Input, RobotState, LINK_LOSS_GRACE};
+use super::view::{LinkStateView, PlanView, RobotView, RunView, StreamEvent};
+use crate::robot::emulate::{Emulator, EmulatorConfig, Pty, RobotProtocol};
+use crate::robot::session::{
+    CommandError, LinkLossPolicy, Session, SessionCommand, SessionConfig, SessionEvent,
+    REQUEST_TIMEOUT,
+};
+use crate::serve::config::{RobotConfig, RobotKind};
+use crate::serve::mcap_log::{now_ns, Level, LogItem, LogSender};
+use crate::serve::plan_cache::PlanCache;
+
+/// One robot: its configuration, session, state and stream.
+pub struct Robot {
+    /// Configuration.
+    pub config: RobotConfig,
+    pub(super) commands: tokio::sync::mpsc::Sender<SessionCommand>,
+    state: Mutex<RobotState>,
+    history: Mutex<History>,
+    log: LogSender,
+    log_file: Arc<Mutex<String>>,
+    pub(super) plans: PlanCache,
+    _emulator: Option<Emulator>,
+}
+
+/// Why a request to a robot failed, for the API to map to a status.
+#[derive(Debug)]
+pub enum RobotError {
+    /// The robot is not connected.
+    NotConnected(String),
+    /// A conflicting operation is in progress.
+    Conflict(String),
+    /// The robot refused.
+    Refused(String),
+    /// Bad input.
+    Invalid(String),
+}
+
+impl std::fmt::Display for RobotError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::NotConnected(m) | Self::Conflict(m) | Self::Refused(m) | Self::Invalid(m) => {
+                f.write_str(m)
+            }
+        }
+    }
+}
+
+impl From<CommandError> for RobotError {
+    fn from(e: CommandError) -> Self {
+        match e {
+            CommandError::NotConnected(m) => Self::NotConnected(m),
+            CommandError::Refused(m) => Self::Refused(m),
+        }
+    }
+}
+
+impl Robot {
+    /// Starts the robot's session (and its emulator, if emulated).
+    pub fn spawn(
+        config: RobotConfig,
+        runtime_dir: &Path,
+        log: LogSender,
+        log_file: Arc<Mutex<String>>,
+        plans: PlanCache,
+    ) -> anyhow::Result<Arc<Self>> {
+        let (device, baud, emulator) = match &config.kind {
+            RobotKind::Serial { device, baud } => (device.clone(), *baud, None),
+            RobotKind::Emulated => {
+                let link = runtime_dir.join(&config.id);
+                let pty = Pty::open(Some(&link))
+                    .map_err(|e| anyhow::anyhow!("cannot create the pty for {}: {e}", config.id))?;
+                let emu = Emulator::spawn(
+                    EmulatorConfig {
+                        start: config.start.unwrap_or_default(),
+                        protocol: config.protocol,
+                        seed: config.id.bytes().map(u64::from).sum(),
+                        ..EmulatorConfig::default()
+                    },
+                    pty,
+                );
+                (link.to_string_lossy().into_owned(), 115_200, Some(emu))
+            }
+        };
+        let mut scfg = SessionConfig::new(device);
+        scfg.link.baud = baud;
+        scfg.on_link_loss = config.on_link_loss;
+        // hilare's firmware enforces this itself, told in the hello.
+        scfg.link.stop_on_link_loss = config.on_link_loss == LinkLossPolicy::Stop;
+        scfg.on_shutdown = config.on_shutdown;
+        let session = match config.protocol {
+            RobotProtocol::Hilare => Session::spawn(scfg),
+            RobotProtocol::Asercom => crate::robot::stock::spawn(
+                scfg,
+                config
+                    .geometry
+                    .unwrap_or(hilare_firmware_link::Geometry::EPUCK_AS_BUILT),
+            ),
+        };
+        let robot = Arc::new(Self {
+            commands: session.commands.clone(),
+            state: Mutex::new(RobotState::new(config.clone())),
+            config,
+            history: Mutex::new(History::new()),
+            log,
+            log_file,
+            plans,
+            _emulator: emulator,
+        });
+        let r = robot.clone();
+        tokio::spawn(async move { r.consume(session).await });
+        if robot.config.protocol == RobotProtocol::Hilare {
+            tokio::spawn(watch_hello(Arc::downgrade(&robot)));
+        }
+        Ok(robot)
+    }
+
+    pub(super) fn lock(&self) -> std::sync::MutexGuard<'_, RobotState> {
+        // A panic while holding the lock would poison it; the state is still
+        // consistent field by field, so carry on with it.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Feeds one input to the state machine and carries out its effects.
+    pub(super) fn apply(self: &Arc<Self>, input: Input) {
+        let fx = self.lock().apply(input);
+        self.carry_out(fx);
+    }
+
+    /// Carries out effects, in order, outside the state's lock.
+    pub(super) fn carry_out(self: &Arc<Self>, fx: Vec<Effect>) {
+        let id = &self.config.id;
+        for e in fx {
+            match e {
+                Effect::Publish(event) => self.publish(event),
+                Effect::Event(level, message) => self.event_line(level, message),
+                Effect::Trace {
+                    warn: true,
+                    message,
+                } => tracing::warn!(robot = %id, "{message}"),
+                Effect::Trace {
+                    warn: false,
+                    message,
+                } => tracing::info!(robot = %id, "{message}"),
+                Effect::LogTelemetry {
+                    telemetry,
+                    log_ns,
+                    v_r_mm_s,
+                    plan_id,
+                } => self.log.log(LogItem::Telemetry {
+                    robot: id.clone(),
+                    log_ns,
+                    telemetry,
+                    v_r_mm_s,
+                    plan_id,
+                }),
+                Effect::LogPlan { plan_id, waypoints } => self.log.log(LogItem::Plan {
+                    robot: id.clone(),
+                    log_ns: now_ns(),
+                    plan_id,
+                    waypoints,
+                }),
+                Effect::WatchLinkLoss { seen, loss } => {
+                    let me = self.clone();
+                    tokio::spawn(async move {
+                        tokio::time::sleep(LINK_LOSS_GRACE).await;
+                        me.apply(Input::LinkLossGraceOver { seen, loss });
+                    });
+                }
+                Effect::Configure {
+                    params,
+                    geometry,
+                    start,
+                } => {
+                    let me = self.clone();
+                    tokio::spawn(async move {
+                        if let Err(e) = me.request(HostMsg::SetParams(params)).await {
+                            tracing::warn!(robot = %me.config.id, "setting parameters failed: {e:?}");
+                        }
+                        if let Some(g) = geometry {
+                            let msg = HostMsg::SetGeometry {
+                                wheel_diameter_mm: g.wheel_diameter_mm,
+                                axle_mm: g.axle_mm,
+                            };
+                            if let Err(e) = me.request(msg).await {
+                                me.event_line(
+                                    Level::Warning,
+                                    format!("setting the measured geometry failed: {e}"),
+                                );
+                            }
+                        }
+                        if let Some(p) = start {
+                            if let Err(e) = me.request(HostMsg::SetPose(p)).await {
+                                tracing::warn!(robot = %me.config.id, "setting the start pose failed: {e:?}");
+                            }
+                        }
+                    });
+                }
+                Effect::LoadHeldPlan(held) => {
+                    let waypoints = self.plans.load(&held);
+                    self.apply(Input::HeldPlanLoaded { held, waypoints });
+                }
+                Effect::RestoreParams(kept) => {
+                    let me = self.clone();
+                    tokio::spawn(async move {
+                        if let Err(e) = me.request(HostMsg::SetParams(kept)).await {
+                            me.event_line(
+                                Level::Warning,
+                                format!("restoring the controller parameters after the failed upload failed: {e}"),
+                            );
+                        }
+                    });
+                }
+            }
+        }
+    }
+
+    /// Subscribes to the robot's live stream. With `after`, the SSE id a
+    /// reconnecting client saw last, also returns the events other than
+    /// telemetry it missed since (as many as [`super::REPLAY_EVENTS`] keeps).
+    pub fn subscribe(
+        &self,
+        after: Option<u64>,
+    ) -> (Vec<Published>, broadcast::Receiver<Published>) {
+        self.history
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .subscribe(after)
+    }
+
+    fn publish(&self, event: StreamEvent) {
+        self.history
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .publish(event);
+    }
+
+    fn event_line(&self, level: Level, message: String) {
+        self.log.log(LogItem::Event {
+            robot: self.config.id.clone(),
+            log_ns: now_ns(),
+            level,
+            message: message.clone(),
+        });
+        self.publish(StreamEvent::Event { message });
+    }
+
+    async fn consume(self: Arc<Self>, mut session: Session) {
+        while let Some(ev) = session.events.recv().await {
+            let input = match ev {
+                SessionEvent::DeviceUnavailable { error, retry_in }
+                | SessionEvent::DeviceLost { error, retry_in } => {
+                    Input::DeviceDown { error, retry_in }
+                }
+                SessionEvent::Link(LinkEvent::Up(info)) => Input::LinkUp(info),
+                SessionEvent::Link(LinkEvent::Down(reason)) => Input::LinkDown(reason.to_string()),
+                SessionEvent::Link(LinkEvent::Incompatible { robot_version }) => {
+                    Input::Incompatible { robot_version }
+                }
+                SessionEvent::Link(LinkEvent::Telemetry(telemetry)) => Input::Telemetry {
+                    telemetry,
+                    log_ns: now_ns(),
+                    log_file: self.log_file.lock().map(|f| f.clone()).unwrap_or_default(),
+                },
+                SessionEvent::Link(LinkEvent::Event(e)) => Input::RobotEvent(e),
+                SessionEvent::Notice(message) => Input::Notice(message),
+                SessionEvent::Link(_) => continue,
+            };
+            self.apply(input);
+        }
+    }
+
+    /// What the API shows.
+    pub fn view(&self) -> RobotView {
+        self.lock().view(self.log.error())
+    }
+
+    /// Puts a daemon event (not the robot's) on this robot's event stream and log.
+    pub fn daemon_event(&self, level: Level, message: String) {
+        self.event_line(level, message);
+    }
+
+    /// The controller parameters in force: configured, or as the last upload set them.
+    pub fn params(&self) -> ControllerParams {
+        self.lock().params()
+    }
+
+    /// The plan, if any.
+    pub fn plan(&self) -> Option<PlanView> {
+        self.lock().plan()
+    }
+
+    /// The plan's id and waypoints, if any (the waypoints the robot tracks, or is being sent).
+    pub fn plan_waypoints(&self) -> Option<(u32, Arc<Vec<hilare_protocol::Waypoint>>)> {
+        self.lock().plan_waypoints()
+    }
+
+    /// Runs, oldest first, the active one last.
+    pub fn runs(&self) -> Vec<RunView> {
+        self.lock().runs()
+    }
+
+    /// Sends one request to the robot and waits for its result.
+    pub async fn request(&self, msg: HostMsg) -> Result<(), RobotError> {
+        let (tx, rx) = oneshot::channel();
+        let ask = async {
+            self.commands
+                .send(SessionCommand::Request { msg, reply: tx })
+                .await
+                .map_err(|_| CommandError::session_ended())?;
+            rx.await
+                .unwrap_or_else(|_| Err(CommandError::session_ended()))
+        };
+        // The session answers within its own request timeout; this bounds a
+        // session that is itself stuck, so no API call hangs for ever.
+        match tokio::time::timeout(REQUEST_TIMEOUT + Duration::from_secs(5), ask).await {
+            Ok(r) => Ok(r?),
+            Err(_) => Err(RobotError::NotConnected(format!(
+                "robot {} did not answer in time; its link may be stuck",
+                self.config.id
+            ))),
+        }
+    }
+}
+
+/// How long a hello may go unanswered before the daemon says so.
+pub const HELLO_PATIENCE: Duration = Duration::from_secs(5);
+
+/// Says once per spell when a robot's link stays `connecting` for [`HELLO_PATIENCE`].
+async fn watch_hello(robot: std::sync::Weak<Robot>) {
+    let mut since: Option<tokio::time::Instant> = None;
+    let mut told = false;
+    loop {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let Some(r) = robot.upgrade() else { return };
+        let connecting = r.lock().link_state() == LinkStateView::Connecting;
+        if !connecting {
+            (since, told) = (None, false);
+            continue;
+        }
+        let waited = since
+            .get_or_insert_with(tokio::time::Instant::now)
+            .elapsed();
+        if !told && waited >= HELLO_PATIENCE {
+            told = true;
+            r.apply(Input::HelloUnanswered(waited));
+        }
+    }
+}

@@ -1,0 +1,119 @@
+//! Run bookkeeping: the runs a robot made, numbered, with the log file each
+//! is in. What a run is and how it is measured is [`crate::run`]'s, shared
+//! with `hilare report`.
+
+use std::sync::Arc;
+
+use hilare_protocol::{Telemetry, Waypoint};
+
+use super::view::RunView;
+use crate::run::{Run, RunEnd, RunTracker};
+
+/// What a run tracks, and how the API names it.
+#[derive(Clone, Debug, PartialEq)]
+struct RunLabel {
+    run_id: u32,
+    plan_id: u32,
+    waypoints: Arc<Vec<Waypoint>>,
+    log_file: String,
+    start_log_ns: u64,
+}
+
+impl AsRef<[Waypoint]> for RunLabel {
+    fn as_ref(&self) -> &[Waypoint] {
+        &self.waypoints
+    }
+}
+
+/// One robot's runs: those ended, oldest first, and the one under way.
+#[derive(Debug)]
+pub(super) struct Runs {
+    tracker: RunTracker<RunLabel>,
+    ended: Vec<RunView>,
+    next_run: u32,
+}
+
+impl Runs {
+    /// None yet; the first is run 1.
+    pub(super) fn new() -> Self {
+        Self {
+            tracker: RunTracker::new(),
+            ended: Vec::new(),
+            next_run: 1,
+        }
+    }
+
+    /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
+    /// a run starting here runs `plan` (id and waypoints) at `v_r_mm_s`.
+    /// Returns the run it ended, if any.
+    pub(super) fn sample(
+        &mut self,
+        t: &Telemetry,
+        plan: Option<(u32, &Arc<Vec<Waypoint>>)>,
+        v_r_mm_s: f32,
+        log_ns: u64,
+        log_file: &str,
+    ) -> Option<RunView> {
+        let label = match (self.tracker.active(), plan) {
+            (None, Some((plan_id, waypoints))) => Some(RunLabel {
+                run_id: self.next_run,
+                plan_id,
+                waypoints: waypoints.clone(),
+                log_file: log_file.to_string(),
+                start_log_ns: log_ns,
+            }),
+            _ => None,
+        };
+        let step = self.tracker.sample(t, label.as_ref(), v_r_mm_s);
+        if step.started {
+            self.next_run += 1;
+        }
+        step.ended.map(|run| self.keep(run))
+    }
+
+    /// The link went during the run under way (false: there is none).
+    pub(super) fn link_lost(&mut self) -> bool {
+        self.tracker.link_lost()
+    }
+
+    /// Ends the run under way, if any, as `end`.
+    pub(super) fn end(&mut self, end: RunEnd) -> Option<RunView> {
+        self.tracker.end(end).map(|run| self.keep(run))
+    }
+
+    /// The plan of the run under way.
+    pub(super) fn active_plan_id(&self) -> Option<u32> {
+        self.tracker.active().map(|r| r.plan().plan_id)
+    }
+
+    /// All runs, oldest first, the one under way last.
+    pub(super) fn all(&self) -> Vec<RunView> {
+        let mut v = self.ended.clone();
+        v.extend(self.tracker.active().map(view));
+        v
+    }
+
+    fn keep(&mut self, run: Run<RunLabel>) -> RunView {
+        let v = view(&run);
+        self.ended.push(v.clone());
+        v
+    }
+}
+
+fn view(run: &Run<RunLabel>) -> RunView {
+    let label = run.plan();
+    RunView {
+        run_id: label.run_id,
+        plan_id: label.plan_id,
+        active: run.end().is_none(),
+        avg_cross_track_error_mm: run.avg_cross_track_error_mm(),
+        avg_linear_velocity_error_mm_s: run.avg_linear_velocity_error_mm_s(),
+        max_cross_track_error_mm: run.max_cross_track_error_mm(),
+        duration_s: run.duration_s(),
+        reached_final_waypoint: run.reached_final_waypoint(),
+        end_state: run.end(),
+        log_file: label.log_file.clone(),
+        samples: run.samples(),
+        start_log_ns: label.start_log_ns,
+    }
+}
