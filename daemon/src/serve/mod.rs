@@ -9,6 +9,7 @@ pub mod live;
 pub mod log;
 pub mod mcap_log;
 pub mod plan_cache;
+pub mod reference;
 pub mod web;
 
 use std::sync::Arc;

@@ -304,6 +304,11 @@ impl Robot {
         self.lock().plan()
     }
 
+    /// The plan's id and waypoints, if any (the waypoints the robot tracks, or is being sent).
+    pub fn plan_waypoints(&self) -> Option<(u32, Arc<Vec<hilare_protocol::Waypoint>>)> {
+        self.lock().plan_waypoints()
+    }
+
     /// Runs, oldest first, the active one last.
     pub fn runs(&self) -> Vec<RunView> {
         self.lock().runs()

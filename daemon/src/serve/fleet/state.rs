@@ -527,6 +527,13 @@ impl RobotState {
         self.params
     }
 
+    /// The plan's id and waypoints, if any (the waypoints the robot tracks, or is being sent).
+    pub fn plan_waypoints(&self) -> Option<(u32, Arc<Vec<Waypoint>>)> {
+        self.plan
+            .as_ref()
+            .map(|p| (p.view.plan_id, p.waypoints.clone()))
+    }
+
     /// The plan as the API shows it, with the last upload beside it.
     pub fn plan(&self) -> Option<PlanView> {
         self.plan.as_ref().map(|p| PlanView {
