@@ -270,6 +270,7 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
         foxglove: None,
         web: Default::default(),
         limits: Default::default(),
+        bus: None,
     };
     let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

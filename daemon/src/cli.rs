@@ -226,6 +226,9 @@ pub struct ServeCmd {
     /// Emulated robots to start, named sim-1, sim-2, … (default 1 when no robot is configured).
     #[arg(long, value_name = "N")]
     pub emulated: Option<u32>,
+    /// Name the emulated robots PREFIX-1, PREFIX-2, … (default sim); on a fleet bus ids must be unique.
+    #[arg(long, value_name = "PREFIX")]
+    pub emulated_prefix: Option<String>,
     /// File with the bearer token every request must carry (or set HILARE_TOKEN).
     #[arg(long, value_name = "FILE")]
     pub token_file: Option<PathBuf>,
@@ -235,6 +238,21 @@ pub struct ServeCmd {
     /// No Foxglove live view.
     #[arg(long)]
     pub no_foxglove: bool,
+    /// Join the fleet bus (Zenoh) with the `[zenoh]` table's settings, or Zenoh's defaults.
+    #[arg(long)]
+    pub zenoh: bool,
+    /// A Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; implies --zenoh).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh_connect: Vec<String>,
+    /// A Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; implies --zenoh).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh_listen: Vec<String>,
+    /// This daemon's name on the bus (default: the host name).
+    #[arg(long, value_name = "NAME")]
+    pub zenoh_name: Option<String>,
+    /// No UDP multicast scouting: only the endpoints given.
+    #[arg(long)]
+    pub zenoh_no_multicast: bool,
 }
 
 /// `hilare simulate`.
@@ -322,6 +340,22 @@ pub enum BenchCmd {
         /// Concurrent HTTP clients.
         #[arg(long, default_value_t = 8)]
         clients: u32,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Daemons on one Zenoh bus and one gateway following all their robots:
+    /// rate per robot, latency the bus adds, the gateway's CPU and bytes.
+    Fleet {
+        /// Daemons driving emulated robots.
+        #[arg(long, default_value_t = 10)]
+        daemons: u32,
+        /// Emulated robots per daemon.
+        #[arg(long, default_value_t = 10)]
+        robots: u32,
+        /// Seconds measured (after 2 s of warm-up).
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
         /// Print JSON.
         #[arg(long)]
         json: bool,

@@ -71,10 +71,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 log_dir: cmd.log_dir,
                 robots: cmd.robots,
                 emulated: cmd.emulated,
+                emulated_prefix: cmd.emulated_prefix,
                 token_file: cmd.token_file,
                 env_token: std::env::var("HILARE_TOKEN").ok(),
                 foxglove: cmd.foxglove,
                 no_foxglove: cmd.no_foxglove,
+                zenoh: hilare_daemon::serve::bus::ZenohFlags {
+                    enabled: cmd.zenoh,
+                    connect: cmd.zenoh_connect,
+                    listen: cmd.zenoh_listen,
+                    name: cmd.zenoh_name,
+                    no_multicast: cmd.zenoh_no_multicast,
+                },
             })?;
             runtime()?.block_on(hilare_daemon::serve::run(cfg))?;
         }
@@ -213,6 +221,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!(
                     "serve: HTTP GET /api/v1/robots/{{id}}, {} clients on loopback: {:.0} req/s, p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms ({:.0} % of one core)",
                     b.http_clients, b.http_requests_per_s, b.http_p50_ms, b.http_p90_ms, b.http_p99_ms, b.http_max_ms, b.cpu_percent_under_load
+                );
+            }
+        }
+        Command::Bench(BenchCmd::Fleet {
+            daemons,
+            robots,
+            seconds,
+            json,
+        }) => {
+            let b = runtime()?.block_on(hilare_daemon::serve::bus::bench::run(
+                daemons, robots, seconds,
+            ))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "fleet: {} daemons x {} emulated robots, one gateway listing {}: telemetry at the gateway {:.1} Hz per robot (slowest {:.1}); bus latency owner SSE -> gateway SSE p50 {:.2} ms, p99 {:.2} ms ({} samples)",
+                    b.daemons, b.robots_per_daemon, b.robots_listed, b.rate_median_hz, b.rate_min_hz,
+                    b.latency_p50_ms, b.latency_p99_ms, b.latency_samples
+                );
+                println!(
+                    "fleet: gateway {:.0} % of one core (one owner daemon {:.0} %), {:.0} bytes/s read per robot, telemetry payload {:.0} bytes",
+                    b.gateway_cpu_pct, b.owner_cpu_pct, b.gateway_rx_bytes_per_s_per_robot, b.telemetry_payload_bytes
                 );
             }
         }

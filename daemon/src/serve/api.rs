@@ -40,6 +40,9 @@ pub struct AppState {
     /// Turns true when the daemon stops, so open SSE streams end and the
     /// graceful shutdown does not wait on them forever.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
+    /// The fleet bus, when the daemon is on one: robots of other daemons are
+    /// reached through it (see `bus::forward::route`, the lookup's remote case).
+    pub bus: Option<Arc<super::bus::Bus>>,
 }
 
 /// An error as `application/problem+json` (RFC 9457).
@@ -146,8 +149,8 @@ async fn healthz(State(s): State<Arc<AppState>>) -> Json<Health> {
     })
 }
 
-/// Every robot.
-#[utoipa::path(get, path = "/api/v1/robots", responses((status = 200, body = [RobotView])))]
+/// Every robot: this daemon's, and on the fleet bus every other daemon's, each with its `host`.
+#[utoipa::path(get, path = "/api/v1/robots", responses((status = 200, body = [super::bus::forward::FleetRobotView])))]
 async fn list_robots(State(s): State<Arc<AppState>>) -> Json<Vec<RobotView>> {
     Json(s.fleet.robots.values().map(|r| r.view()).collect())
 }
@@ -478,8 +481,8 @@ pub struct LogFile {
     pub size_bytes: u64,
 }
 
-/// MCAP files, oldest first.
-#[utoipa::path(get, path = "/api/v1/logs", responses((status = 200, body = [LogFile])))]
+/// MCAP files, oldest first; on the fleet bus, then every other daemon's, each with its `host`.
+#[utoipa::path(get, path = "/api/v1/logs", responses((status = 200, body = [super::bus::forward::FleetLogFile])))]
 async fn list_logs(State(s): State<Arc<AppState>>) -> Result<Json<Vec<LogFile>>, ApiError> {
     let mut out = Vec::new();
     let mut dir = tokio::fs::read_dir(&s.log_dir).await.map_err(|e| {
@@ -499,19 +502,15 @@ async fn list_logs(State(s): State<Arc<AppState>>) -> Result<Json<Vec<LogFile>>,
     Ok(Json(out))
 }
 
-/// Downloads an MCAP file.
-#[utoipa::path(get, path = "/api/v1/logs/{name}", params(("name" = String, Path, description = "File name")),
+/// Downloads an MCAP file (another daemon's, through it, with `?host=HOST`).
+#[utoipa::path(get, path = "/api/v1/logs/{name}", params(("name" = String, Path, description = "File name"),
+        ("host" = Option<String>, Query, description = "The daemon that holds it, from the log list (default: this one)")),
     responses((status = 200, description = "the MCAP file", content_type = "application/octet-stream"), (status = 400, body = Problem), (status = 404, body = Problem)))]
 async fn get_log(
     State(s): State<Arc<AppState>>,
     Path(name): Path<String>,
 ) -> Result<Response, ApiError> {
-    let valid = name.ends_with(".mcap")
-        && !name.starts_with('.')
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
-    if !valid {
+    if !log_name_ok(&name) {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
             format!("{name:?} is not a log file name"),
@@ -535,6 +534,15 @@ async fn get_log(
         body,
     )
         .into_response())
+}
+
+/// Whether `name` is an MCAP file name the daemon may serve (no path, no dot file).
+pub fn log_name_ok(name: &str) -> bool {
+    name.ends_with(".mcap")
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
 /// The OpenAPI document.
@@ -576,6 +584,8 @@ async fn get_log(
         PoseView,
         RunView,
         LogFile,
+        super::bus::forward::FleetRobotView,
+        super::bus::forward::FleetLogFile,
         WaypointJson,
         ParamsJson,
         PlanPathRequest,
@@ -726,6 +736,11 @@ pub fn router(state: Arc<AppState>) -> Router {
             get(run_figure),
         )
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
+        // The robot lookup's remote case: after the token check, before any handler.
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            super::bus::forward::route,
+        ))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .merge(super::web::router())
         .fallback(fallback)

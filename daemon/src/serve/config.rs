@@ -37,6 +37,8 @@ pub struct ConfigFile {
     /// Robots on serial devices.
     #[serde(default)]
     pub robots: Vec<RobotSection>,
+    /// The fleet bus (Zenoh), see docs/fleet.md.
+    pub zenoh: Option<super::bus::ZenohSection>,
 }
 
 /// `[server]`.
@@ -51,6 +53,8 @@ pub struct ServerSection {
     pub token_file: Option<PathBuf>,
     /// Emulated robots to start (sim-1, sim-2, …).
     pub emulated: Option<u32>,
+    /// Name of the emulated robots before `-N` (default `sim`): ids are unique fleet-wide.
+    pub emulated_prefix: Option<String>,
     /// Start a new MCAP file after this many MiB.
     pub log_rotate_mib: Option<u64>,
     /// Start a new MCAP file after this many minutes.
@@ -204,6 +208,8 @@ pub struct ServeConfig {
     pub web: WebSecurity,
     /// Connection limits of the HTTP server.
     pub limits: ConnLimits,
+    /// The fleet bus, if the daemon joins one.
+    pub bus: Option<super::bus::BusConfig>,
 }
 
 /// Which origins and host names the HTTP server accepts.
@@ -273,6 +279,8 @@ pub struct ServeFlags {
     pub robots: Vec<RobotFlag>,
     /// `--emulated N`.
     pub emulated: Option<u32>,
+    /// `--emulated-prefix NAME`.
+    pub emulated_prefix: Option<String>,
     /// `--token-file`.
     pub token_file: Option<PathBuf>,
     /// `HILARE_TOKEN`.
@@ -281,6 +289,8 @@ pub struct ServeFlags {
     pub foxglove: Option<SocketAddr>,
     /// `--no-foxglove`.
     pub no_foxglove: bool,
+    /// `--zenoh`, `--zenoh-connect`, ….
+    pub zenoh: super::bus::ZenohFlags,
 }
 
 /// A `--robot` flag.
@@ -465,9 +475,15 @@ impl ServeConfig {
             .emulated
             .or(file.server.emulated)
             .unwrap_or(if robots.is_empty() { 1 } else { 0 });
+        let prefix = flags
+            .emulated_prefix
+            .clone()
+            .or(file.server.emulated_prefix.clone())
+            .unwrap_or_else(|| "sim".into());
+        check_id(&prefix).map_err(anyhow::Error::msg)?;
         for n in 1..=emulated {
             robots.push(RobotConfig {
-                id: format!("sim-{n}"),
+                id: format!("{prefix}-{n}"),
                 kind: RobotKind::Emulated,
                 start: Some(Pose::new(200.0, 200.0, 0.0)),
                 params: ControllerParams::PAPER,
@@ -482,8 +498,10 @@ impl ServeConfig {
         if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
             anyhow::bail!("robot id {:?} is given twice", w[0]);
         }
+        let bus = super::bus::BusConfig::resolve(file.zenoh.as_ref(), &flags.zenoh)?;
+        // On the bus, a daemon with no robots of its own is a gateway to the others'.
         anyhow::ensure!(
-            !robots.is_empty(),
+            !robots.is_empty() || bus.is_some(),
             "no robots to serve: give --robot ID=DEVICE, --emulated N, or a config file"
         );
         let foxglove = if flags.no_foxglove {
@@ -540,6 +558,7 @@ impl ServeConfig {
             limits.max_connections
         );
         Ok(Self {
+            bus,
             listen,
             log_dir,
             token,

@@ -1,6 +1,7 @@
 //! `hilare serve`: robots, HTTP API and MCAP logging in one daemon.
 
 pub mod api;
+pub mod bus;
 pub mod config;
 pub mod conn;
 pub mod fleet;
@@ -65,6 +66,15 @@ pub async fn run_until(
     for r in fleet.robots.values() {
         tracing::info!(robot = %r.config.id, kind = ?r.config.kind, "serving robot");
     }
+    let bus = match &cfg.bus {
+        Some(b) => {
+            let ids = fleet.robots.keys().cloned().collect();
+            let bus = bus::Bus::open(b, ids).await?;
+            tracing::info!(name = %bus.host, "on the fleet bus (Zenoh)");
+            Some(bus)
+        }
+        None => None,
+    };
     let (stopping, shutdown) = tokio::sync::watch::channel(false);
     let state = Arc::new(AppState {
         fleet,
@@ -73,7 +83,11 @@ pub async fn run_until(
         log_dropped: logger.dropped_handle(),
         log_error: logger.error_watch(),
         shutdown,
+        bus: bus.clone(),
     });
+    if let Some(bus) = &bus {
+        bus.serve_local(&state).await?;
+    }
     // A log that stops (or starts again) being written is news on every robot's stream.
     let mut log_error = logger.error_watch();
     let weak = Arc::downgrade(&state);
@@ -117,6 +131,9 @@ pub async fn run_until(
     // `stop` has stopped the robots by the time connections are drained
     // (that drain is capped), so nothing left open on the HTTP side delays it.
     conn::serve(listener, app, cfg.limits, stop).await;
+    if let Some(bus) = bus {
+        bus.close().await;
+    }
     tracing::info!("shutting down: finishing the MCAP file");
     drop(state);
     let dropped = logger.dropped();

@@ -1,0 +1,335 @@
+//! `hilare bench fleet`: many daemons on one bus, one gateway following every
+//! robot: the telemetry rate per robot at the gateway, the latency the bus
+//! adds (owner SSE → gateway SSE, same sample, one clock) and the gateway's
+//! CPU and bytes received.
+//!
+//! Every daemon is a real `hilare serve` process of this binary on loopback,
+//! with emulated robots; the figures are read from outside, as a user would.
+
+use std::collections::HashMap;
+use std::io::BufRead;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+/// What `hilare bench fleet` measures.
+#[derive(Debug, Serialize)]
+pub struct FleetBench {
+    /// Daemons driving robots.
+    pub daemons: u32,
+    /// Robots per daemon.
+    pub robots_per_daemon: u32,
+    /// Robots the gateway listed.
+    pub robots_listed: usize,
+    /// Seconds measured.
+    pub seconds: f64,
+    /// Telemetry rate per robot at the gateway's SSE: the slowest robot.
+    pub rate_min_hz: f64,
+    /// The median robot.
+    pub rate_median_hz: f64,
+    /// Latency the bus path adds, median.
+    pub latency_p50_ms: f64,
+    /// 99th percentile.
+    pub latency_p99_ms: f64,
+    /// Samples matched for the latency.
+    pub latency_samples: usize,
+    /// The gateway's CPU, % of one core.
+    pub gateway_cpu_pct: f64,
+    /// One robot-driving daemon's CPU, % of one core, for comparison.
+    pub owner_cpu_pct: f64,
+    /// Bytes the gateway read per second (its sockets: the bus and HTTP), per robot.
+    pub gateway_rx_bytes_per_s_per_robot: f64,
+    /// Mean JSON payload of one telemetry sample.
+    pub telemetry_payload_bytes: f64,
+}
+
+struct Daemon {
+    child: Child,
+    base: String,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start(exe: &Path, args: &[String]) -> anyhow::Result<Daemon> {
+    let mut child = Command::new(exe)
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--no-foxglove",
+            "--zenoh-no-multicast",
+        ])
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let out = child
+        .stdout
+        .take()
+        .ok_or_else(|| anyhow::anyhow!("no stdout"))?;
+    let mut lines = std::io::BufReader::new(out).lines();
+    let base = loop {
+        match lines.next() {
+            Some(Ok(l)) => {
+                if let Some(u) = l.strip_prefix("listening on ") {
+                    break u.trim().to_string();
+                }
+            }
+            _ => anyhow::bail!("a daemon did not start: {args:?}"),
+        }
+    };
+    // Keep reading so the daemon never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Ok(Daemon { child, base })
+}
+
+/// utime + stime of `pid`, seconds.
+fn cpu_s(pid: u32) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0.0;
+    };
+    // Fields after the command name, which may hold spaces, closed by ')'.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = [11, 12]
+        .iter()
+        .filter_map(|&i| f.get(i).and_then(|v| v.parse::<f64>().ok()))
+        .sum();
+    let hz = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK)
+        .ok()
+        .flatten()
+        .unwrap_or(100) as f64;
+    ticks / hz
+}
+
+/// Bytes `pid` has read (`rchar`: sockets and files).
+fn rchar(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/io"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("rchar: "))
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or(0.0)
+}
+
+type Arrivals = Arc<Mutex<HashMap<(String, u64), Instant>>>;
+
+#[derive(Default)]
+struct Seen {
+    count: u64,
+    latencies_ms: Vec<f64>,
+    payload_bytes: u64,
+}
+
+/// Follows one SSE stream; records telemetry arrivals (owner) or matches them (gateway).
+async fn follow(
+    c: reqwest::Client,
+    url: String,
+    robot: String,
+    owner: Arrivals,
+    is_gateway: bool,
+    measuring: Arc<std::sync::atomic::AtomicBool>,
+    until: Instant,
+) -> Seen {
+    let mut seen = Seen::default();
+    let Ok(mut resp) = c.get(&url).send().await else {
+        return seen;
+    };
+    let mut buf = String::new();
+    while Instant::now() < until {
+        let chunk = match tokio::time::timeout_at(until.into(), resp.chunk()).await {
+            Ok(Ok(Some(c))) => c,
+            _ => break,
+        };
+        let now = Instant::now();
+        buf.push_str(&String::from_utf8_lossy(&chunk));
+        while let Some(end) = buf.find("\n\n") {
+            let block: String = buf.drain(..end + 2).collect();
+            let mut id = None;
+            let mut tele = false;
+            let mut data_len = 0;
+            for l in block.lines() {
+                if let Some(v) = l.strip_prefix("id: ") {
+                    id = v.trim().parse::<u64>().ok();
+                } else if l == "event: telemetry" {
+                    tele = true;
+                } else if let Some(d) = l.strip_prefix("data: ") {
+                    data_len = d.len();
+                }
+            }
+            let (Some(id), true) = (id, tele) else {
+                continue;
+            };
+            let key = (robot.clone(), id);
+            if !is_gateway {
+                owner
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .insert(key, now);
+                continue;
+            }
+            if !measuring.load(std::sync::atomic::Ordering::Relaxed) {
+                continue;
+            }
+            seen.count += 1;
+            seen.payload_bytes += data_len as u64;
+            if let Some(t) = owner.lock().unwrap_or_else(|e| e.into_inner()).remove(&key) {
+                seen.latencies_ms
+                    .push(now.saturating_duration_since(t).as_secs_f64() * 1e3);
+            }
+        }
+    }
+    seen
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Runs the benchmark.
+pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<FleetBench> {
+    let exe = std::env::current_exe()?;
+    let dir = std::env::temp_dir().join(format!("hilare-bench-fleet-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let s = |v: &str| v.to_string();
+    let gateway = start(
+        &exe,
+        &[
+            s("--emulated"),
+            s("0"),
+            s("--zenoh-name"),
+            s("gateway"),
+            s("--zenoh-listen"),
+            endpoint.clone(),
+            s("--log-dir"),
+            dir.join("gateway").display().to_string(),
+        ],
+    )?;
+    let mut owners = Vec::new();
+    for d in 1..=daemons {
+        let name = format!("d{d}");
+        owners.push(start(
+            &exe,
+            &[
+                s("--emulated"),
+                robots.to_string(),
+                s("--emulated-prefix"),
+                name.clone(),
+                s("--zenoh-name"),
+                name.clone(),
+                s("--zenoh-connect"),
+                endpoint.clone(),
+                s("--log-dir"),
+                dir.join(&name).display().to_string(),
+            ],
+        )?);
+    }
+    let c = reqwest::Client::new();
+    let want = (daemons * robots) as usize;
+    let t0 = Instant::now();
+    let listed = loop {
+        let v: serde_json::Value = c
+            .get(format!("{}/api/v1/robots", gateway.base))
+            .send()
+            .await?
+            .json()
+            .await?;
+        let up = v
+            .as_array()
+            .map(|a| a.iter().filter(|r| r["link_state"] == "up").count())
+            .unwrap_or(0);
+        if up >= want {
+            break up;
+        }
+        anyhow::ensure!(
+            t0.elapsed() < Duration::from_secs(90),
+            "the gateway lists {up} robots up of {want} after 90 s"
+        );
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    let arrivals: Arrivals = Arc::default();
+    let measuring = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let warmup = Duration::from_secs(2);
+    let until = Instant::now() + warmup + Duration::from_secs_f64(seconds);
+    let mut tasks = Vec::new();
+    for (d, owner) in owners.iter().enumerate() {
+        for r in 1..=robots {
+            let id = format!("d{}-{r}", d + 1);
+            for (base, is_gw) in [(&owner.base, false), (&gateway.base, true)] {
+                tasks.push(tokio::spawn(follow(
+                    c.clone(),
+                    format!("{base}/api/v1/robots/{id}/telemetry"),
+                    id.clone(),
+                    arrivals.clone(),
+                    is_gw,
+                    measuring.clone(),
+                    until,
+                )));
+            }
+        }
+    }
+    tokio::time::sleep(warmup).await;
+    let gw_pid = gateway.child.id();
+    let owner_pid = owners.first().map(|o| o.child.id()).unwrap_or(0);
+    let (cpu0, own0, rx0, m0) = (
+        cpu_s(gw_pid),
+        cpu_s(owner_pid),
+        rchar(gw_pid),
+        Instant::now(),
+    );
+    measuring.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut per_robot = Vec::new();
+    let mut lat = Vec::new();
+    let mut payload = (0u64, 0u64);
+    for t in tasks {
+        let seen = t.await?;
+        if seen.count > 0 || !seen.latencies_ms.is_empty() {
+            per_robot.push(seen.count as f64);
+            payload.0 += seen.payload_bytes;
+            payload.1 += seen.count;
+            lat.extend(seen.latencies_ms);
+        }
+    }
+    let span = m0.elapsed().as_secs_f64();
+    let (cpu1, own1, rx1) = (cpu_s(gw_pid), cpu_s(owner_pid), rchar(gw_pid));
+    // Gateway streams only: an owner's stream counts nothing.
+    per_robot.resize(want.max(per_robot.len()), 0.0);
+    let mut rates: Vec<f64> = per_robot.iter().map(|n| n / span).collect();
+    let report = FleetBench {
+        daemons,
+        robots_per_daemon: robots,
+        robots_listed: listed,
+        seconds: span,
+        rate_min_hz: rates.iter().copied().fold(f64::INFINITY, f64::min),
+        rate_median_hz: quantile(&mut rates, 0.5),
+        latency_samples: lat.len(),
+        latency_p50_ms: quantile(&mut lat, 0.5),
+        latency_p99_ms: quantile(&mut lat, 0.99),
+        gateway_cpu_pct: (cpu1 - cpu0) / span * 100.0,
+        owner_cpu_pct: (own1 - own0) / span * 100.0,
+        gateway_rx_bytes_per_s_per_robot: (rx1 - rx0) / span / want as f64,
+        telemetry_payload_bytes: payload.0 as f64 / payload.1.max(1) as f64,
+    };
+    drop(owners);
+    drop(gateway);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(report)
+}

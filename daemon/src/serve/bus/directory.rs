@@ -1,0 +1,263 @@
+//! Who drives which robot, as the bus's liveliness tokens say, and the last
+//! view of each remote robot. A plain state machine: the bus task feeds it.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde_json::Value;
+
+/// Where a robot is, for the API's lookup.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Location {
+    /// This daemon drives it.
+    Local,
+    /// One other daemon drives it.
+    Remote(String),
+    /// Several other daemons claim the id: a clash, reported, never merged.
+    Clash(Vec<String>),
+    /// Its daemon left the bus.
+    Gone(String),
+    /// Nobody on the bus has it.
+    Unknown,
+}
+
+/// The fleet as one daemon sees it.
+#[derive(Debug)]
+pub struct Directory {
+    host: String,
+    local: BTreeSet<String>,
+    /// Remote robot → daemons whose token for it is alive.
+    owners: BTreeMap<String, BTreeSet<String>>,
+    /// (robot, daemon) → its last view, as its owner published it.
+    views: BTreeMap<(String, String), Value>,
+    /// Robot → the daemon that drove it when it left.
+    gone: BTreeMap<String, String>,
+}
+
+impl Directory {
+    /// A directory for the daemon `host` driving `local`.
+    pub fn new(host: &str, local: impl IntoIterator<Item = String>) -> Self {
+        Self {
+            host: host.to_string(),
+            local: local.into_iter().collect(),
+            owners: BTreeMap::new(),
+            views: BTreeMap::new(),
+            gone: BTreeMap::new(),
+        }
+    }
+
+    /// A token `robot` by `host` appeared; returns a warning when it makes a clash.
+    pub fn alive(&mut self, robot: &str, host: &str) -> Option<String> {
+        if host == self.host {
+            return None;
+        }
+        self.gone.remove(robot);
+        let hosts = self.owners.entry(robot.to_string()).or_default();
+        hosts.insert(host.to_string());
+        let mut all: Vec<&str> = hosts.iter().map(String::as_str).collect();
+        if self.local.contains(robot) {
+            all.push(&self.host);
+        }
+        all.sort_unstable();
+        (all.len() > 1).then(|| {
+            format!(
+                "robot id {robot:?} is driven by several daemons ({}); rename all but one, each id must be unique in the fleet",
+                all.join(", ")
+            )
+        })
+    }
+
+    /// The token `robot` by `host` went away (its daemon stopped, died or lost the bus).
+    pub fn dead(&mut self, robot: &str, host: &str) {
+        let Some(hosts) = self.owners.get_mut(robot) else {
+            return;
+        };
+        if !hosts.remove(host) {
+            return;
+        }
+        self.views.remove(&(robot.to_string(), host.to_string()));
+        if hosts.is_empty() {
+            self.owners.remove(robot);
+            self.gone.insert(robot.to_string(), host.to_string());
+        }
+    }
+
+    /// Every robot's token by `host` went away at once.
+    pub fn host_gone(&mut self, host: &str) {
+        let robots: Vec<String> = self
+            .owners
+            .iter()
+            .filter(|(_, h)| h.contains(host))
+            .map(|(r, _)| r.clone())
+            .collect();
+        for r in robots {
+            self.dead(&r, host);
+        }
+    }
+
+    /// The last view `host` published for `robot`; ignored unless its token is alive.
+    pub fn set_view(&mut self, robot: &str, host: &str, view: Value) {
+        if self.owners.get(robot).is_some_and(|h| h.contains(host)) {
+            self.views
+                .insert((robot.to_string(), host.to_string()), view);
+        }
+    }
+
+    /// A telemetry sample of a remote robot: the view's pose and telemetry follow it.
+    pub fn telemetry(&mut self, robot: &str, sample: &Value) {
+        let Some(host) = self.single_owner(robot) else {
+            return;
+        };
+        if let Some(Value::Object(v)) = self.views.get_mut(&(robot.to_string(), host)) {
+            let mut t = sample.clone();
+            if let Value::Object(m) = &mut t {
+                m.remove("type");
+                if let Some(p) = m.get("pose") {
+                    v.insert("pose".into(), p.clone());
+                }
+            }
+            v.insert("telemetry".into(), t);
+        }
+    }
+
+    fn single_owner(&self, robot: &str) -> Option<String> {
+        let hosts = self.owners.get(robot)?;
+        (hosts.len() == 1)
+            .then(|| hosts.iter().next().cloned())
+            .flatten()
+    }
+
+    /// Where `id` is. This daemon's own robot is served here even in a clash.
+    pub fn locate(&self, id: &str) -> Location {
+        if self.local.contains(id) {
+            return Location::Local;
+        }
+        match self.owners.get(id) {
+            Some(h) if h.len() == 1 => h
+                .iter()
+                .next()
+                .cloned()
+                .map_or(Location::Unknown, Location::Remote),
+            Some(h) => Location::Clash(h.iter().cloned().collect()),
+            None => match self.gone.get(id) {
+                Some(host) => Location::Gone(host.clone()),
+                None => Location::Unknown,
+            },
+        }
+    }
+
+    /// The other daemons that claim `id` too (empty unless it clashes).
+    pub fn clash_with(&self, id: &str, host: &str) -> Vec<String> {
+        let mut all: BTreeSet<&str> = self
+            .owners
+            .get(id)
+            .map(|h| h.iter().map(String::as_str).collect())
+            .unwrap_or_default();
+        if self.local.contains(id) {
+            all.insert(&self.host);
+        }
+        all.remove(host);
+        all.into_iter().map(String::from).collect()
+    }
+
+    /// The remote robots' entries for `GET /api/v1/robots`, each with `host` and `clash_with`.
+    pub fn remote_entries(&self) -> Vec<Value> {
+        let mut out = Vec::new();
+        for (robot, hosts) in &self.owners {
+            for host in hosts {
+                let mut v = match self.views.get(&(robot.clone(), host.clone())) {
+                    Some(Value::Object(m)) => m.clone(),
+                    // Its token came before its first view: what is known.
+                    _ => {
+                        let mut m = serde_json::Map::new();
+                        m.insert("id".into(), Value::String(robot.clone()));
+                        m
+                    }
+                };
+                v.insert("host".into(), Value::String(host.clone()));
+                v.insert(
+                    "clash_with".into(),
+                    serde_json::json!(self.clash_with(robot, host)),
+                );
+                out.push(Value::Object(v));
+            }
+        }
+        out
+    }
+
+    /// Daemons with at least one live robot token.
+    pub fn hosts(&self) -> BTreeSet<String> {
+        self.owners.values().flatten().cloned().collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn dir() -> Directory {
+        Directory::new("a", ["sim-1".to_string()])
+    }
+
+    #[test]
+    fn a_remote_robot_is_found_then_gone_then_back() {
+        let mut d = dir();
+        assert_eq!(d.locate("sim-2"), Location::Unknown);
+        assert_eq!(d.alive("sim-2", "b"), None);
+        assert_eq!(d.locate("sim-2"), Location::Remote("b".into()));
+        d.set_view("sim-2", "b", json!({"id": "sim-2", "link_state": "up"}));
+        let e = d.remote_entries();
+        assert_eq!(e.len(), 1);
+        assert_eq!(e[0]["host"], "b");
+        assert_eq!(e[0]["link_state"], "up");
+        d.dead("sim-2", "b");
+        assert_eq!(d.locate("sim-2"), Location::Gone("b".into()));
+        assert!(
+            d.remote_entries().is_empty(),
+            "a robot that is gone is not listed"
+        );
+        d.alive("sim-2", "b");
+        assert_eq!(d.locate("sim-2"), Location::Remote("b".into()));
+    }
+
+    #[test]
+    fn clashes_are_reported_not_merged() {
+        let mut d = dir();
+        assert_eq!(d.alive("sim-7", "b"), None);
+        let w = d.alive("sim-7", "c").expect("a clash");
+        assert!(w.contains("b, c"), "{w}");
+        assert_eq!(
+            d.locate("sim-7"),
+            Location::Clash(vec!["b".into(), "c".into()])
+        );
+        let e = d.remote_entries();
+        assert_eq!(e.len(), 2, "both are listed");
+        assert_eq!(e[0]["clash_with"], json!(["c"]));
+        // A remote daemon with our own id: ours is served here, and the clash shown.
+        let w = d.alive("sim-1", "b").expect("a clash with ours");
+        assert!(w.contains("a, b"), "{w}");
+        assert_eq!(d.locate("sim-1"), Location::Local);
+        assert_eq!(d.clash_with("sim-1", "a"), ["b"]);
+        d.dead("sim-7", "c");
+        assert_eq!(d.locate("sim-7"), Location::Remote("b".into()));
+    }
+
+    #[test]
+    fn telemetry_updates_the_remote_view_and_views_of_the_dead_are_ignored() {
+        let mut d = dir();
+        d.set_view("sim-2", "b", json!({"id": "sim-2"}));
+        assert!(d.remote_entries().is_empty(), "no token, no entry");
+        d.alive("sim-2", "b");
+        d.set_view("sim-2", "b", json!({"id": "sim-2", "pose": null}));
+        d.telemetry(
+            "sim-2",
+            &json!({"type": "telemetry", "time_ms": 5, "pose": {"x_mm": 1.0, "y_mm": 2.0, "theta_rad": 0.0}}),
+        );
+        let e = &d.remote_entries()[0];
+        assert_eq!(e["pose"]["x_mm"], 1.0);
+        assert_eq!(e["telemetry"]["time_ms"], 5);
+        assert!(e["telemetry"].get("type").is_none());
+        d.host_gone("b");
+        assert_eq!(d.locate("sim-2"), Location::Gone("b".into()));
+    }
+}

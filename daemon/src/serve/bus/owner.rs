@@ -1,0 +1,368 @@
+//! The owner's side: what this daemon puts on the bus for each robot it
+//! drives, and how it answers the queries for them.
+//!
+//! A query is answered by this daemon's own HTTP API (the same handlers, the
+//! same checks, the same problems), so a command sent over the bus behaves
+//! exactly as one sent over HTTP to the owner.
+
+use std::sync::{Arc, Weak};
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::http::{header, Request, StatusCode};
+use serde_json::Value;
+use tokio::sync::broadcast::error::RecvError;
+use tower::ServiceExt;
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+use zenoh::query::Query;
+
+use super::{keys, zerr, Bus};
+use crate::serve::api::{self, AppState};
+use crate::serve::fleet::{Robot, StreamEvent};
+
+/// Marks a request the bus made of this daemon's own API: it is never forwarded again.
+pub const FROM_BUS: &str = "x-hilare-bus";
+
+/// How often each robot's view is put even when nothing happened (for late joiners).
+const STATE_EVERY: Duration = Duration::from_secs(1);
+
+/// Largest answer put in one reply: a run's figure, a plan, a list.
+const REPLY_LIMIT: usize = 16 * 1024 * 1024;
+
+/// Largest chunk of a log file one query returns.
+pub const LOG_CHUNK: u64 = 1024 * 1024;
+
+impl Bus {
+    /// Publishes this daemon's robots and answers their queries (and its logs').
+    pub async fn serve_local(self: &Arc<Self>, state: &Arc<AppState>) -> anyhow::Result<()> {
+        for robot in state.fleet.robots.values() {
+            let id = robot.config.id.clone();
+            let q = self
+                .session
+                .declare_queryable(keys::robot_all(&id))
+                .await
+                .map_err(zerr("cannot declare a queryable"))?;
+            let weak = Arc::downgrade(state);
+            let bus = Arc::downgrade(self);
+            self.spawn(async move {
+                while let Ok(query) = q.recv_async().await {
+                    let (weak, bus) = (weak.clone(), bus.clone());
+                    tokio::spawn(async move {
+                        if let (Some(state), Some(bus)) = (weak.upgrade(), bus.upgrade()) {
+                            answer(&bus, &state, query).await;
+                        }
+                    });
+                }
+            });
+            self.spawn(publish(self.clone(), robot.clone()));
+            self.declare_alive(keys::alive(&id, &self.host)).await?;
+        }
+        let logs = self
+            .session
+            .declare_queryable(format!("{}/**", keys::logs(&self.host)))
+            .await
+            .map_err(zerr("cannot declare the logs queryable"))?;
+        let weak: Weak<AppState> = Arc::downgrade(state);
+        let host = self.host.clone();
+        self.spawn(async move {
+            while let Ok(query) = logs.recv_async().await {
+                let (weak, host) = (weak.clone(), host.clone());
+                tokio::spawn(async move {
+                    if let Some(state) = weak.upgrade() {
+                        answer_logs(&host, &state, query).await;
+                    }
+                });
+            }
+        });
+        Ok(())
+    }
+
+    /// The robot's view as put on the bus: the API's, with the daemon that drives it.
+    pub fn view_json(&self, robot: &Robot) -> Value {
+        let mut v = serde_json::to_value(robot.view()).unwrap_or(Value::Null);
+        if let Value::Object(m) = &mut v {
+            m.insert("host".into(), Value::String(self.host.clone()));
+            m.insert(
+                "clash_with".into(),
+                serde_json::json!(self.clash_with(&robot.config.id, &self.host)),
+            );
+        }
+        v
+    }
+}
+
+/// Puts one robot's stream, plan, runs and view on the bus until it ends.
+async fn publish(bus: Arc<Bus>, robot: Arc<Robot>) {
+    let id = robot.config.id.clone();
+    let s = &bus.session;
+    // Telemetry that cannot go out in time is dropped, newest wins; events are not.
+    let telemetry = s
+        .declare_publisher(keys::telemetry(&id))
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .await;
+    let events = s
+        .declare_publisher(keys::events(&id))
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
+        .await;
+    let (Ok(telemetry), Ok(events)) = (telemetry, events) else {
+        tracing::warn!(robot = %id, "cannot publish the robot on the bus");
+        return;
+    };
+    let (_, mut rx) = robot.subscribe(None);
+    let mut tick = tokio::time::interval(STATE_EVERY);
+    loop {
+        tokio::select! {
+            r = rx.recv() => match r {
+                Ok(p) => {
+                    let Ok(bytes) = serde_json::to_vec(&p.event) else { continue };
+                    let sse_id = p.id.to_string();
+                    if matches!(p.event, StreamEvent::Telemetry(_)) {
+                        let _ = telemetry.put(bytes).attachment(sse_id).await;
+                        continue;
+                    }
+                    let _ = events.put(bytes).attachment(sse_id).await;
+                    match &p.event {
+                        StreamEvent::Plan(v) => put_json(s, keys::plan(&id), v).await,
+                        StreamEvent::Run(v) => put_json(s, keys::run(&id, v.run_id), v).await,
+                        _ => {}
+                    }
+                    put_json(s, keys::state(&id), &bus.view_json(&robot)).await;
+                }
+                Err(RecvError::Lagged(_)) => continue,
+                Err(RecvError::Closed) => break,
+            },
+            _ = tick.tick() => put_json(s, keys::state(&id), &bus.view_json(&robot)).await,
+        }
+    }
+}
+
+async fn put_json(s: &zenoh::Session, key: String, v: &impl serde::Serialize) {
+    if let Ok(bytes) = serde_json::to_vec(v) {
+        let _ = s.put(key, bytes).encoding(Encoding::APPLICATION_JSON).await;
+    }
+}
+
+/// Answers one query on `hilare/ROBOT/**` by this daemon's own API.
+async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
+    let ke = query.key_expr().clone();
+    if ke.is_wild() {
+        // `hilare/*/state`, `hilare/**`: each robot answers with its view.
+        for robot in state.fleet.robots.values() {
+            let key = keys::state(&robot.config.id);
+            let Ok(k) = zenoh::key_expr::KeyExpr::new(key.as_str()) else {
+                continue;
+            };
+            if ke.intersects(&k) {
+                let Ok(bytes) = serde_json::to_vec(&bus.view_json(robot)) else {
+                    continue;
+                };
+                let _ = query
+                    .reply(k, bytes)
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .attachment("200")
+                    .await;
+            }
+        }
+        return;
+    }
+    let Some((id, sub)) = keys::split(ke.as_str()) else {
+        return;
+    };
+    let Some(robot) = state.fleet.get(id) else {
+        return;
+    };
+    if sub == "state" {
+        if let Ok(bytes) = serde_json::to_vec(&bus.view_json(robot)) {
+            let _ = query
+                .reply(ke.clone(), bytes)
+                .encoding(Encoding::APPLICATION_JSON)
+                .attachment("200")
+                .await;
+        }
+        return;
+    }
+    if sub == "telemetry" {
+        match robot.view().telemetry {
+            Some(t) => {
+                let ev = StreamEvent::Telemetry(t);
+                if let Ok(bytes) = serde_json::to_vec(&ev) {
+                    let _ = query
+                        .reply(ke.clone(), bytes)
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .attachment("200")
+                        .await;
+                }
+            }
+            None => reply_problem(&query, StatusCode::NOT_FOUND, "no telemetry yet").await,
+        }
+        return;
+    }
+    let Some((method, path)) = keys::key_to_http(sub) else {
+        reply_problem(
+            &query,
+            StatusCode::NOT_FOUND,
+            &format!("no query {sub:?}; see docs/fleet.md for the key layout"),
+        )
+        .await;
+        return;
+    };
+    let uri = if path.is_empty() {
+        format!("/api/v1/robots/{id}")
+    } else {
+        format!("/api/v1/robots/{id}/{path}")
+    };
+    let body = query
+        .payload()
+        .map(|p| p.to_bytes().into_owned())
+        .unwrap_or_default();
+    let method = match method {
+        keys::Method::Get => "GET",
+        keys::Method::Put => "PUT",
+        keys::Method::Post => "POST",
+    };
+    let (status, ct, bytes) = match call_api(state, method, &uri, body).await {
+        Ok(r) => r,
+        Err(e) => {
+            reply_problem(&query, StatusCode::INTERNAL_SERVER_ERROR, &e).await;
+            return;
+        }
+    };
+    if status.is_success() {
+        let _ = query
+            .reply(ke.clone(), bytes)
+            .encoding(Encoding::from(ct))
+            .attachment(status.as_u16().to_string())
+            .await;
+    } else {
+        let _ = query.reply_err(bytes).encoding(Encoding::from(ct)).await;
+    }
+}
+
+/// Runs one request through this daemon's own API; (status, content type, body).
+pub async fn call_api(
+    state: &Arc<AppState>,
+    method: &str,
+    uri: &str,
+    body: Vec<u8>,
+) -> Result<(StatusCode, String, Vec<u8>), String> {
+    let mut req = Request::builder()
+        .method(method)
+        .uri(uri)
+        .header(FROM_BUS, "1");
+    if !body.is_empty() {
+        req = req.header(header::CONTENT_TYPE, "application/json");
+    }
+    if let Some(t) = &state.token {
+        // The bus is this daemon's own: its access is Zenoh's (TLS, auth), not HTTP's.
+        req = req.header(header::AUTHORIZATION, format!("Bearer {t}"));
+    }
+    let req = req.body(Body::from(body)).map_err(|e| e.to_string())?;
+    let resp = api::router(state.clone())
+        .oneshot(req)
+        .await
+        .map_err(|e| e.to_string())?;
+    let status = resp.status();
+    let ct = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("application/octet-stream")
+        .to_string();
+    let bytes = axum::body::to_bytes(resp.into_body(), REPLY_LIMIT)
+        .await
+        .map_err(|e| format!("the answer is too large for the bus: {e}"))?;
+    Ok((status, ct, bytes.to_vec()))
+}
+
+/// Replies with a problem+json error.
+pub async fn reply_problem(query: &Query, status: StatusCode, detail: &str) {
+    let body = serde_json::json!({
+        "type": "about:blank",
+        "title": status.canonical_reason().unwrap_or("Error"),
+        "status": status.as_u16(),
+        "detail": detail,
+    });
+    let _ = query
+        .reply_err(body.to_string())
+        .encoding(Encoding::from("application/problem+json"))
+        .await;
+}
+
+/// Answers `hilare/@hosts/HOST/logs` (the list) and `…/logs/NAME?offset=N` (a chunk).
+async fn answer_logs(host: &str, state: &Arc<AppState>, query: Query) {
+    let ke = query.key_expr().clone();
+    let list_key = keys::logs(host);
+    if ke.as_str() == list_key || ke.is_wild() {
+        match call_api(state, "GET", "/api/v1/logs", Vec::new()).await {
+            Ok((s, _, bytes)) if s.is_success() => {
+                if let Ok(k) = zenoh::key_expr::KeyExpr::new(list_key) {
+                    let _ = query
+                        .reply(k, bytes)
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .attachment("200")
+                        .await;
+                }
+            }
+            Ok((_, _, bytes)) => {
+                let _ = query.reply_err(bytes).await;
+            }
+            Err(e) => reply_problem(&query, StatusCode::INTERNAL_SERVER_ERROR, &e).await,
+        }
+        return;
+    }
+    let Some(name) = ke.as_str().strip_prefix(&format!("{list_key}/")) else {
+        return;
+    };
+    if !api::log_name_ok(name) {
+        reply_problem(
+            &query,
+            StatusCode::BAD_REQUEST,
+            &format!("{name:?} is not a log file name"),
+        )
+        .await;
+        return;
+    }
+    let offset: u64 = query
+        .parameters()
+        .get("offset")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let path = state.log_dir.join(name);
+    let chunk = tokio::task::spawn_blocking(move || read_chunk(&path, offset)).await;
+    match chunk {
+        Ok(Ok((bytes, size))) => {
+            let _ = query
+                .reply(ke.clone(), bytes)
+                .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                .attachment(size.to_string())
+                .await;
+        }
+        Ok(Err(e)) if e.kind() == std::io::ErrorKind::NotFound => {
+            reply_problem(
+                &query,
+                StatusCode::NOT_FOUND,
+                &format!("no log file {name} on {host}"),
+            )
+            .await
+        }
+        Ok(Err(e)) => {
+            reply_problem(&query, StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()).await
+        }
+        Err(e) => reply_problem(&query, StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()).await,
+    }
+}
+
+/// Up to [`LOG_CHUNK`] bytes of a file from `offset`, and the file's size then.
+fn read_chunk(path: &std::path::Path, offset: u64) -> std::io::Result<(Vec<u8>, u64)> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path)?;
+    let size = f.metadata()?.len();
+    f.seek(SeekFrom::Start(offset.min(size)))?;
+    let mut buf = Vec::new();
+    f.take(LOG_CHUNK).read_to_end(&mut buf)?;
+    Ok((buf, size))
+}
