@@ -242,8 +242,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     b.latency_p50_ms, b.latency_p99_ms, b.latency_samples
                 );
                 println!(
-                    "fleet: gateway {:.0} % of one core (one owner daemon {:.0} %), {:.0} bytes/s read per robot, telemetry payload {:.0} bytes",
-                    b.gateway_cpu_pct, b.owner_cpu_pct, b.gateway_rx_bytes_per_s_per_robot, b.telemetry_payload_bytes
+                    "fleet: gateway {:.0} % of one core (one owner daemon {:.0} %), {:.0} bytes/s per robot on the bus into it, telemetry payload {:.0} bytes, state payload {:.0} bytes",
+                    b.gateway_cpu_pct, b.owner_cpu_pct, b.gateway_rx_bytes_per_s_per_robot, b.telemetry_payload_bytes, b.state_payload_bytes
                 );
             }
         }

@@ -40,10 +40,12 @@ pub struct FleetBench {
     pub gateway_cpu_pct: f64,
     /// One robot-driving daemon's CPU, % of one core, for comparison.
     pub owner_cpu_pct: f64,
-    /// Bytes the gateway read per second (its sockets: the bus and HTTP), per robot.
+    /// Bytes per second the daemons sent the gateway over the bus (TCP payload), per robot.
     pub gateway_rx_bytes_per_s_per_robot: f64,
     /// Mean JSON payload of one telemetry sample.
     pub telemetry_payload_bytes: f64,
+    /// Mean JSON payload of one robot's state (put once a second, and on each event).
+    pub state_payload_bytes: f64,
 }
 
 struct Daemon {
@@ -110,16 +112,46 @@ fn cpu_s(pid: u32) -> f64 {
     ticks / hz
 }
 
-/// Bytes `pid` has read (`rchar`: sockets and files).
-fn rchar(pid: u32) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/io"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("rchar: "))
-                .and_then(|v| v.trim().parse().ok())
-        })
-        .unwrap_or(0.0)
+/// A TCP relay to the gateway's bus port that counts the bytes the daemons send it:
+/// the bus's own bytes on the wire (Zenoh framing, keys, keep-alives included).
+async fn counting_relay(
+    to: std::net::SocketAddr,
+) -> anyhow::Result<(std::net::SocketAddr, Arc<std::sync::atomic::AtomicU64>)> {
+    let l = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = l.local_addr()?;
+    let count = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let total = count.clone();
+    tokio::spawn(async move {
+        while let Ok((mut inbound, _)) = l.accept().await {
+            let total = total.clone();
+            tokio::spawn(async move {
+                use tokio::io::{AsyncReadExt, AsyncWriteExt};
+                let Ok(mut out) = tokio::net::TcpStream::connect(to).await else {
+                    return;
+                };
+                let _ = inbound.set_nodelay(true);
+                let _ = out.set_nodelay(true);
+                let (mut ri, mut wi) = inbound.split();
+                let (mut ro, mut wo) = out.split();
+                let mut buf = vec![0u8; 64 * 1024];
+                let up = async {
+                    while let Ok(n) = ri.read(&mut buf).await {
+                        if n == 0 || wo.write_all(&buf[..n]).await.is_err() {
+                            break;
+                        }
+                        total.fetch_add(n as u64, std::sync::atomic::Ordering::Relaxed);
+                    }
+                };
+                let down = tokio::io::copy(&mut ro, &mut wi);
+                tokio::select! { _ = up => {}, _ = down => {} }
+            });
+        }
+    });
+    Ok((addr, count))
+}
+
+fn wire(n: &std::sync::atomic::AtomicU64) -> f64 {
+    n.load(std::sync::atomic::Ordering::Relaxed) as f64
 }
 
 type Arrivals = Arc<Mutex<HashMap<(String, u64), Instant>>>;
@@ -209,6 +241,9 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
         .local_addr()?
         .port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
+    let (relay, wire_bytes) =
+        counting_relay(std::net::SocketAddr::from(([127, 0, 0, 1], port))).await?;
+    let via_relay = format!("tcp/{relay}");
     let s = |v: &str| v.to_string();
     let gateway = start(
         &exe,
@@ -236,7 +271,7 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
                 s("--zenoh-name"),
                 name.clone(),
                 s("--zenoh-connect"),
-                endpoint.clone(),
+                via_relay.clone(),
                 s("--log-dir"),
                 dir.join(&name).display().to_string(),
             ],
@@ -245,7 +280,7 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
     let c = reqwest::Client::new();
     let want = (daemons * robots) as usize;
     let t0 = Instant::now();
-    let listed = loop {
+    let (listed, state_bytes) = loop {
         let v: serde_json::Value = c
             .get(format!("{}/api/v1/robots", gateway.base))
             .send()
@@ -257,11 +292,19 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
             .map(|a| a.iter().filter(|r| r["link_state"] == "up").count())
             .unwrap_or(0);
         if up >= want {
-            break up;
+            // A view as the state key carries it, host and clash_with included.
+            let sizes: Vec<usize> = v
+                .as_array()
+                .map(|a| a.iter().map(|r| r.to_string().len()).collect())
+                .unwrap_or_default();
+            break (
+                up,
+                sizes.iter().sum::<usize>() as f64 / sizes.len().max(1) as f64,
+            );
         }
         anyhow::ensure!(
-            t0.elapsed() < Duration::from_secs(90),
-            "the gateway lists {up} robots up of {want} after 90 s"
+            t0.elapsed() < Duration::from_secs(180),
+            "the gateway lists {up} robots up of {want} after 180 s"
         );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
@@ -292,7 +335,7 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
     let (cpu0, own0, rx0, m0) = (
         cpu_s(gw_pid),
         cpu_s(owner_pid),
-        rchar(gw_pid),
+        wire(&wire_bytes),
         Instant::now(),
     );
     measuring.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -309,7 +352,7 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
         }
     }
     let span = m0.elapsed().as_secs_f64();
-    let (cpu1, own1, rx1) = (cpu_s(gw_pid), cpu_s(owner_pid), rchar(gw_pid));
+    let (cpu1, own1, rx1) = (cpu_s(gw_pid), cpu_s(owner_pid), wire(&wire_bytes));
     // Gateway streams only: an owner's stream counts nothing.
     per_robot.resize(want.max(per_robot.len()), 0.0);
     let mut rates: Vec<f64> = per_robot.iter().map(|n| n / span).collect();
@@ -327,6 +370,7 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
         owner_cpu_pct: (own1 - own0) / span * 100.0,
         gateway_rx_bytes_per_s_per_robot: (rx1 - rx0) / span / want as f64,
         telemetry_payload_bytes: payload.0 as f64 / payload.1.max(1) as f64,
+        state_payload_bytes: state_bytes,
     };
     drop(owners);
     drop(gateway);
