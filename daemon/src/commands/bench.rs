@@ -19,6 +19,28 @@ pub(super) fn run(cmd: BenchCmd) -> anyhow::Result<()> {
             );
             }
         }
+        BenchCmd::Fleet {
+            daemons,
+            robots,
+            seconds,
+            json,
+        } => {
+            let b = super::runtime()?
+                .block_on(crate::serve::bus::bench::run(daemons, robots, seconds))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "fleet: {} daemons x {} emulated robots, one gateway listing {}: telemetry at the gateway {:.1} Hz per robot (slowest {:.1}); bus latency owner SSE -> gateway SSE p50 {:.2} ms, p99 {:.2} ms ({} samples)",
+                    b.daemons, b.robots_per_daemon, b.robots_listed, b.rate_median_hz, b.rate_min_hz,
+                    b.latency_p50_ms, b.latency_p99_ms, b.latency_samples
+                );
+                println!(
+                    "fleet: gateway {:.0} % of one core (one owner daemon {:.0} %), {:.0} bytes/s per robot on the bus into it, telemetry payload {:.0} bytes, state payload {:.0} bytes",
+                    b.gateway_cpu_pct, b.owner_cpu_pct, b.gateway_rx_bytes_per_s_per_robot, b.telemetry_payload_bytes, b.state_payload_bytes
+                );
+            }
+        }
         BenchCmd::Stock { rtt_ms, json } => {
             let rows = crate::bench::stock(&rtt_ms)?;
             if json {

@@ -12,11 +12,19 @@ pub(super) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
         log_formats: cmd.log_format,
         robots: cmd.robots,
         emulated: cmd.emulated,
+        emulated_prefix: cmd.emulated_prefix,
         token_file: cmd.token_file,
         env_token: std::env::var("HILARE_TOKEN").ok(),
         foxglove: cmd.foxglove,
         no_foxglove: cmd.no_foxglove,
         time_scale: Some(cmd.time_scale),
+        zenoh: crate::serve::bus::ZenohFlags {
+            enabled: cmd.zenoh,
+            connect: cmd.zenoh_connect,
+            listen: cmd.zenoh_listen,
+            name: cmd.zenoh_name,
+            no_multicast: cmd.zenoh_no_multicast,
+        },
     })?;
     super::runtime()?.block_on(crate::serve::run(cfg))
 }
