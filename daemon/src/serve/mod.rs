@@ -22,9 +22,17 @@ use self::mcap_log::McapLogger;
 /// Runs the daemon until SIGINT or SIGTERM, then finishes the MCAP file.
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     run_until(cfg, shutdown(), |addr, _| {
-        // The first line is for scripts and tests that asked for port 0.
-        println!("listening on http://{addr}");
-        println!("web UI on http://{addr}/ (API under /api/v1); Ctrl-C stops the daemon");
+        use std::io::Write;
+        // The last line is for scripts and tests that asked for port 0; they
+        // may stop reading after it, so nothing follows it and a closed
+        // stdout is no error.
+        let mut out = std::io::stdout();
+        let _ = writeln!(
+            out,
+            "web UI on http://{addr}/ (API under /api/v1); Ctrl-C stops the daemon"
+        );
+        let _ = writeln!(out, "listening on http://{addr}");
+        let _ = out.flush();
     })
     .await
 }
