@@ -127,10 +127,17 @@ pub async fn robot_time_passes(ms: u64) {
 
 /// Starts `hilare emulate --pty DEV` with `args`, at [`time_scale`], and waits until the device exists.
 pub async fn emulate(dev: &std::path::Path, args: &[&str]) -> tokio::process::Child {
+    emulate_at(time_scale(), dev, args).await
+}
+
+/// [`emulate`] at `scale` (1: real time, for a stock robot whose control loop runs
+/// in the daemon, across the pty, where a scale would multiply the wall clock's
+/// jitter into robot time).
+pub async fn emulate_at(scale: f64, dev: &std::path::Path, args: &[&str]) -> tokio::process::Child {
     use tokio::io::AsyncBufReadExt;
     let mut emu = tokio::process::Command::new(hilare_bin())
         .arg("emulate")
-        .args(time_scale_args())
+        .args(["--time-scale".to_string(), scale.to_string()])
         .args(args)
         .arg("--pty")
         .arg(dev)
@@ -155,10 +162,22 @@ pub async fn emulate_piped(
     tokio::process::Child,
     tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
 ) {
+    emulate_piped_at(time_scale(), dev, args).await
+}
+
+/// [`emulate_piped`] at `scale`.
+pub async fn emulate_piped_at(
+    scale: f64,
+    dev: &std::path::Path,
+    args: &[&str],
+) -> (
+    tokio::process::Child,
+    tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
+) {
     use tokio::io::AsyncBufReadExt;
     let mut emu = tokio::process::Command::new(hilare_bin())
         .arg("emulate")
-        .args(time_scale_args())
+        .args(["--time-scale".to_string(), scale.to_string()])
         .args(args)
         .arg("--pty")
         .arg(dev)

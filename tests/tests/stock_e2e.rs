@@ -7,7 +7,10 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 
-use hilare_tests::{emulate, emulate_piped, emulator_final_line, get_json, serve, stop};
+// Real time: the stock driver's control loop runs in the daemon, across the pty,
+// and a time scale multiplies the wall clock's jitter into robot time (at 5x
+// the rectangle's cross-track error went from 3.7 to 6.0 mm).
+use hilare_tests::{emulate_at, emulate_piped_at, emulator_final_line, get_json, serve_at, stop};
 
 /// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds it.
 async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
@@ -20,12 +23,15 @@ async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) 
         ),
     )
     .expect("config");
-    serve(&[
-        "--config".into(),
-        cfg.display().to_string(),
-        "--log-dir".into(),
-        dir.join("logs").display().to_string(),
-    ])
+    serve_at(
+        1.0,
+        &[
+            "--config".into(),
+            cfg.display().to_string(),
+            "--log-dir".into(),
+            dir.join("logs").display().to_string(),
+        ],
+    )
     .await
 }
 
@@ -97,7 +103,12 @@ fn numbers_after(line: &str, key: &str) -> Vec<f64> {
 async fn stock_robot_runs_the_rectangle_end_to_end() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
-    let emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let emu = emulate_at(
+        1.0,
+        &dev,
+        &["--protocol", "asercom", "--start", "200,200,0"],
+    )
+    .await;
     let (daemon, base) = serve_stock(dir.path(), &dev).await;
     let c = reqwest::Client::new();
     let robot = wait_up(&c, &base).await;
@@ -135,7 +146,8 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
 async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
-    let (emu, out) = emulate_piped(
+    let (emu, out) = emulate_piped_at(
+        1.0,
         &dev,
         &[
             "--protocol",
@@ -197,7 +209,8 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let dev = dir.path().join("stock");
     // On the first straight the speeds are 0x013E steps/s: without its
     // 0xBC, a packet holds no CR or LF and the firmware would stay deaf.
-    let (emu, out) = emulate_piped(
+    let (emu, out) = emulate_piped_at(
+        1.0,
         &dev,
         &[
             "--protocol",
@@ -236,7 +249,12 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
 async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("epuck");
-    let _emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let _emu = emulate_at(
+        1.0,
+        &dev,
+        &["--protocol", "asercom", "--start", "200,200,0"],
+    )
+    .await;
     let c = reqwest::Client::new();
     let logs = dir.path().join("logs").display().to_string();
     let robot_until = |base: String, pred: fn(&Value) -> bool| {
@@ -248,12 +266,15 @@ async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     };
     // hilare's protocol to a stock robot: the unanswered hello is explained.
     let flag = format!("stock={}", dev.display());
-    let (daemon, base) = serve(&[
-        "--robot".into(),
-        flag.clone(),
-        "--log-dir".into(),
-        logs.clone(),
-    ])
+    let (daemon, base) = serve_at(
+        1.0,
+        &[
+            "--robot".into(),
+            flag.clone(),
+            "--log-dir".into(),
+            logs.clone(),
+        ],
+    )
     .await;
     let v = robot_until(base, |v| {
         v["link_error"]
@@ -266,12 +287,15 @@ async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     assert!(e.contains(&format!("{flag}:asercom")), "{e}");
     stop(daemon, Signal::SIGINT).await;
     // As told: the stock protocol from the command line.
-    let (daemon, base) = serve(&[
-        "--robot".into(),
-        format!("{flag}:asercom"),
-        "--log-dir".into(),
-        logs,
-    ])
+    let (daemon, base) = serve_at(
+        1.0,
+        &[
+            "--robot".into(),
+            format!("{flag}:asercom"),
+            "--log-dir".into(),
+            logs,
+        ],
+    )
     .await;
     robot_until(base, |v| v["link_state"] == "up").await;
     stop(daemon, Signal::SIGINT).await;
