@@ -195,12 +195,14 @@ async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
     );
 }
 
-/// The link's clock, as the stock robot's last telemetry gave it.
+/// The link's clock, as the stock robot's first telemetry after now gives it.
 async fn link_ms(c: &reqwest::Client, base: &str) -> u64 {
-    let v = get_json(c, format!("{base}/api/v1/robots/stock")).await;
-    v["telemetry"]["time_ms"]
-        .as_u64()
-        .unwrap_or_else(|| panic!("telemetry in {v}"))
+    let limit = Duration::from_secs(30);
+    let v = hilare_tests::robot_until(c, base, "stock", "telemetry", limit, |v| {
+        v["telemetry"]["time_ms"].is_u64()
+    })
+    .await;
+    v["telemetry"]["time_ms"].as_u64().unwrap_or_default()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
