@@ -265,7 +265,7 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
 
     // `hilare report` finds the same run in the log and computes the same metrics.
     let bytes = std::fs::read(log_dir.join(&log_file)).expect("log");
-    let runs = hilare_daemon::report::runs(&bytes, "sim-1", None).expect("report");
+    let runs = hilare_daemon::tools::report::runs(&bytes, "sim-1", None).expect("report");
     assert_eq!(runs.len(), 1);
     let r = &runs[0];
     assert_eq!(r.end_state, "completed");
@@ -277,9 +277,9 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
     );
     assert!((r.avg_linear_velocity_error_mm_s - verr).abs() < 0.01);
     assert!((r.duration_s - duration).abs() < 0.05);
-    let svg = hilare_daemon::report::path_svg(r);
+    let svg = hilare_daemon::tools::report::path_svg(r);
     assert!(svg.contains("<polyline") && svg.contains("driven path"));
-    assert!(hilare_daemon::report::velocity_svg(r).contains("linear velocity error"));
+    assert!(hilare_daemon::tools::report::velocity_svg(r).contains("linear velocity error"));
 }
 
 fn check_mcap(path: &Path, run_s: f64) {
