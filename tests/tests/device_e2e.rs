@@ -99,23 +99,11 @@ async fn plans_survive_a_daemon_restart_and_not_a_robot_restart() {
 async fn the_measured_geometry_is_sent_to_the_robot() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("epuck");
-    let cfg = dir.path().join("h.toml");
     // The emulated wheels are 40 mm; tell the robot they are 44 mm.
-    std::fs::write(
-        &cfg,
-        format!(
-            "[[robots]]\nid = \"r\"\ndevice = {:?}\nwheel_diameter_mm = 44\naxle_mm = 54\n",
-            dev.display().to_string()
-        ),
-    )
-    .expect("config");
+    let args = robot_config(dir.path(), &dev, "wheel_diameter_mm = 44\naxle_mm = 54\n");
     let c = reqwest::Client::new();
     let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
-    let (daemon, base) = serve_with(
-        &["--config".into(), cfg.display().to_string()],
-        &dir.path().join("logs"),
-    )
-    .await;
+    let (daemon, base) = serve_with(&args, &dir.path().join("logs")).await;
     robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
     let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 400, "y_mm": 200}]});
     let r = c
@@ -281,22 +269,14 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
 async fn a_plans_params_override_the_robots_configured_ones_and_harmful_ones_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("epuck");
-    let cfg = dir.path().join("h.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[[robots]]\nid = \"r\"\ndevice = {:?}\nparams = {{ v_r_mm_s = 30, v_max_mm_s = 31 }}\n",
-            dev.display().to_string()
-        ),
-    )
-    .expect("config");
+    let args = robot_config(
+        dir.path(),
+        &dev,
+        "params = { v_r_mm_s = 30, v_max_mm_s = 31 }\n",
+    );
     let c = reqwest::Client::new();
     let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
-    let (daemon, base) = serve_with(
-        &["--config".into(), cfg.display().to_string()],
-        &dir.path().join("logs"),
-    )
-    .await;
+    let (daemon, base) = serve_with(&args, &dir.path().join("logs")).await;
     let v = robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
     assert_eq!(v["v_r_mm_s"], 30.0, "{v}");
     let url = format!("{base}/api/v1/robots/r/plan");
