@@ -263,6 +263,8 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
                 geometry: None,
                 on_link_loss: crate::robot::session::LinkLossPolicy::Stop,
                 on_shutdown: crate::robot::session::ShutdownPolicy::Stop,
+                emulation: Default::default(),
+                ground_truth: None,
             })
             .collect(),
         rotate_bytes: u64::MAX / 2,

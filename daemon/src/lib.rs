@@ -12,3 +12,4 @@ pub mod cli;
 pub mod robot;
 pub mod serve;
 pub mod tools;
+pub mod truth;

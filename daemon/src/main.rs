@@ -364,6 +364,7 @@ async fn emulate(cmd: EmulateCmd) -> anyhow::Result<()> {
             stall_every: cmd.stall_every,
             stall_ms: cmd.stall_ms,
             drop_set_speed_at_ms: cmd.drop_set_speed_at_ms,
+            ..EmulatorConfig::default()
         },
         pty,
     );

@@ -47,6 +47,12 @@ pub struct EmulatorConfig {
     pub stall_ms: u32,
     /// Stock robots only: the first set-speed byte after this robot time is lost.
     pub drop_set_speed_at_ms: Option<u64>,
+    /// Wheel slip: largest fraction of a step lost (as `hilare simulate --slip`).
+    pub slip: f32,
+    /// Standard deviation of each step's length, as a fraction of a step.
+    pub noise: f32,
+    /// Seed of the slip and noise.
+    pub world_seed: u64,
 }
 
 /// The firmware a robot runs, and so the protocol it speaks.
@@ -149,6 +155,9 @@ impl Default for EmulatorConfig {
             stall_every: 0,
             stall_ms: 0,
             drop_set_speed_at_ms: None,
+            slip: 0.0,
+            noise: 0.0,
+            world_seed: 0,
         }
     }
 }
@@ -261,11 +270,16 @@ pub struct Emulator {
 impl Emulator {
     /// Starts the emulator on `pty` in a thread of its own.
     pub fn spawn(config: EmulatorConfig, pty: Pty) -> Self {
+        Self::spawn_tracked(config, pty, None)
+    }
+
+    /// The same, with the robot's true pose sent to `tracker` as an emulated tracker sees it.
+    pub fn spawn_tracked(config: EmulatorConfig, pty: Pty, tracker: Option<TrackerFeed>) -> Self {
         let (tx, rx) = mpsc::channel();
         let path = pty.path().to_path_buf();
         let thread = std::thread::Builder::new()
             .name("hilare-emulator".into())
-            .spawn(move || run(config, pty, rx))
+            .spawn(move || run(config, pty, rx, tracker))
             .ok();
         Self {
             control: tx,
@@ -317,15 +331,34 @@ fn sim_config(config: &EmulatorConfig, boot: u32) -> SimConfig {
     SimConfig {
         start: config.start,
         boot_id: boot ^ (config.seed as u32).rotate_left(16),
+        slip: config.slip,
+        noise: config.noise,
+        seed: config.world_seed.wrapping_add(boot as u64 - 1),
         ..SimConfig::default()
     }
+}
+
+/// Where the emulated tracker's sightings go: the robot's true pose, seen
+/// from outside, stamped with its capture time on the daemon's clock.
+pub struct TrackerFeed {
+    /// How the tracker sees.
+    pub config: crate::truth::emulated::EmulatedTrackerConfig,
+    /// The daemon's side; a full channel loses sightings, as a busy network would.
+    pub sink: tokio::sync::mpsc::Sender<crate::truth::TimedPose>,
 }
 
 fn run(
     config: EmulatorConfig,
     pty: Pty,
     control: mpsc::Receiver<Control>,
+    feed: Option<TrackerFeed>,
 ) -> io::Result<EmulatorStats> {
+    let mut tracker = feed.map(|f| {
+        (
+            crate::truth::emulated::EmulatedTracker::new(f.config),
+            f.sink,
+        )
+    });
     let radio = RadioConfig {
         baud: config.baud,
         latency_ms: config.latency_ms,
@@ -343,6 +376,8 @@ fn run(
         1.0
     };
     let started = Instant::now();
+    // Virtual time 0 on the daemon's clock, to stamp the tracker's captures.
+    let started_unix_ns = crate::serve::mcap_log::now_ns();
     let mut sim_ms: u64 = 0;
     let mut buf = [0u8; 4096];
     let mut bytes = Vec::new();
@@ -398,6 +433,13 @@ fn run(
             uplink.recv(now_ns, &mut bytes);
             robot.host_send(&bytes);
             robot.step_ms();
+            if let Some((t, sink)) = tracker.as_mut() {
+                t.observe(sim_ms, robot.true_pose());
+                while let Some(s) = t.poll(sim_ms) {
+                    let t_ns = started_unix_ns + (s.capture_ms as f64 * 1e6 / scale) as u64;
+                    let _ = sink.try_send(crate::truth::TimedPose { t_ns, pose: s.pose });
+                }
+            }
             downlink.send(now_ns, &robot.host_take());
             downlink.recv(now_ns, &mut pending_out);
         }

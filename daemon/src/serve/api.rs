@@ -716,6 +716,10 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/v1/robots/{id}/resume", post(resume))
         .route("/api/v1/robots/{id}/pose", put(put_pose))
         .route("/api/v1/robots/{id}/telemetry", get(telemetry))
+        .route(
+            "/api/v1/robots/{id}/ground_truth",
+            get(super::truth_input::ground_truth_ws),
+        )
         .route("/api/v1/robots/{id}/runs", get(list_runs))
         .route("/api/v1/robots/{id}/runs/{run_id}", get(get_run))
         .route("/api/v1/logs", get(list_logs))

@@ -14,6 +14,14 @@
 //! params = { k1 = 0.0247, final_approach = "paper" }
 //! on_link_loss = "stop"       # or "continue"
 //! on_shutdown = "stop"        # or "continue"
+//!
+//! [[robots]]                  # an emulated robot on a slippery floor, watched
+//! id = "slippy"               # by an emulated overhead camera
+//! emulated = true
+//! slip = 0.02
+//! noise = 0.05
+//! seed = 1
+//! ground_truth = { source = "emulated", rate_hz = 100, latency_ms = 30, noise_mm = 0.5 }
 //! ```
 
 use std::net::SocketAddr;
@@ -92,8 +100,19 @@ pub struct PoseToml {
 pub struct RobotSection {
     /// Robot id used in the API and log topics.
     pub id: String,
-    /// Serial device.
-    pub device: String,
+    /// Serial device (not for an emulated robot).
+    pub device: Option<String>,
+    /// An emulated robot behind an internal pty pair, instead of a device.
+    #[serde(default)]
+    pub emulated: bool,
+    /// Emulated robots: largest fraction of a step lost to wheel slip (as `hilare simulate --slip`).
+    pub slip: Option<f32>,
+    /// Emulated robots: standard deviation of each step's length, as a fraction of a step.
+    pub noise: Option<f32>,
+    /// Emulated robots: seed of the slip and noise.
+    pub seed: Option<u64>,
+    /// Where the robot's true pose comes from, if anywhere.
+    pub ground_truth: Option<crate::truth::config::GroundTruthToml>,
     /// Serial speed.
     pub baud: Option<u32>,
     /// Pose set when the daemon first reaches the robot.
@@ -181,6 +200,10 @@ pub struct RobotConfig {
     pub on_link_loss: LinkLossPolicy,
     /// What the daemon does with the robot when it shuts down.
     pub on_shutdown: ShutdownPolicy,
+    /// How an emulated robot's wheels meet the floor.
+    pub emulation: crate::truth::config::EmulationConfig,
+    /// The robot's ground-truth source, if it has one.
+    pub ground_truth: Option<crate::truth::config::GroundTruthConfig>,
 }
 
 /// Everything `serve` needs, resolved.
@@ -423,18 +446,39 @@ impl ServeConfig {
             if let Some(p) = &r.params {
                 params = p.apply(params)?;
             }
-            robots.push(RobotConfig {
-                id: r.id.clone(),
-                kind: RobotKind::Serial {
-                    device: r.device.clone(),
+            let kind = match (&r.device, r.emulated) {
+                (Some(device), false) => RobotKind::Serial {
+                    device: device.clone(),
                     baud: r.baud.unwrap_or(115_200),
                 },
+                (None, true) => RobotKind::Emulated,
+                (Some(_), true) => anyhow::bail!(
+                    "robot {:?}: give either device or emulated = true, not both",
+                    r.id
+                ),
+                (None, false) => anyhow::bail!(
+                    "robot {:?}: no device given (or emulated = true for an emulated robot)",
+                    r.id
+                ),
+            };
+            let emulation = crate::truth::config::EmulationConfig::resolve(
+                &r.id, r.emulated, r.slip, r.noise, r.seed,
+            )?;
+            let ground_truth = match &r.ground_truth {
+                Some(g) => Some(g.resolve(&r.id, r.emulated, emulation.seed)?),
+                None => None,
+            };
+            robots.push(RobotConfig {
+                id: r.id.clone(),
+                kind,
                 start: r.start.map(|s| Pose::new(s.x_mm, s.y_mm, s.theta_rad)),
                 params,
                 protocol: r.protocol,
                 geometry: r.geometry()?,
                 on_link_loss: r.on_link_loss,
                 on_shutdown: r.on_shutdown,
+                emulation,
+                ground_truth,
             });
         }
         for f in &flags.robots {
@@ -458,6 +502,8 @@ impl ServeConfig {
                     geometry: None,
                     on_link_loss: LinkLossPolicy::Stop,
                     on_shutdown: ShutdownPolicy::Stop,
+                    emulation: Default::default(),
+                    ground_truth: None,
                 }),
             }
         }
@@ -475,6 +521,8 @@ impl ServeConfig {
                 geometry: None,
                 on_link_loss: LinkLossPolicy::Stop,
                 on_shutdown: ShutdownPolicy::Stop,
+                emulation: Default::default(),
+                ground_truth: None,
             });
         }
         let mut ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();

@@ -198,6 +198,8 @@ pub struct RunView {
     pub samples: u32,
     /// Daemon receive time of the run's first sample, ns since the Unix epoch (its log time in the MCAP file).
     pub start_log_ns: u64,
+    /// The same run measured against the robot's ground truth (`null` when no true pose covered it).
+    pub ground_truth: Option<crate::truth::GroundTruthMetrics>,
 }
 
 /// What the API says about a robot.
@@ -326,10 +328,12 @@ pub struct Robot {
     state: Mutex<RobotState>,
     stream: broadcast::Sender<Published>,
     history: Mutex<History>,
-    log: LogSender,
+    pub(crate) log: LogSender,
     log_file: Arc<Mutex<String>>,
     plans: PlanCache,
     _emulator: Option<Emulator>,
+    /// True poses and the runs measured against them.
+    pub(crate) truth: Mutex<crate::truth::TruthRecorder>,
 }
 
 /// Why a request to a robot failed, for the API to map to a status.
@@ -373,20 +377,26 @@ impl Robot {
         log_file: Arc<Mutex<String>>,
         plans: PlanCache,
     ) -> anyhow::Result<Arc<Self>> {
+        let mut truth_feed = None;
         let (device, baud, emulator) = match &config.kind {
             RobotKind::Serial { device, baud } => (device.clone(), *baud, None),
             RobotKind::Emulated => {
                 let link = runtime_dir.join(&config.id);
                 let pty = Pty::open(Some(&link))
                     .map_err(|e| anyhow::anyhow!("cannot create the pty for {}: {e}", config.id))?;
-                let emu = Emulator::spawn(
+                let seed = config.id.bytes().map(u64::from).sum();
+                let emu = Emulator::spawn_tracked(
                     EmulatorConfig {
                         start: config.start.unwrap_or_default(),
                         protocol: config.protocol,
-                        seed: config.id.bytes().map(u64::from).sum(),
+                        seed,
+                        slip: config.emulation.slip,
+                        noise: config.emulation.noise,
+                        world_seed: config.emulation.seed.unwrap_or(seed),
                         ..EmulatorConfig::default()
                     },
                     pty,
+                    super::truth_input::emulated_feed(&config, &mut truth_feed),
                 );
                 (link.to_string_lossy().into_owned(), 115_200, Some(emu))
             }
@@ -439,7 +449,9 @@ impl Robot {
             log_file,
             plans,
             _emulator: emulator,
+            truth: Mutex::new(crate::truth::TruthRecorder::new()),
         });
+        super::truth_input::spawn(&robot, truth_feed)?;
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
         if robot.config.protocol == crate::robot::emulate::RobotProtocol::Hilare {
@@ -883,6 +895,7 @@ impl Robot {
                             log_file,
                             samples: 0,
                             start_log_ns: log_ns,
+                            ground_truth: None,
                         },
                         waypoints: plan_waypoints,
                         start: Waypoint::new(t.pose.x_mm, t.pose.y_mm),
@@ -891,6 +904,10 @@ impl Robot {
                         metrics: RunMetrics::new(),
                         v_r: s.params.v_r_mm_s,
                     });
+                    if let Some(run) = &s.active {
+                        let last = run.waypoints.last().copied().unwrap_or(run.start);
+                        self.truth_lock().start_run(run_id, last, run.v_r);
+                    }
                 }
             }
             // Within one boot the robot's clock only moves on (wrapping after
@@ -903,6 +920,7 @@ impl Robot {
                 finished = end_active(&mut s, "robot_restarted");
             }
             let link_lost = s.link_lost_in_run;
+            let mut segment = None;
             if let Some(run) = s.active.as_mut() {
                 run.last_time_ms = t.time_ms;
                 if running {
@@ -915,7 +933,16 @@ impl Robot {
                     };
                     let xte = cross_track_error_mm(&t.pose, &prev_wp, &target);
                     run.metrics.record(xte, t.v_mm_s, run.v_r);
+                    segment = Some((prev_wp, target));
                 }
+                self.truth_lock().odometry(
+                    run.view.run_id,
+                    crate::truth::OdomSample {
+                        t_ns: log_ns,
+                        pose: t.pose,
+                        segment,
+                    },
+                );
                 run.view.samples = run.metrics.iterations();
                 run.view.avg_cross_track_error_mm = run.metrics.avg_cross_track_error_mm();
                 run.view.avg_linear_velocity_error_mm_s =
@@ -942,6 +969,7 @@ impl Robot {
         if let Some(p) = plan_changed {
             self.publish(StreamEvent::Plan(p));
         }
+        let finished = finished.map(|run| self.with_ground_truth(run));
         if let Some(run) = finished {
             self.event_line(
                 Level::Info,
@@ -955,6 +983,19 @@ impl Robot {
             );
             self.publish(StreamEvent::Run(run));
         }
+    }
+
+    fn truth_lock(&self) -> std::sync::MutexGuard<'_, crate::truth::TruthRecorder> {
+        // The recorder holds no invariant a panic elsewhere could break.
+        self.truth.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// `run`, just ended, with its metrics against truth as far as they go.
+    fn with_ground_truth(&self, mut run: RunView) -> RunView {
+        let mut truth = self.truth_lock();
+        truth.end_run(run.run_id, now_ns());
+        run.ground_truth = truth.metrics(run.run_id);
+        run
     }
 
     /// What the API shows.
@@ -998,10 +1039,17 @@ impl Robot {
 
     /// Runs, oldest first, the active one last.
     pub fn runs(&self) -> Vec<RunView> {
-        let s = self.lock();
-        let mut v = s.runs.clone();
-        if let Some(a) = &s.active {
-            v.push(a.view.clone());
+        let mut v = {
+            let s = self.lock();
+            let mut v = s.runs.clone();
+            if let Some(a) = &s.active {
+                v.push(a.view.clone());
+            }
+            v
+        };
+        let truth = self.truth_lock();
+        for run in &mut v {
+            run.ground_truth = truth.metrics(run.run_id);
         }
         v
     }

@@ -64,6 +64,14 @@ pub enum LogItem {
         /// Its waypoints.
         waypoints: Arc<Vec<Waypoint>>,
     },
+    /// A true pose from the robot's tracker: `/ROBOT/ground_truth`, stamped
+    /// (and logged) at its capture time on the daemon's clock.
+    GroundTruth {
+        /// Robot id.
+        robot: String,
+        /// The pose and its capture time.
+        pose: crate::truth::TimedPose,
+    },
     /// A line for `/ROBOT/events`.
     Event {
         /// Robot id.
@@ -786,6 +794,23 @@ impl Files {
                     "foxglove.PosesInFrame",
                     *log_ns,
                     &plan,
+                )
+            }
+            LogItem::GroundTruth { robot, pose } => {
+                let half = pose.pose.theta_rad as f64 / 2.0;
+                let truth = json!({
+                    "timestamp": stamp(pose.t_ns),
+                    "frame_id": FRAME_ID,
+                    "pose": {
+                        "position": {"x": pose.pose.x_mm as f64 / 1000.0, "y": pose.pose.y_mm as f64 / 1000.0, "z": 0.0},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}
+                    }
+                });
+                self.put(
+                    format!("/{robot}/ground_truth"),
+                    "foxglove.PoseInFrame",
+                    pose.t_ns,
+                    &truth,
                 )
             }
             LogItem::Event {

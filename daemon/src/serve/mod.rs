@@ -8,6 +8,7 @@ pub mod guard;
 pub mod live;
 pub mod mcap_log;
 pub mod plan_cache;
+pub mod truth_input;
 pub mod web;
 
 use std::sync::Arc;

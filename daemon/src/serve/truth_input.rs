@@ -1,0 +1,158 @@
+//! Ground-truth inputs of the daemon: the emulated tracker's channel and
+//! UDP sockets feed each robot's [`crate::truth::TruthRecorder`]; the
+//! WebSocket endpoint is in [`super::api`]. The wire format and the clock
+//! are described in [`crate::truth`] and `docs/ground-truth.md`.
+
+use std::sync::{Arc, Weak};
+
+use tokio::sync::mpsc;
+
+use super::config::RobotConfig;
+use super::fleet::Robot;
+use super::mcap_log::now_ns;
+use crate::robot::emulate::TrackerFeed;
+use crate::truth::config::TruthSource;
+use crate::truth::{PoseError, PoseMessage, TimedPose};
+
+/// Sightings the emulated tracker may have queued before they are lost.
+const FEED_QUEUE: usize = 4096;
+
+/// The emulated tracker's feed for an emulated robot whose ground truth is
+/// `emulated`; its receiving end goes in `rx`.
+pub fn emulated_feed(
+    config: &RobotConfig,
+    rx: &mut Option<mpsc::Receiver<TimedPose>>,
+) -> Option<TrackerFeed> {
+    match config.ground_truth.map(|g| g.source) {
+        Some(TruthSource::Emulated(tracker)) => {
+            let (sink, r) = mpsc::channel(FEED_QUEUE);
+            *rx = Some(r);
+            Some(TrackerFeed {
+                config: tracker,
+                sink,
+            })
+        }
+        _ => None,
+    }
+}
+
+impl Robot {
+    /// A true pose of this robot, from whichever source.
+    pub fn record_ground_truth(&self, p: TimedPose) {
+        self.log.log(super::mcap_log::LogItem::GroundTruth {
+            robot: self.config.id.clone(),
+            pose: p,
+        });
+        self.truth.lock().unwrap_or_else(|e| e.into_inner()).pose(p);
+    }
+
+    /// Parses one pose message received now and records it.
+    pub fn ground_truth_message(&self, text: &str) -> Result<TimedPose, PoseError> {
+        let latency_ms = self.config.ground_truth.map_or(0, |g| g.latency_ms);
+        let p = PoseMessage::parse(text, now_ns(), latency_ms)?;
+        self.record_ground_truth(p);
+        Ok(p)
+    }
+}
+
+/// Starts the robot's ground-truth input: the emulated tracker's channel, or a UDP socket.
+pub fn spawn(robot: &Arc<Robot>, feed: Option<mpsc::Receiver<TimedPose>>) -> anyhow::Result<()> {
+    if let Some(mut feed) = feed {
+        let weak = Arc::downgrade(robot);
+        tokio::spawn(async move {
+            while let Some(p) = feed.recv().await {
+                let Some(r) = weak.upgrade() else { break };
+                r.record_ground_truth(p);
+            }
+        });
+    }
+    if let Some(TruthSource::Udp(addr)) = robot.config.ground_truth.map(|g| g.source) {
+        let socket = std::net::UdpSocket::bind(addr).map_err(|e| {
+            anyhow::anyhow!(
+                "robot {}: cannot receive ground truth on UDP {addr}: {e}",
+                robot.config.id
+            )
+        })?;
+        socket.set_nonblocking(true)?;
+        let socket = tokio::net::UdpSocket::from_std(socket)?;
+        tracing::info!(robot = %robot.config.id, %addr, "ground truth over UDP");
+        tokio::spawn(receive_udp(socket, Arc::downgrade(robot)));
+    }
+    Ok(())
+}
+
+async fn receive_udp(socket: tokio::net::UdpSocket, robot: Weak<Robot>) {
+    let mut buf = [0u8; 2048];
+    let mut refused: u64 = 0;
+    loop {
+        let Ok((n, from)) = socket.recv_from(&mut buf).await else {
+            continue;
+        };
+        let Some(r) = robot.upgrade() else { break };
+        let result = std::str::from_utf8(&buf[..n])
+            .map_err(|_| PoseError::Malformed("not UTF-8 text".into()))
+            .and_then(|text| r.ground_truth_message(text));
+        if let Err(e) = result {
+            refused += 1;
+            // The first, then every thousandth: a misconfigured tracker at 100 Hz must not flood the log.
+            if refused == 1 || refused % 1000 == 0 {
+                tracing::warn!(robot = %r.config.id, %from, refused, "ground-truth datagram refused: {e}");
+            }
+        }
+    }
+}
+
+/// `GET /api/v1/robots/{id}/ground_truth`, upgraded to a WebSocket: a tracker
+/// sends the robot's true poses, one JSON object a line (a text message may
+/// hold one line or several). A line that is not a pose is answered with
+/// `{"error": "..."}` and the connection stays open.
+pub async fn ground_truth_ws(
+    axum::extract::State(state): axum::extract::State<Arc<super::api::AppState>>,
+    axum::extract::Path(id): axum::extract::Path<String>,
+    ws: axum::extract::ws::WebSocketUpgrade,
+) -> Result<axum::response::Response, super::api::ApiError> {
+    use axum::http::StatusCode;
+    let robot = state.fleet.get(&id).cloned().ok_or_else(|| {
+        super::api::ApiError::new(StatusCode::NOT_FOUND, format!("no robot {id:?}"))
+    })?;
+    if robot.config.ground_truth.map(|g| g.source) != Some(TruthSource::Websocket) {
+        return Err(super::api::ApiError::new(
+            StatusCode::CONFLICT,
+            format!(
+                "robot {id:?} does not take ground truth over the WebSocket; give it ground_truth = {{ source = \"websocket\" }} in the config"
+            ),
+        ));
+    }
+    let mut shutdown = state.shutdown.clone();
+    Ok(ws.on_upgrade(move |mut socket| async move {
+        use axum::extract::ws::Message;
+        loop {
+            let msg = tokio::select! {
+                m = socket.recv() => m,
+                _ = shutdown.wait_for(|s| *s) => break,
+            };
+            let text = match msg {
+                Some(Ok(Message::Text(t))) => t,
+                Some(Ok(Message::Binary(b))) => match String::from_utf8(b.to_vec()) {
+                    Ok(t) => t.into(),
+                    Err(_) => {
+                        let _ = socket
+                            .send(Message::Text(r#"{"error":"not UTF-8 text"}"#.into()))
+                            .await;
+                        continue;
+                    }
+                },
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                Some(Ok(_)) => continue,
+            };
+            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+                if let Err(e) = robot.ground_truth_message(line) {
+                    let answer = serde_json::json!({ "error": e.to_string() }).to_string();
+                    if socket.send(Message::Text(answer.into())).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        }
+    }))
+}

@@ -1,0 +1,280 @@
+//! Ground truth end to end: the real `hilare serve` with emulated robots on a
+//! slippery floor, watched by their emulated trackers, and trackers of our
+//! own over the WebSocket and UDP.
+
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+
+use hilare_tests::{get_json, robot_until, serve, stop};
+
+fn config(dir: &std::path::Path, body: &str) -> String {
+    let p = dir.join("hilare.toml");
+    std::fs::write(&p, body).expect("write config");
+    p.to_string_lossy().into_owned()
+}
+
+async fn put_plan(c: &reqwest::Client, base: &str, id: &str, waypoints: Value) {
+    let r = c
+        .put(format!("{base}/api/v1/robots/{id}/plan"))
+        .json(&json!({ "waypoints": waypoints, "start": true }))
+        .send()
+        .await
+        .expect("plan");
+    assert_eq!(r.status(), 202, "{:?}", r.text().await);
+}
+
+/// Waits until robot `id` has a finished run and returns it.
+async fn finished_run(c: &reqwest::Client, base: &str, id: &str, limit: Duration) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let runs = get_json(c, format!("{base}/api/v1/robots/{id}/runs")).await;
+        if let Some(r) = runs.as_array().and_then(|a| a.first()) {
+            if r["active"] == false {
+                return r.clone();
+            }
+        }
+        assert!(t0.elapsed() < limit, "no finished run on {id}: {runs}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+fn rectangle() -> Value {
+    json!([
+        {"x_mm": 200, "y_mm": 200}, {"x_mm": 600, "y_mm": 200},
+        {"x_mm": 600, "y_mm": 500}, {"x_mm": 200, "y_mm": 500}
+    ])
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("{v} is not a number"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slip_shows_in_the_true_metrics_and_not_in_odometry() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = config(
+        dir.path(),
+        r#"
+[[robots]]
+id = "slippy"
+emulated = true
+slip = 0.02
+noise = 0.05
+seed = 1
+start = { x_mm = 200, y_mm = 200 }
+ground_truth = { source = "emulated", rate_hz = 100, latency_ms = 30, noise_mm = 0.5 }
+
+[[robots]]
+id = "grippy"
+emulated = true
+start = { x_mm = 200, y_mm = 200 }
+ground_truth = { source = "emulated", rate_hz = 100, latency_ms = 30, noise_mm = 0.5 }
+
+[[robots]]
+id = "blind"
+emulated = true
+start = { x_mm = 200, y_mm = 200 }
+"#,
+    );
+    let log_dir = dir.path().join("logs");
+    let (server, base) = serve(&[
+        "--config".into(),
+        cfg,
+        "--log-dir".into(),
+        log_dir.to_string_lossy().into_owned(),
+    ])
+    .await;
+    let c = reqwest::Client::new();
+    for id in ["slippy", "grippy", "blind"] {
+        robot_until(&c, &base, id, "link up", Duration::from_secs(20), |v| {
+            v["link_state"] == "up"
+        })
+        .await;
+    }
+    put_plan(&c, &base, "slippy", rectangle()).await;
+    put_plan(&c, &base, "grippy", rectangle()).await;
+    put_plan(&c, &base, "blind", json!([{"x_mm": 240, "y_mm": 200}])).await;
+
+    let blind = finished_run(&c, &base, "blind", Duration::from_secs(30)).await;
+    assert_eq!(blind["end_state"], "completed", "{blind}");
+    assert!(
+        blind["ground_truth"].is_null(),
+        "no tracker, no truth: {blind}"
+    );
+
+    let slippy = finished_run(&c, &base, "slippy", Duration::from_secs(120)).await;
+    let grippy = finished_run(&c, &base, "grippy", Duration::from_secs(30)).await;
+    // The record settles once the tracker's late poses are in.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let slippy = get_json(
+        &c,
+        format!("{base}/api/v1/robots/slippy/runs/{}", slippy["run_id"]),
+    )
+    .await;
+    let grippy = get_json(
+        &c,
+        format!("{base}/api/v1/robots/grippy/runs/{}", grippy["run_id"]),
+    )
+    .await;
+    println!("slippy: {slippy:#}\ngrippy: {grippy:#}");
+    for run in [&slippy, &grippy] {
+        assert_eq!(run["end_state"], "completed", "{run}");
+        let truth = &run["ground_truth"];
+        let duration = f(&run["duration_s"]);
+        let samples = f(&truth["samples"]);
+        assert!(
+            (samples - 100.0 * duration).abs() < 0.15 * 100.0 * duration,
+            "a pose every 10 ms of the run: {samples} in {duration} s"
+        );
+        let v = f(&truth["avg_linear_velocity_error_mm_s"]);
+        assert!(v > 0.5 && v < 15.0, "{truth}");
+    }
+    let (odom_s, truth_s) = (
+        f(&slippy["avg_cross_track_error_mm"]),
+        &slippy["ground_truth"],
+    );
+    let (odom_g, truth_g) = (
+        f(&grippy["avg_cross_track_error_mm"]),
+        &grippy["ground_truth"],
+    );
+    // Without slip the tracker sees what odometry says, to within its noise.
+    let xte_g = f(&truth_g["avg_cross_track_error_mm"]);
+    assert!((xte_g - odom_g).abs() < 0.6, "{xte_g} vs {odom_g}");
+    assert!(f(&truth_g["odometry_drift_mm"]) < 2.0, "{truth_g}");
+    assert!(f(&truth_g["final_position_error_mm"]) < 3.0, "{truth_g}");
+    // With slip odometry believes it tracked as well; the truth says otherwise.
+    assert!((odom_s - odom_g).abs() < 1.0, "{odom_s} vs {odom_g}");
+    let xte_s = f(&truth_s["avg_cross_track_error_mm"]);
+    assert!(xte_s > odom_s + 0.5, "true {xte_s} vs odometric {odom_s}");
+    assert!(xte_s < 12.0, "{truth_s}");
+    let drift = f(&truth_s["odometry_drift_mm"]);
+    assert!(drift > 3.0, "slip makes odometry drift: {truth_s}");
+    let fin = f(&truth_s["final_position_error_mm"]);
+    assert!(
+        (fin - drift).abs() < 3.0,
+        "odometry ends at the goal, so the robot misses it by its drift: {truth_s}"
+    );
+    println!(
+        "rectangle, slip 0.02 noise 0.05 seed 1: odometric XTE {odom_s:.2} mm, true XTE {xte_s:.2} mm, drift {drift:.2} mm, final error {fin:.2} mm; no slip: odometric {odom_g:.2}, true {xte_g:.2}"
+    );
+    assert!(stop(server, nix::sys::signal::Signal::SIGINT)
+        .await
+        .success());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trackers_send_poses_over_the_websocket_and_udp() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let udp_port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("free port");
+        s.local_addr().expect("addr").port()
+    };
+    let cfg = config(
+        dir.path(),
+        &format!(
+            r#"
+[[robots]]
+id = "ws"
+emulated = true
+start = {{ x_mm = 0, y_mm = 0 }}
+ground_truth = {{ source = "websocket", latency_ms = 20 }}
+
+[[robots]]
+id = "udp"
+emulated = true
+start = {{ x_mm = 0, y_mm = 0 }}
+ground_truth = {{ source = "udp", port = {udp_port} }}
+"#
+        ),
+    );
+    let log_dir = dir.path().join("logs");
+    let (server, base) = serve(&[
+        "--config".into(),
+        cfg,
+        "--log-dir".into(),
+        log_dir.to_string_lossy().into_owned(),
+    ])
+    .await;
+    let c = reqwest::Client::new();
+    for id in ["ws", "udp"] {
+        robot_until(&c, &base, id, "link up", Duration::from_secs(20), |v| {
+            v["link_state"] == "up"
+        })
+        .await;
+    }
+    // A robot with another source refuses a WebSocket tracker, clearly.
+    let ws_base = base.replace("http://", "ws://");
+    let e = tokio_tungstenite::connect_async(format!("{ws_base}/api/v1/robots/udp/ground_truth"))
+        .await
+        .expect_err("refused");
+    assert!(e.to_string().contains("409"), "{e}");
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("{ws_base}/api/v1/robots/ws/ground_truth"))
+            .await
+            .expect("websocket");
+    ws.send(tokio_tungstenite::tungstenite::Message::text(
+        "{\"x_mm\": 1}",
+    ))
+    .await
+    .expect("send");
+    let answer = tokio::time::timeout(Duration::from_secs(5), ws.next())
+        .await
+        .expect("answered")
+        .expect("a message")
+        .expect("ok");
+    let answer: Value = serde_json::from_str(answer.to_text().expect("text")).expect("json");
+    assert!(
+        answer["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("theta_rad")),
+        "{answer}"
+    );
+    let udp = tokio::net::UdpSocket::bind("127.0.0.1:0")
+        .await
+        .expect("udp");
+
+    // One straight 80 mm leg each; our trackers report the robots 4 mm
+    // left of where odometry has them, which is then their true error.
+    put_plan(&c, &base, "ws", json!([{"x_mm": 80, "y_mm": 0}])).await;
+    put_plan(&c, &base, "udp", json!([{"x_mm": 80, "y_mm": 0}])).await;
+    let t0 = Instant::now();
+    let mut done = [false, false];
+    while !(done[0] && done[1]) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the runs did not end"
+        );
+        for (i, id) in ["ws", "udp"].into_iter().enumerate() {
+            let v = get_json(&c, format!("{base}/api/v1/robots/{id}")).await;
+            let (x, y) = (f(&v["pose"]["x_mm"]), f(&v["pose"]["y_mm"]));
+            let line = json!({"x_mm": x, "y_mm": y + 4.0, "theta_rad": 0.0}).to_string();
+            if i == 0 {
+                // Two poses in one message, as JSON lines.
+                ws.send(tokio_tungstenite::tungstenite::Message::text(format!(
+                    "{line}\n{line}\n"
+                )))
+                .await
+                .expect("send");
+            } else {
+                udp.send_to(line.as_bytes(), ("127.0.0.1", udp_port))
+                    .await
+                    .expect("send");
+            }
+            done[i] = v["plan"]["state"] == "completed";
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    for id in ["ws", "udp"] {
+        let run = finished_run(&c, &base, id, Duration::from_secs(10)).await;
+        let truth = &run["ground_truth"];
+        assert!(f(&truth["samples"]) > 20.0, "{id}: {run}");
+        let xte = f(&truth["avg_cross_track_error_mm"]);
+        assert!((xte - 4.0).abs() < 0.5, "{id}: {run}");
+        assert!(f(&run["avg_cross_track_error_mm"]) < 0.5, "{id}: {run}");
+    }
+    assert!(stop(server, nix::sys::signal::Signal::SIGINT)
+        .await
+        .success());
+}
