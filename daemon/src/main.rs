@@ -124,7 +124,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         r.robot, r.run, r.waypoints, r.duration_s, r.end_state, r.avg_cross_track_error_mm, r.max_cross_track_error_mm,
                         r.avg_linear_velocity_error_mm_s, cmd.out.display()
                     );
+                    if let Some(g) = &r.ground_truth {
+                        println!("  {}", hilare_daemon::tools::report::ground_truth_line(g));
+                    }
                 }
+                println!("{}", hilare_daemon::tools::report::PAPER_FIGURES);
             }
         }
         Command::Plan(cmd) => {

@@ -67,6 +67,15 @@ start = { x_mm = 200, y_mm = 200 }
 ground_truth = { source = "emulated", rate_hz = 100, latency_ms = 30, noise_mm = 0.5 }
 
 [[robots]]
+id = "fixed"
+emulated = true
+slip = 0.02
+noise = 0.05
+seed = 1
+start = { x_mm = 200, y_mm = 200 }
+ground_truth = { source = "emulated", rate_hz = 100, latency_ms = 30, noise_mm = 0.5, correct = true }
+
+[[robots]]
 id = "grippy"
 emulated = true
 start = { x_mm = 200, y_mm = 200 }
@@ -87,7 +96,7 @@ start = { x_mm = 200, y_mm = 200 }
     ])
     .await;
     let c = reqwest::Client::new();
-    for id in ["slippy", "grippy", "blind"] {
+    for id in ["slippy", "fixed", "grippy", "blind"] {
         robot_until(&c, &base, id, "link up", Duration::from_secs(20), |v| {
             v["link_state"] == "up"
         })
@@ -95,6 +104,7 @@ start = { x_mm = 200, y_mm = 200 }
     }
     put_plan(&c, &base, "slippy", rectangle()).await;
     put_plan(&c, &base, "grippy", rectangle()).await;
+    put_plan(&c, &base, "fixed", rectangle()).await;
     put_plan(&c, &base, "blind", json!([{"x_mm": 240, "y_mm": 200}])).await;
 
     let blind = finished_run(&c, &base, "blind", Duration::from_secs(30)).await;
@@ -106,6 +116,7 @@ start = { x_mm = 200, y_mm = 200 }
 
     let slippy = finished_run(&c, &base, "slippy", Duration::from_secs(120)).await;
     let grippy = finished_run(&c, &base, "grippy", Duration::from_secs(30)).await;
+    let fixed = finished_run(&c, &base, "fixed", Duration::from_secs(30)).await;
     // The record settles once the tracker's late poses are in.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let slippy = get_json(
@@ -118,7 +129,12 @@ start = { x_mm = 200, y_mm = 200 }
         format!("{base}/api/v1/robots/grippy/runs/{}", grippy["run_id"]),
     )
     .await;
-    println!("slippy: {slippy:#}\ngrippy: {grippy:#}");
+    let fixed = get_json(
+        &c,
+        format!("{base}/api/v1/robots/fixed/runs/{}", fixed["run_id"]),
+    )
+    .await;
+    println!("slippy: {slippy:#}\ngrippy: {grippy:#}\nfixed: {fixed:#}");
     for run in [&slippy, &grippy] {
         assert_eq!(run["end_state"], "completed", "{run}");
         let truth = &run["ground_truth"];
@@ -155,6 +171,19 @@ start = { x_mm = 200, y_mm = 200 }
     assert!(
         (fin - drift).abs() < 3.0,
         "odometry ends at the goal, so the robot misses it by its drift: {truth_s}"
+    );
+    // Fed the true pose once a second, odometry stops drifting.
+    let truth_f = &fixed["ground_truth"];
+    assert_eq!(fixed["end_state"], "completed", "{fixed}");
+    let drift_f = f(&truth_f["odometry_drift_mm"]);
+    assert!(
+        drift_f < drift / 2.0,
+        "corrected drift {drift_f} vs {drift}"
+    );
+    println!(
+        "with correction (1 Hz): true XTE {:.2} mm, drift {drift_f:.2} mm, final error {:.2} mm",
+        f(&truth_f["avg_cross_track_error_mm"]),
+        f(&truth_f["final_position_error_mm"])
     );
     println!(
         "rectangle, slip 0.02 noise 0.05 seed 1: odometric XTE {odom_s:.2} mm, true XTE {xte_s:.2} mm, drift {drift:.2} mm, final error {fin:.2} mm; no slip: odometric {odom_g:.2}, true {xte_g:.2}"

@@ -14,7 +14,6 @@ use std::time::Duration;
 
 use axum::Router;
 use hyper_util::rt::{TokioIo, TokioTimer};
-use hyper_util::server::graceful::GracefulShutdown;
 use hyper_util::service::TowerToHyperService;
 use tokio::io::{AsyncRead, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
@@ -49,7 +48,11 @@ pub async fn serve(
         .keep_alive(true);
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     let overflow = Arc::new(Semaphore::new(OVERFLOW_ANSWERS));
-    let graceful = GracefulShutdown::new();
+    // hyper-util's GracefulShutdown cannot watch an upgradeable HTTP/1
+    // connection (the WebSocket of ground truth needs upgrades), so each
+    // connection is told to shut down gracefully through this watch, and the
+    // drain waits for every connection's slot to come back.
+    let (stopping, stop_rx) = tokio::sync::watch::channel(false);
     let mut stop = std::pin::pin!(stop);
     loop {
         let accepted = tokio::select! {
@@ -78,16 +81,28 @@ pub async fn serve(
             continue;
         };
         let io = TokioIo::new(SendTimeout::new(stream, limits.send_timeout));
-        let conn = http.serve_connection(io, TowerToHyperService::new(router.clone()));
-        let conn = graceful.watch(conn);
+        let conn = http
+            .serve_connection(io, TowerToHyperService::new(router.clone()))
+            .with_upgrades();
+        let mut stop_rx = stop_rx.clone();
         tokio::spawn(async move {
+            let mut conn = std::pin::pin!(conn);
             // Errors here are clients that went away or timed out: theirs to see.
-            let _ = conn.await;
+            let stopped = tokio::select! {
+                _ = conn.as_mut() => false,
+                r = stop_rx.wait_for(|s| *s) => r.is_ok(),
+            };
+            if stopped {
+                conn.as_mut().graceful_shutdown();
+                let _ = conn.await;
+            }
             drop(slot);
         });
     }
     drop(listener);
-    if tokio::time::timeout(DRAIN, graceful.shutdown())
+    let _ = stopping.send(true);
+    let all = u32::try_from(limits.max_connections).unwrap_or(u32::MAX);
+    if tokio::time::timeout(DRAIN, slots.acquire_many(all))
         .await
         .is_err()
     {

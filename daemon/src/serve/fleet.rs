@@ -416,6 +416,10 @@ impl Robot {
                     .unwrap_or(hilare_firmware_link::Geometry::EPUCK_AS_BUILT),
             ),
         };
+        let truth = match config.ground_truth.and_then(|g| g.correct_period_ms) {
+            Some(ms) => crate::truth::TruthRecorder::with_correction(ms as u64 * 1_000_000),
+            None => crate::truth::TruthRecorder::new(),
+        };
         let (stream, _) = broadcast::channel(1024);
         let robot = Arc::new(Self {
             commands: session.commands.clone(),
@@ -449,7 +453,7 @@ impl Robot {
             log_file,
             plans,
             _emulator: emulator,
-            truth: Mutex::new(crate::truth::TruthRecorder::new()),
+            truth: Mutex::new(truth),
         });
         super::truth_input::spawn(&robot, truth_feed)?;
         let r = robot.clone();

@@ -14,6 +14,9 @@ use crate::robot::emulate::TrackerFeed;
 use crate::truth::config::TruthSource;
 use crate::truth::{PoseError, PoseMessage, TimedPose};
 
+/// Time a correction takes to reach the robot (a frame at 115200 baud, and a little).
+const UPLINK_NS: u64 = 5_000_000;
+
 /// Sightings the emulated tracker may have queued before they are lost.
 const FEED_QUEUE: usize = 4096;
 
@@ -38,16 +41,28 @@ pub fn emulated_feed(
 
 impl Robot {
     /// A true pose of this robot, from whichever source.
-    pub fn record_ground_truth(&self, p: TimedPose) {
+    pub fn record_ground_truth(self: &Arc<Self>, p: TimedPose) {
         self.log.log(super::mcap_log::LogItem::GroundTruth {
             robot: self.config.id.clone(),
             pose: p,
         });
-        self.truth.lock().unwrap_or_else(|e| e.into_inner()).pose(p);
+        let correction = {
+            let mut truth = self.truth.lock().unwrap_or_else(|e| e.into_inner());
+            truth.pose(p);
+            truth.correction(now_ns(), UPLINK_NS)
+        };
+        if let Some(pose) = correction {
+            let me = self.clone();
+            tokio::spawn(async move {
+                if let Err(e) = me.request(hilare_protocol::HostMsg::SetPose(pose)).await {
+                    tracing::warn!(robot = %me.config.id, "ground-truth correction not applied: {e}");
+                }
+            });
+        }
     }
 
     /// Parses one pose message received now and records it.
-    pub fn ground_truth_message(&self, text: &str) -> Result<TimedPose, PoseError> {
+    pub fn ground_truth_message(self: &Arc<Self>, text: &str) -> Result<TimedPose, PoseError> {
         let latency_ms = self.config.ground_truth.map_or(0, |g| g.latency_ms);
         let p = PoseMessage::parse(text, now_ns(), latency_ms)?;
         self.record_ground_truth(p);

@@ -42,6 +42,8 @@ pub struct ReportRun {
     pub reached_final_waypoint: bool,
     /// How it ended, or `unfinished` if the log stops first.
     pub end_state: String,
+    /// The same run against the true poses in `/ROBOT/ground_truth`, if the log has any for it.
+    pub ground_truth: Option<crate::truth::GroundTruthMetrics>,
     #[serde(skip)]
     plan: Vec<Waypoint>,
     #[serde(skip)]
@@ -55,6 +57,8 @@ struct Open {
     start: Waypoint,
     t0_ms: u64,
     metrics: RunMetrics,
+    odom: Vec<crate::truth::OdomSample>,
+    v_r: f32,
 }
 
 /// Robots with telemetry in a log.
@@ -74,8 +78,10 @@ pub fn robots(bytes: &[u8]) -> anyhow::Result<Vec<String>> {
     Ok(set.into_iter().collect())
 }
 
-fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>) {
+fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>, truth: &[crate::truth::TimedPose]) {
     let mut r = o.run;
+    let last = r.plan.last().copied().unwrap_or(o.start);
+    r.ground_truth = crate::truth::metrics::ground_truth_metrics(&o.odom, truth, last, o.v_r);
     r.avg_cross_track_error_mm = o.metrics.avg_cross_track_error_mm();
     r.avg_linear_velocity_error_mm_s = o.metrics.avg_linear_velocity_error_mm_s();
     r.max_cross_track_error_mm = o.metrics.max_cross_track_error_mm() as f64;
@@ -140,11 +146,17 @@ where
     M: std::borrow::Borrow<mcap::Message<'a>>,
 {
     let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
+    let truth_topic = format!("/{robot}/ground_truth");
+    let mut truth = Vec::new();
     // Every plan by id first: a run's first sample may come before its plan's message.
     let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
+        if m.channel.topic == truth_topic {
+            truth.extend(true_pose(m.log_time, &m.data));
+            continue;
+        }
         if m.channel.topic != plan_topic {
             continue;
         }
@@ -154,6 +166,7 @@ where
             }
         }
     }
+    truth.sort_by_key(|p: &crate::truth::TimedPose| p.t_ns);
     let mut plan: Vec<Waypoint> = Vec::new();
     let mut open: Option<Open> = None;
     let mut out = Vec::new();
@@ -221,6 +234,7 @@ where
                     duration_s: 0.0,
                     reached_final_waypoint: false,
                     end_state: String::new(),
+                    ground_truth: None,
                     plan: plan.clone(),
                     path: Vec::new(),
                     velocity_error: Vec::new(),
@@ -228,6 +242,8 @@ where
                 start: Waypoint::new(pose.x_mm, pose.y_mm),
                 t0_ms: t_ms,
                 metrics: RunMetrics::new(),
+                odom: Vec::new(),
+                v_r: v_r as f32,
             });
         }
         let Some(o) = open.as_mut() else { continue };
@@ -241,19 +257,57 @@ where
                 o.metrics.record(xte, speed as f32, v_r as f32);
                 o.run.path.push((pose.x_mm as f64, pose.y_mm as f64));
                 o.run.velocity_error.push((t, speed - v_r));
+                o.odom.push(crate::truth::OdomSample {
+                    t_ns: m.log_time,
+                    pose,
+                    segment: Some((prev, o.run.plan[i])),
+                });
             }
-            "paused" => {}
+            "paused" => o.odom.push(crate::truth::OdomSample {
+                t_ns: m.log_time,
+                pose,
+                segment: None,
+            }),
             end => {
-                if let Some(o) = open.take() {
-                    finish(o, end, &mut out);
+                if let Some(mut o) = open.take() {
+                    // The sample that ends the run is where odometry ended it.
+                    o.odom.push(crate::truth::OdomSample {
+                        t_ns: m.log_time,
+                        pose,
+                        segment: None,
+                    });
+                    finish(o, end, &mut out, &truth);
                 }
             }
         }
     }
     if let Some(o) = open.take() {
-        finish(o, "unfinished", &mut out);
+        finish(o, "unfinished", &mut out, &truth);
     }
     Ok(out)
+}
+
+/// A `/ROBOT/ground_truth` message (`foxglove.PoseInFrame`, metres) back as a pose at its capture time.
+fn true_pose(log_time: u64, data: &[u8]) -> Option<crate::truth::TimedPose> {
+    let v: Value = serde_json::from_slice(data).ok()?;
+    let p = &v["pose"]["position"];
+    let q = &v["pose"]["orientation"];
+    let t_ns = match (
+        v["timestamp"]["sec"].as_u64(),
+        v["timestamp"]["nsec"].as_u64(),
+    ) {
+        (Some(s), Some(n)) => s * 1_000_000_000 + n,
+        _ => log_time,
+    };
+    let theta = 2.0 * q["z"].as_f64()?.atan2(q["w"].as_f64()?);
+    Some(crate::truth::TimedPose {
+        t_ns,
+        pose: Pose::new(
+            (p["x"].as_f64()? * 1000.0) as f32,
+            (p["y"].as_f64()? * 1000.0) as f32,
+            hilare_firmware_link::control::wrap_angle(theta as f32),
+        ),
+    })
 }
 
 fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
@@ -269,6 +323,22 @@ fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
                 .collect()
         })
         .unwrap_or_default()
+}
+
+/// The paper's experimental figures, for a report to print beside its own.
+pub const PAPER_FIGURES: &str = "paper, Table 3 (a real e-puck on the rectangle, measured by an overhead camera): average cross-track error 6.75 mm, average velocity error 2.91 mm/s (hilare's simulation without slip: 3.6 to 3.9 mm, docs/experiments.md)";
+
+/// One line of a run's metrics against ground truth.
+pub fn ground_truth_line(g: &crate::truth::GroundTruthMetrics) -> String {
+    let opt = |v: Option<f64>| v.map_or("unknown".to_string(), |v| format!("{v:.2} mm"));
+    format!(
+        "against ground truth ({} poses): average cross-track error {:.2} mm, average velocity error {:.2} mm/s, final position error {}, odometry drift {}",
+        g.samples,
+        g.avg_cross_track_error_mm,
+        g.avg_linear_velocity_error_mm_s,
+        opt(g.final_position_error_mm),
+        opt(g.odometry_drift_mm)
+    )
 }
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).

@@ -78,6 +78,11 @@ pub struct GroundTruthToml {
     pub port: Option<u16>,
     /// UDP: address to receive on (default 127.0.0.1; `0.0.0.0` for a tracker on another machine).
     pub bind: Option<IpAddr>,
+    /// Feed the true pose back to the robot during runs (default false).
+    #[serde(default)]
+    pub correct: bool,
+    /// At most one correction this often, ms (default 1000, at least 100).
+    pub correct_period_ms: Option<u32>,
 }
 
 /// A resolved ground-truth source.
@@ -98,6 +103,8 @@ pub struct GroundTruthConfig {
     pub source: TruthSource,
     /// Latency assumed for poses without a capture time.
     pub latency_ms: u32,
+    /// Corrections during runs, at most one this often, if on.
+    pub correct_period_ms: Option<u32>,
 }
 
 impl GroundTruthToml {
@@ -179,7 +186,16 @@ impl GroundTruthToml {
                 ))
             }
         };
-        Ok(GroundTruthConfig { source, latency_ms })
+        let period = self.correct_period_ms.unwrap_or(1000);
+        anyhow::ensure!(
+            (100..=60_000).contains(&period),
+            "robot {id:?}: ground_truth.correct_period_ms = {period} must be between 100 and 60000"
+        );
+        Ok(GroundTruthConfig {
+            source,
+            latency_ms,
+            correct_period_ms: self.correct.then_some(period),
+        })
     }
 }
 

@@ -36,7 +36,7 @@ pub struct OdomSample {
 pub struct GroundTruthMetrics {
     /// Average distance of the true pose from the line of the segment being tracked.
     pub avg_cross_track_error_mm: f64,
-    /// Average |v_true − v_r|, the true speed taken over a short window of true poses.
+    /// Average |v_true − v_r|, the true speed fitted over half a second of true poses.
     pub avg_linear_velocity_error_mm_s: f64,
     /// Distance from the true pose at the end of the run to the final waypoint
     /// (`null` when the true poses stop before the run's end).
@@ -48,9 +48,39 @@ pub struct GroundTruthMetrics {
     pub samples: u32,
 }
 
-/// Window the true speed is measured over: long enough that a tracker's
-/// millimetre of noise does not read as speed, short enough for corners.
-pub const SPEED_WINDOW_NS: u64 = 200_000_000;
+/// Window the true speed is fitted over: long enough that a tracker's
+/// half millimetre of noise does not read as speed (a least-squares fit of
+/// 50 poses at 100 Hz leaves about 0.5 mm/s of it); a speed that stays
+/// below v_r keeps its mean when averaged, so corners lose little by it.
+pub const SPEED_WINDOW_NS: u64 = 500_000_000;
+
+/// The true speed at `t_ns`: a least-squares line fitted to the positions
+/// within the window around it, only where poses cover the window.
+fn speed_at(truth: &[TimedPose], t_ns: u64) -> Option<f64> {
+    let half = SPEED_WINDOW_NS / 2;
+    let (t0, t1) = (t_ns.checked_sub(half)?, t_ns.checked_add(half)?);
+    let lo = truth.partition_point(|p| p.t_ns < t0);
+    let hi = truth.partition_point(|p| p.t_ns <= t1);
+    let w = truth.get(lo..hi)?;
+    let (first, last) = (w.first()?, w.last()?);
+    // A window cut short by the data's end reads wrong: skip it.
+    if w.len() < 3 || last.t_ns - first.t_ns < SPEED_WINDOW_NS * 4 / 5 {
+        return None;
+    }
+    let n = w.len() as f64;
+    let ts = |p: &TimedPose| (p.t_ns as f64 - t_ns as f64) * 1e-9;
+    let mt = w.iter().map(ts).sum::<f64>() / n;
+    let mx = w.iter().map(|p| p.pose.x_mm as f64).sum::<f64>() / n;
+    let my = w.iter().map(|p| p.pose.y_mm as f64).sum::<f64>() / n;
+    let (mut stt, mut stx, mut sty) = (0.0, 0.0, 0.0);
+    for p in w {
+        let dt = ts(p) - mt;
+        stt += dt * dt;
+        stx += dt * (p.pose.x_mm as f64 - mx);
+        sty += dt * (p.pose.y_mm as f64 - my);
+    }
+    (stt > 0.0).then(|| (stx / stt).hypot(sty / stt))
+}
 
 /// Furthest a true pose may be from an instant and still stand for it.
 pub const MAX_GAP_NS: u64 = 250_000_000;
@@ -58,15 +88,6 @@ pub const MAX_GAP_NS: u64 = 250_000_000;
 /// The true pose at `t_ns`, interpolated between the samples around it
 /// (sorted by time), or the nearest one within [`MAX_GAP_NS`] at either end.
 pub fn pose_at(truth: &[TimedPose], t_ns: u64) -> Option<Pose> {
-    interpolate(truth, t_ns, true)
-}
-
-/// The true position at `t_ns` only if samples on both sides bracket it.
-fn bracketed(truth: &[TimedPose], t_ns: u64) -> Option<Pose> {
-    interpolate(truth, t_ns, false)
-}
-
-fn interpolate(truth: &[TimedPose], t_ns: u64, nearest: bool) -> Option<Pose> {
     let i = truth.partition_point(|p| p.t_ns <= t_ns);
     let before = i.checked_sub(1).map(|j| truth[j]);
     let after = truth.get(i).copied();
@@ -83,8 +104,8 @@ fn interpolate(truth: &[TimedPose], t_ns: u64, nearest: bool) -> Option<Pose> {
                 hilare_firmware_link::control::wrap_angle(a.pose.theta_rad + dth * f as f32),
             ))
         }
-        (Some(a), _) if nearest && t_ns - a.t_ns <= MAX_GAP_NS => Some(a.pose),
-        (_, Some(b)) if nearest && b.t_ns - t_ns <= MAX_GAP_NS => Some(b.pose),
+        (Some(a), _) if t_ns - a.t_ns <= MAX_GAP_NS => Some(a.pose),
+        (_, Some(b)) if b.t_ns - t_ns <= MAX_GAP_NS => Some(b.pose),
         _ => None,
     }
 }
@@ -108,7 +129,6 @@ pub fn ground_truth_metrics(
     let within = truth.get(lo..hi).filter(|w| !w.is_empty())?;
     let (mut sum_xte, mut n_xte) = (0.0f64, 0u32);
     let (mut sum_verr, mut n_verr) = (0.0f64, 0u32);
-    let half = SPEED_WINDOW_NS / 2;
     for p in within {
         let k = odom.partition_point(|o| o.t_ns <= p.t_ns);
         let Some((a, b)) = k.checked_sub(1).and_then(|k| odom[k].segment) else {
@@ -116,12 +136,7 @@ pub fn ground_truth_metrics(
         };
         sum_xte += cross_track_error_mm(&p.pose, &a, &b) as f64;
         n_xte += 1;
-        let (Some(t0), Some(t1)) = (p.t_ns.checked_sub(half), p.t_ns.checked_add(half)) else {
-            continue;
-        };
-        // Only where the true poses cover the whole window: one cut short reads as slow.
-        if let (Some(p0), Some(p1)) = (bracketed(truth, t0), bracketed(truth, t1)) {
-            let v_mm_s = distance_mm(&p0, p1.x_mm, p1.y_mm) / (SPEED_WINDOW_NS as f64 * 1e-9);
+        if let Some(v_mm_s) = speed_at(truth, p.t_ns) {
             sum_verr += (v_mm_s - v_r_mm_s as f64).abs();
             n_verr += 1;
         }

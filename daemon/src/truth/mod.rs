@@ -9,6 +9,7 @@
 //! without is taken at its receive time less the configured `latency_ms`.
 
 pub mod config;
+pub mod correct;
 pub mod emulated;
 pub mod metrics;
 
@@ -127,6 +128,7 @@ pub struct TruthRecorder {
     done: BTreeMap<u32, Option<GroundTruthMetrics>>,
     latest: Option<TimedPose>,
     received: u64,
+    corrector: Option<correct::Corrector>,
 }
 
 fn insert_sorted(v: &mut Vec<TimedPose>, p: TimedPose) {
@@ -143,6 +145,58 @@ impl TruthRecorder {
         Self::default()
     }
 
+    /// A recorder that also works out corrections, at most one every `period_ns`.
+    pub fn with_correction(period_ns: u64) -> Self {
+        Self {
+            corrector: Some(correct::Corrector::new(period_ns)),
+            ..Self::default()
+        }
+    }
+
+    /// The running run's odometry at `t_ns`, interpolated between its samples.
+    fn odometry_at(&self, t_ns: u64) -> Option<Pose> {
+        let run = self.open.values().find(|r| r.ended_ns.is_none())?;
+        let k = run.odom.partition_point(|o| o.t_ns <= t_ns);
+        let (a, b) = (run.odom.get(k.checked_sub(1)?)?, run.odom.get(k)?);
+        // Only while running, and not across a gap in telemetry.
+        if a.segment.is_none() || b.t_ns - a.t_ns > metrics::MAX_GAP_NS {
+            return None;
+        }
+        let poses = [
+            TimedPose {
+                t_ns: a.t_ns,
+                pose: a.pose,
+            },
+            TimedPose {
+                t_ns: b.t_ns,
+                pose: b.pose,
+            },
+        ];
+        metrics::pose_at(&poses, t_ns)
+    }
+
+    /// The pose to set on the robot now, if a correction is due: `uplink_ns`
+    /// is how long a request takes to reach the robot.
+    pub fn correction(&mut self, now_ns: u64, uplink_ns: u64) -> Option<Pose> {
+        let run = self.open.values().find(|r| r.ended_ns.is_none())?;
+        let [.., a, b] = run.odom.as_slice() else {
+            return None;
+        };
+        b.segment?;
+        let dt = (b.t_ns.saturating_sub(a.t_ns)).max(1) as f64 * 1e-9;
+        let latest = correct::LatestOdometry {
+            pose: b.pose,
+            v_mm_s: ((b.pose.x_mm - a.pose.x_mm) as f64).hypot((b.pose.y_mm - a.pose.y_mm) as f64)
+                as f32
+                / dt as f32,
+            omega_rad_s: hilare_firmware_link::control::wrap_angle(
+                b.pose.theta_rad - a.pose.theta_rad,
+            ) / dt as f32,
+            age_ns: now_ns.saturating_sub(b.t_ns) + uplink_ns,
+        };
+        self.corrector.as_mut()?.poll(now_ns, latest)
+    }
+
     /// True poses received so far.
     pub fn received(&self) -> u64 {
         self.received
@@ -156,6 +210,13 @@ impl TruthRecorder {
     /// A true pose from the tracker.
     pub fn pose(&mut self, p: TimedPose) {
         self.received += 1;
+        if self.corrector.is_some() {
+            if let Some(odom) = self.odometry_at(p.t_ns) {
+                if let Some(c) = self.corrector.as_mut() {
+                    c.observe(p.pose, odom);
+                }
+            }
+        }
         if self.latest.is_none_or(|l| p.t_ns >= l.t_ns) {
             self.latest = Some(p);
         }
@@ -185,6 +246,9 @@ impl TruthRecorder {
 
     /// A run starts: its true poses are kept from now (and the second before).
     pub fn start_run(&mut self, run_id: u32, final_waypoint: Waypoint, v_r_mm_s: f32) {
+        if let Some(c) = self.corrector.as_mut() {
+            c.reset();
+        }
         // One run at a time: any still open ended with its last telemetry.
         for run in self.open.values_mut() {
             if run.ended_ns.is_none() {
