@@ -560,3 +560,70 @@ mod tests {
         assert!((told[0].avg_linear_velocity_error_mm_s - 10.0).abs() < 1e-6);
     }
 }
+
+#[cfg(test)]
+mod truth_tests {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use hilare_protocol::{Pose, RunState, Telemetry, Waypoint};
+
+    use crate::serve::mcap_log::{LogItem, McapLogger};
+    use crate::truth::TimedPose;
+
+    #[test]
+    fn a_report_measures_runs_against_the_logged_ground_truth_too() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
+            .expect("starts");
+        let t0: u64 = 1_765_000_000_000_000_000;
+        log.log(LogItem::Plan {
+            robot: "r".into(),
+            log_ns: t0,
+            plan_id: 1,
+            waypoints: Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(300.0, 0.0)]),
+        });
+        for k in 0..=100u32 {
+            let t_ns = t0 + 1 + k as u64 * 20_000_000;
+            let x = k as f32 * 0.8;
+            log.log(LogItem::Telemetry {
+                robot: "r".into(),
+                log_ns: t_ns,
+                telemetry: Telemetry {
+                    time_ms: k * 20,
+                    pose: Pose::new(x, 0.0, 0.0),
+                    v_mm_s: 40.0,
+                    waypoint_index: 1,
+                    state: if k < 100 {
+                        RunState::Running
+                    } else {
+                        RunState::Completed
+                    },
+                    ..Telemetry::default()
+                },
+                v_r_mm_s: 40.0,
+                plan_id: Some(1),
+            });
+            // The tracker sees the robot 2 mm off the line and 3 mm behind.
+            log.log(LogItem::GroundTruth {
+                robot: "r".into(),
+                pose: TimedPose {
+                    t_ns,
+                    pose: Pose::new(x - 3.0, 2.0, 0.0),
+                },
+            });
+        }
+        let file = dir.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let bytes = std::fs::read(file).expect("log file");
+        let runs = super::runs(&bytes, "r", None).expect("report");
+        assert_eq!(runs.len(), 1);
+        let g = runs[0].ground_truth.expect("measured against truth");
+        assert!(runs[0].avg_cross_track_error_mm < 1e-6);
+        assert!((g.avg_cross_track_error_mm - 2.0).abs() < 1e-3, "{g:?}");
+        assert_eq!(g.samples, 101);
+        let drift = g.odometry_drift_mm.expect("end");
+        assert!((drift - 13f64.sqrt()).abs() < 1e-3, "{g:?}");
+        assert!(super::ground_truth_line(&g).contains("odometry drift 3.61 mm"));
+    }
+}
