@@ -446,6 +446,11 @@ function onTelemetry(t) {
 function showRun(run) {
   const ours = closestPaperRow(run.waypoints || (state.plan ? state.plan.length : 4));
   const rows = [`<tr class="ours"><td>This run (#${run.run_id}, ${run.end_state || "running"})</td><td>${fmt(run.avg_cross_track_error_mm, 2)} mm</td><td>${fmt(run.avg_linear_velocity_error_mm_s, 2)} mm/s</td></tr>`];
+  const g = run.ground_truth;
+  if (g) {
+    // Odometry cannot see slip: the tracker's figures are the ones to hold against the paper's camera.
+    rows.push(`<tr class="ours"><td>This run against ground truth (${g.samples} poses; odometry drift ${fmt(g.odometry_drift_mm, 1)} mm)</td><td>${fmt(g.avg_cross_track_error_mm, 2)} mm</td><td>${fmt(g.avg_linear_velocity_error_mm_s, 2)} mm/s</td></tr>`);
+  }
   for (const p of PAPER) {
     rows.push(`<tr${p === ours ? ' class="ours"' : ""}><td>Paper: ${p.kind} (${p.waypoints} waypoints)</td><td>${p.xte} mm</td><td>${p.verr} mm/s</td></tr>`);
   }
