@@ -39,7 +39,7 @@ impl WheelSteps {
 
 /// The per-wheel accumulators of Eq 27–29.
 #[derive(Clone, Copy, Debug, Default)]
-pub struct StepGenerator {
+pub(crate) struct StepGenerator {
     /// Steps to add per tick, right then left (Eq 26 divided by β).
     rate: [f32; 2],
     /// Unmoved angle in steps, right then left.
@@ -89,11 +89,6 @@ impl StepGenerator {
     pub fn halt(&mut self) {
         self.rate = [0.0; 2];
         self.unmoved = [0.0; 2];
-    }
-
-    /// Steps per tick currently commanded, right then left.
-    pub fn rates(&self) -> [f32; 2] {
-        self.rate
     }
 
     /// Eq 30 averaged over ticks: the body velocity `(v, ω)` the wheels are

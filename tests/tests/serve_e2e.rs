@@ -10,6 +10,7 @@ use serde_json::{json, Value};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 
+use hilare_daemon::serve::log::records;
 use hilare_tests::hilare_bin;
 
 struct Server {
@@ -33,6 +34,7 @@ async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
         "--log-dir",
     ])
     .arg(&log_dir)
+    .args(hilare_tests::time_scale_args())
     .args(extra)
     .stdout(Stdio::piped())
     .stderr(Stdio::null())
@@ -201,9 +203,11 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
         .as_f64()
         .expect("verr");
     let duration = run["duration_s"].as_f64().expect("duration");
-    assert!(xte > 0.5 && xte < 10.0, "{run}");
-    assert!(verr > 0.5 && verr < 10.0, "{run}");
-    assert!(duration > 25.0 && duration < 35.0, "{run}");
+    // The figures the README and docs/benchmarks.md give for sim-1, to 10 %
+    // (the duration, in robot seconds whatever the time scale, to 2 %).
+    assert!((xte / 3.57 - 1.0).abs() < 0.10, "cross-track error: {run}");
+    assert!((verr / 4.34 - 1.0).abs() < 0.10, "velocity error: {run}");
+    assert!((duration / 28.86 - 1.0).abs() < 0.02, "duration: {run}");
     let runs: Value = c
         .get(server.url("/api/v1/robots/sim-1/runs"))
         .send()
@@ -265,7 +269,7 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
 
     // `hilare report` finds the same run in the log and computes the same metrics.
     let bytes = std::fs::read(log_dir.join(&log_file)).expect("log");
-    let runs = hilare_daemon::report::runs(&bytes, "sim-1", None).expect("report");
+    let runs = hilare_daemon::tools::report::runs(&bytes, "sim-1", None).expect("report");
     assert_eq!(runs.len(), 1);
     let r = &runs[0];
     assert_eq!(r.end_state, "completed");
@@ -277,9 +281,9 @@ async fn rectangle_through_the_api_is_run_measured_and_logged() {
     );
     assert!((r.avg_linear_velocity_error_mm_s - verr).abs() < 0.01);
     assert!((r.duration_s - duration).abs() < 0.05);
-    let svg = hilare_daemon::report::path_svg(r);
+    let svg = hilare_daemon::tools::report::path_svg(r);
     assert!(svg.contains("<polyline") && svg.contains("driven path"));
-    assert!(hilare_daemon::report::velocity_svg(r).contains("linear velocity error"));
+    assert!(hilare_daemon::tools::report::velocity_svg(r).contains("linear velocity error"));
 }
 
 fn check_mcap(path: &Path, run_s: f64) {
@@ -304,31 +308,40 @@ fn check_mcap(path: &Path, run_s: f64) {
     assert_eq!(topics["/sim-1/plan"], "foxglove.PosesInFrame");
     assert_eq!(topics["/sim-1/events"], "foxglove.Log");
     assert_eq!(topics["/sim-1/telemetry"], "hilare.Telemetry");
-    let mut odom_times = Vec::new();
+    assert_eq!(topics["/sim-1/plan_mm"], "hilare.Plan");
+    assert_eq!(topics["/tf"], "foxglove.FrameTransform");
+    let mut odom = 0usize;
+    let mut robot_times_ms = Vec::new();
     let mut plans = Vec::new();
     for m in mcap::MessageStream::new(&bytes).expect("messages") {
         let m = m.expect("message");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
+        let schema = m.channel.schema.as_ref().expect("schema");
         match m.channel.topic.as_str() {
             "/sim-1/odom" => {
-                assert_eq!(v["frame_id"], "arena");
-                odom_times.push(m.log_time);
+                assert_eq!(m.channel.message_encoding, "protobuf");
+                odom += 1;
             }
-            "/sim-1/plan" => plans.push(v),
+            "/sim-1/telemetry" => {
+                match records::decode(&schema.name, &m.channel.message_encoding, &m.data) {
+                    Some(records::Record::Telemetry(t)) => {
+                        robot_times_ms.push(u64::from(t.robot_time_ms))
+                    }
+                    other => panic!("a telemetry sample: {other:?}"),
+                }
+            }
+            "/sim-1/plan_mm" => {
+                match records::decode(&schema.name, &m.channel.message_encoding, &m.data) {
+                    Some(records::Record::Plan { waypoints, .. }) => plans.push(waypoints),
+                    other => panic!("a plan: {other:?}"),
+                }
+            }
             _ => {}
         }
     }
     assert_eq!(plans.len(), 1);
-    let poses: Vec<(f64, f64)> = plans[0]["poses"]
-        .as_array()
-        .expect("poses")
+    let poses: Vec<(f64, f64)> = plans[0]
         .iter()
-        .map(|p| {
-            (
-                p["position"]["x"].as_f64().expect("x") * 1000.0,
-                p["position"]["y"].as_f64().expect("y") * 1000.0,
-            )
-        })
+        .map(|w| (w.x_mm as f64, w.y_mm as f64))
         .collect();
     let expected = [
         (200.0, 200.0),
@@ -343,11 +356,24 @@ fn check_mcap(path: &Path, run_s: f64) {
             "{poses:?}"
         );
     }
-    // Odometry at the telemetry rate (50 Hz) for at least the run's duration.
-    let span_s = (odom_times.last().expect("odom") - odom_times[0]) as f64 / 1e9;
-    let rate = odom_times.len() as f64 / span_s;
+    // Odometry with every telemetry sample, one every 20 ms of robot time (50 Hz)
+    // for at least the run's duration: counted on the robot's clock, not the
+    // wall clock, which a loaded machine (or the time scale) stretches.
+    assert_eq!(odom, robot_times_ms.len(), "an odometry pose per sample");
+    let span_s = (robot_times_ms.last().expect("telemetry") - robot_times_ms[0]) as f64 / 1e3;
     assert!(span_s > run_s, "{span_s} s of odometry for a {run_s} s run");
-    assert!((rate - 50.0).abs() < 3.0, "odometry at {rate:.1} Hz");
+    let gaps: Vec<u64> = robot_times_ms.windows(2).map(|w| w[1] - w[0]).collect();
+    let off = gaps.iter().filter(|&&g| g != 20).count();
+    // A sample may be lost on the way (telemetry is newest-wins), not 1 in 100.
+    assert!(
+        off * 100 <= gaps.len(),
+        "{off} of {} samples not 20 ms after the one before: {:?}",
+        gaps.len(),
+        gaps.iter()
+            .filter(|&&g| g != 20)
+            .take(10)
+            .collect::<Vec<_>>()
+    );
 }
 
 /// Sends a request that must fail with `status`; returns the problem's detail.
@@ -704,22 +730,44 @@ async fn a_dead_robot_never_stalls_the_others_nor_the_server() {
         )
         .await;
     }
-    let started = Instant::now();
+    // The dead robot's retries hold up neither the list nor the live robots:
+    // between two answers both have driven on (how fast the server answers is
+    // `hilare bench serve`'s to measure, not a test's).
+    let before = driven_ms(&c, &server.url("/api/v1/robots")).await;
+    wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-2"),
+        Duration::from_secs(10),
+        |v| v["telemetry"]["time_ms"].as_u64() > Some(before[1] + 500),
+    )
+    .await;
+    let after = driven_ms(&c, &server.url("/api/v1/robots")).await;
+    assert!(
+        after[0] > before[0] && after[1] > before[1],
+        "{before:?} then {after:?}"
+    );
+    let (status, _, _) = server.stop().await;
+    assert!(status.success());
+}
+
+/// The robot list, which must answer while a robot is dead; sim-1's and sim-2's robot clocks.
+async fn driven_ms(c: &reqwest::Client, url: &str) -> [u64; 2] {
     let list: Value = c
-        .get(server.url("/api/v1/robots"))
+        .get(url)
+        .timeout(Duration::from_secs(10))
         .send()
         .await
-        .expect("list")
+        .expect("the list, while a robot is dead")
         .json()
         .await
         .expect("json");
-    assert!(
-        started.elapsed() < Duration::from_secs(1),
-        "the server answers at once"
-    );
-    assert_eq!(list.as_array().map(Vec::len), Some(3));
-    let (status, _, _) = server.stop().await;
-    assert!(status.success());
+    assert_eq!(list.as_array().map(Vec::len), Some(3), "{list}");
+    ["sim-1", "sim-2"].map(|id| {
+        list.as_array()
+            .and_then(|l| l.iter().find(|r| r["id"] == id))
+            .and_then(|r| r["telemetry"]["time_ms"].as_u64())
+            .unwrap_or_else(|| panic!("{id}'s telemetry in {list}"))
+    })
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

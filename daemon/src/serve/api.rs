@@ -236,6 +236,43 @@ async fn get_plan(
     })
 }
 
+/// The waypoints of a robot's plan.
+#[derive(Serialize, ToSchema)]
+pub struct PlanWaypoints {
+    /// Id of the plan (the CRC-32 of its waypoints), as in `GET …/plan`.
+    pub plan_id: u32,
+    /// Its waypoints, in order.
+    pub waypoints: Vec<WaypointJson>,
+}
+
+fn waypoints_json(wps: &[hilare_protocol::Waypoint]) -> Vec<WaypointJson> {
+    wps.iter()
+        .map(|w| WaypointJson {
+            x_mm: w.x_mm as f64,
+            y_mm: w.y_mm as f64,
+        })
+        .collect()
+}
+
+/// The waypoints of the robot's plan, whoever uploaded it (while an upload is under way, the plan being sent).
+#[utoipa::path(get, path = "/api/v1/robots/{id}/plan/waypoints", params(("id" = String, Path, description = "Robot id")),
+    responses((status = 200, body = PlanWaypoints), (status = 404, body = Problem)))]
+async fn get_plan_waypoints(
+    State(s): State<Arc<AppState>>,
+    Path(id): Path<String>,
+) -> Result<Json<PlanWaypoints>, ApiError> {
+    let (plan_id, wps) = robot(&s, &id)?.plan_waypoints().ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no plan has been uploaded to robot {id} by this daemon"),
+        )
+    })?;
+    Ok(Json(PlanWaypoints {
+        plan_id,
+        waypoints: waypoints_json(&wps),
+    }))
+}
+
 /// Answer to a command.
 #[derive(Serialize, ToSchema)]
 pub struct Done {
@@ -444,29 +481,71 @@ async fn run_figure(
     State(s): State<Arc<AppState>>,
     Path((id, run_id, figure)): Path<(String, String, String)>,
 ) -> Result<Response, ApiError> {
+    let draw = match figure.as_str() {
+        "path.svg" => crate::tools::report::path_svg,
+        "velocity.svg" => crate::tools::report::velocity_svg,
+        _ => {
+            // The run is looked up first, so an unknown run is reported as such.
+            let _ = get_run(State(s.clone()), Path((id, run_id))).await?;
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("no figure {figure:?}; there are path.svg and velocity.svg"),
+            ));
+        }
+    };
+    let svg = read_run(&s, id, run_id, move |found| draw(&found)).await?;
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+}
+
+/// Reads a run back from its MCAP log and makes `out` of it. Streamed on a blocking thread,
+/// up to the run's end: a log of hundreds of MiB is never held whole.
+async fn read_run<T: Send + 'static>(
+    s: &Arc<AppState>,
+    id: String,
+    run_id: String,
+    out: impl FnOnce(crate::tools::report::ReportRun) -> T + Send + 'static,
+) -> Result<T, ApiError> {
     let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
-    if figure != "path.svg" && figure != "velocity.svg" {
-        return Err(ApiError::new(
-            StatusCode::NOT_FOUND,
-            format!("no figure {figure:?}; there are path.svg and velocity.svg"),
-        ));
-    }
     let path = s.log_dir.join(&run.log_file);
-    // Streamed on a blocking thread, up to the run's end: a log of hundreds of MiB is never held whole.
-    let svg = tokio::task::spawn_blocking(move || -> Result<String, String> {
+    tokio::task::spawn_blocking(move || -> Result<T, String> {
         let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
             .map_err(|e| format!("{e:#}"))?
             .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
-        Ok(if figure == "path.svg" {
-            crate::tools::report::path_svg(&found)
-        } else {
-            crate::tools::report::velocity_svg(&found)
-        })
+        Ok(out(found))
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))?;
-    Ok(([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response())
+    .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))
+}
+
+/// Where a run went, read back from its MCAP log.
+#[derive(Serialize, ToSchema)]
+pub struct RunTrail {
+    /// The plan run.
+    pub planned: Vec<WaypointJson>,
+    /// The driven path (odometry), one point per logged sample, up to what is on disk (about 1 s behind a run still going).
+    pub driven: Vec<WaypointJson>,
+}
+
+/// A run's planned waypoints and driven path, as JSON (what `path.svg` draws).
+#[utoipa::path(get, path = "/api/v1/robots/{id}/runs/{run_id}/trail",
+    params(("id" = String, Path, description = "Robot id"), ("run_id" = u32, Path, description = "Run id")),
+    responses((status = 200, body = RunTrail), (status = 404, body = Problem)))]
+async fn run_trail(
+    State(s): State<Arc<AppState>>,
+    Path((id, run_id)): Path<(String, String)>,
+) -> Result<Json<RunTrail>, ApiError> {
+    let xy = |p: &[(f64, f64)]| {
+        p.iter()
+            .map(|&(x_mm, y_mm)| WaypointJson { x_mm, y_mm })
+            .collect()
+    };
+    let trail = read_run(&s, id, run_id, move |found| RunTrail {
+        planned: xy(&found.planned_mm()),
+        driven: xy(found.driven_mm()),
+    })
+    .await?;
+    Ok(Json(trail))
 }
 
 /// An MCAP file.
@@ -561,7 +640,10 @@ async fn get_log(
         list_logs,
         get_log,
         plan_path,
-        run_figure
+        run_figure,
+        run_trail,
+        get_plan_waypoints,
+        super::reference::get_reference
     ),
     components(schemas(
         Problem,
@@ -580,7 +662,11 @@ async fn get_log(
         ParamsJson,
         PlanPathRequest,
         crate::tools::prm::PlannedPath,
-        crate::tools::prm::Arena
+        crate::tools::prm::Arena,
+        PlanWaypoints,
+        RunTrail,
+        super::reference::Reference,
+        super::reference::PaperRow
     )),
     modifiers(&ProblemResponses)
 )]
@@ -729,6 +815,12 @@ pub fn router(state: Arc<AppState>) -> Router {
             "/api/v1/robots/{id}/runs/{run_id}/{figure}",
             get(run_figure),
         )
+        .route("/api/v1/robots/{id}/runs/{run_id}/trail", get(run_trail))
+        .route(
+            "/api/v1/robots/{id}/plan/waypoints",
+            get(get_plan_waypoints),
+        )
+        .route("/api/v1/reference", get(super::reference::get_reference))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .merge(super::web::router())

@@ -4,6 +4,7 @@
 //! [server]
 //! listen = "127.0.0.1:8080"
 //! log_dir = "logs"
+//! log_format = "foxglove"     # or "ros2", or ["foxglove", "ros2"] (one file each)
 //! emulated = 1
 //!
 //! [[robots]]
@@ -32,6 +33,7 @@ use hilare_firmware_link::Geometry;
 use hilare_protocol::{ControllerParams, Pose};
 use serde::Deserialize;
 
+use super::log::LogFormat;
 use crate::robot::session::{LinkLossPolicy, ShutdownPolicy};
 use crate::tools::plan_file::ParamsJson;
 
@@ -55,6 +57,8 @@ pub struct ServerSection {
     pub listen: Option<SocketAddr>,
     /// Where MCAP files go.
     pub log_dir: Option<PathBuf>,
+    /// Which MCAP formats to write: `"foxglove"`, `"ros2"`, or a list (one file each).
+    pub log_format: Option<OneOrMany<LogFormat>>,
     /// File holding the bearer token.
     pub token_file: Option<PathBuf>,
     /// Emulated robots to start (sim-1, sim-2, …).
@@ -81,17 +85,31 @@ pub struct ServerSection {
     pub send_timeout_s: Option<f64>,
 }
 
-/// A start pose in the file.
-#[derive(Debug, Clone, Copy, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PoseToml {
-    /// X, mm.
-    pub x_mm: f32,
-    /// Y, mm.
-    pub y_mm: f32,
-    /// Heading, rad.
-    #[serde(default)]
-    pub theta_rad: f32,
+/// A value or a list of them.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum OneOrMany<T> {
+    /// One.
+    One(T),
+    /// A list.
+    Many(Vec<T>),
+}
+
+impl<T: Ord + Clone> OneOrMany<T> {
+    /// The values, in order, each once.
+    pub fn to_vec(&self) -> Vec<T> {
+        let mut v = match self {
+            OneOrMany::One(t) => vec![t.clone()],
+            OneOrMany::Many(ts) => ts.clone(),
+        };
+        let mut seen = Vec::new();
+        v.retain(|t| {
+            let first = !seen.contains(t);
+            seen.push(t.clone());
+            first
+        });
+        v
+    }
 }
 
 /// `[[robots]]`.
@@ -116,7 +134,7 @@ pub struct RobotSection {
     /// Serial speed.
     pub baud: Option<u32>,
     /// Pose set when the daemon first reaches the robot.
-    pub start: Option<PoseToml>,
+    pub start: Option<Pose>,
     /// Controller parameters sent when the robot connects.
     pub params: Option<ParamsJson>,
     /// A parameters file, e.g. the `params.json` that `hilare tune` writes; `params` override it.
@@ -204,6 +222,8 @@ pub struct RobotConfig {
     pub emulation: crate::truth::config::EmulationConfig,
     /// The robot's ground-truth source, if it has one.
     pub ground_truth: Option<crate::truth::config::GroundTruthConfig>,
+    /// Link (and emulated robot) seconds per wall second: 1, but for tests (`--time-scale`).
+    pub time_scale: f64,
 }
 
 /// Everything `serve` needs, resolved.
@@ -213,6 +233,8 @@ pub struct ServeConfig {
     pub listen: SocketAddr,
     /// Where MCAP files go.
     pub log_dir: PathBuf,
+    /// The MCAP formats written, one file each (never empty).
+    pub log_formats: Vec<LogFormat>,
     /// Bearer token every request must carry, if set.
     pub token: Option<String>,
     /// Robots.
@@ -292,6 +314,8 @@ pub struct ServeFlags {
     pub listen: Option<SocketAddr>,
     /// `--log-dir`.
     pub log_dir: Option<PathBuf>,
+    /// `--log-format`.
+    pub log_formats: Vec<LogFormat>,
     /// `--robot ID=DEVICE[@BAUD][:asercom]`.
     pub robots: Vec<RobotFlag>,
     /// `--emulated N`.
@@ -304,6 +328,8 @@ pub struct ServeFlags {
     pub foxglove: Option<SocketAddr>,
     /// `--no-foxglove`.
     pub no_foxglove: bool,
+    /// `--time-scale` (tests only; `None` is real time).
+    pub time_scale: Option<f64>,
 }
 
 /// A `--robot` flag.
@@ -353,7 +379,7 @@ pub fn parse_robot_flag(s: &str) -> Result<RobotFlag, String> {
 }
 
 /// Robot ids appear in URLs and MCAP topics: letters, digits, `-` and `_`, at most 32.
-pub fn check_id(id: &str) -> Result<(), String> {
+pub(crate) fn check_id(id: &str) -> Result<(), String> {
     let ok = !id.is_empty()
         && id.len() <= 32
         && id
@@ -369,9 +395,9 @@ pub fn check_id(id: &str) -> Result<(), String> {
 }
 
 /// Largest `log_rotate_mib`: 1 TiB per file.
-pub const MAX_ROTATE_MIB: u64 = 1024 * 1024;
+pub(crate) const MAX_ROTATE_MIB: u64 = 1024 * 1024;
 /// Largest `log_rotate_minutes`: a year per file.
-pub const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
+pub(crate) const MAX_ROTATE_MINUTES: u64 = 366 * 24 * 60;
 
 /// `value` (at least 1) times `unit`, refused above `max` rather than wrapped.
 fn scaled(name: &str, value: u64, unit: u64, max: u64) -> anyhow::Result<u64> {
@@ -471,7 +497,7 @@ impl ServeConfig {
             robots.push(RobotConfig {
                 id: r.id.clone(),
                 kind,
-                start: r.start.map(|s| Pose::new(s.x_mm, s.y_mm, s.theta_rad)),
+                start: r.start,
                 params,
                 protocol: r.protocol,
                 geometry: r.geometry()?,
@@ -479,6 +505,7 @@ impl ServeConfig {
                 on_shutdown: r.on_shutdown,
                 emulation,
                 ground_truth,
+                time_scale: 1.0,
             });
         }
         for f in &flags.robots {
@@ -504,6 +531,7 @@ impl ServeConfig {
                     on_shutdown: ShutdownPolicy::Stop,
                     emulation: Default::default(),
                     ground_truth: None,
+                    time_scale: 1.0,
                 }),
             }
         }
@@ -523,7 +551,13 @@ impl ServeConfig {
                 on_shutdown: ShutdownPolicy::Stop,
                 emulation: Default::default(),
                 ground_truth: None,
+                time_scale: 1.0,
             });
+        }
+        // Every link, not only the emulated robots': a test's `hilare emulate
+        // --time-scale N` behind `--robot` runs on the same fast clock.
+        for r in &mut robots {
+            r.time_scale = flags.time_scale.unwrap_or(1.0);
         }
         let mut ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();
         ids.sort_unstable();
@@ -587,9 +621,22 @@ impl ServeConfig {
             "[server] max_connections = {} must be between 1 and 65536",
             limits.max_connections
         );
+        let log_formats = if !flags.log_formats.is_empty() {
+            OneOrMany::Many(flags.log_formats.clone()).to_vec()
+        } else {
+            match &file.server.log_format {
+                Some(f) => f.to_vec(),
+                None => vec![LogFormat::Foxglove],
+            }
+        };
+        anyhow::ensure!(
+            !log_formats.is_empty(),
+            "[server] log_format = [] writes no log: give \"foxglove\", \"ros2\" or both"
+        );
         Ok(Self {
             listen,
             log_dir,
+            log_formats,
             token,
             foxglove,
             web: WebSecurity {

@@ -6,8 +6,10 @@ pub mod conn;
 pub mod fleet;
 pub mod guard;
 pub mod live;
+pub mod log;
 pub mod mcap_log;
 pub mod plan_cache;
+pub mod reference;
 pub mod truth_input;
 pub mod web;
 
@@ -23,8 +25,9 @@ use self::mcap_log::McapLogger;
 /// Runs the daemon until SIGINT or SIGTERM, then finishes the MCAP file.
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     run_until(cfg, shutdown(), |addr, _| {
-        // Printed for scripts and tests that asked for port 0.
+        // The first line is for scripts and tests that asked for port 0.
         println!("listening on http://{addr}");
+        println!("web UI on http://{addr}/ (API under /api/v1); Ctrl-C stops the daemon");
     })
     .await
 }
@@ -50,7 +53,13 @@ pub async fn run_until(
         },
         None => None,
     };
-    let logger = McapLogger::start(&cfg.log_dir, cfg.rotate_bytes, cfg.rotate_age, live.clone())?;
+    let logger = McapLogger::start_formats(
+        &cfg.log_dir,
+        &cfg.log_formats,
+        cfg.rotate_bytes,
+        cfg.rotate_age,
+        live.clone(),
+    )?;
     tracing::info!(file = %logger.current_file(), dir = %cfg.log_dir.display(), "logging to MCAP");
     clean_stale_runtime_dirs(&std::env::temp_dir());
     let runtime_dir = std::env::temp_dir().join(format!("hilare-{}", std::process::id()));
@@ -65,6 +74,10 @@ pub async fn run_until(
     )?;
     for r in fleet.robots.values() {
         tracing::info!(robot = %r.config.id, kind = ?r.config.kind, "serving robot");
+        // Advertised now, so a client connected before the first message misses nothing.
+        if let Some(l) = &live {
+            l.advertise_robot(&r.config.id);
+        }
     }
     let (stopping, shutdown) = tokio::sync::watch::channel(false);
     let state = Arc::new(AppState {
@@ -142,7 +155,7 @@ const ROBOTS_STOP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(
 ///
 /// Only those whose process is gone: a live one (another daemon, or a pid
 /// reused since) is left alone.
-pub fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
+pub(crate) fn clean_stale_runtime_dirs(tmp: &std::path::Path) {
     let Ok(entries) = std::fs::read_dir(tmp) else {
         return;
     };

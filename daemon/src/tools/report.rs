@@ -1,19 +1,21 @@
 //! `hilare report`: the paper's metrics and figures (10–12) for every run in an MCAP log.
 //!
+//! Reads both log formats (Foxglove's and ROS 2's, see [`crate::serve::log`]).
 //! Runs are found in `/ROBOT/telemetry` (from the first `running` sample to
 //! the first sample that is neither running nor paused); the plan is the one
-//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan` messages
+//! whose id the samples carry (`plan_id`, matched to `/ROBOT/plan_mm` messages
 //! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
-//! message before the run starts. Metrics are computed as the
-//! daemon computes them live, over telemetry samples.
+//! message before the run starts. What a run is and its metrics are
+//! [`crate::run`]'s, the definition the daemon's live run records use.
 
 use std::collections::BTreeSet;
 
-use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
-use hilare_protocol::{Pose, Waypoint};
+use hilare_protocol::{Pose, Telemetry, Waypoint};
 use serde::Serialize;
-use serde_json::Value;
 
+use crate::serve::log::records::{self, Record};
+
+use crate::run::{Run, RunTracker};
 use crate::tools::svg::{Plot, Series};
 
 /// The paper's reference velocity, for logs that did not record theirs.
@@ -52,13 +54,29 @@ pub struct ReportRun {
     velocity_error: Vec<(f64, f64)>,
 }
 
+impl ReportRun {
+    /// The plan run, as (x, y) in mm.
+    pub fn planned_mm(&self) -> Vec<(f64, f64)> {
+        self.plan
+            .iter()
+            .map(|w| (w.x_mm as f64, w.y_mm as f64))
+            .collect()
+    }
+
+    /// The driven path (odometry), as (x, y) in mm.
+    pub fn driven_mm(&self) -> &[(f64, f64)] {
+        &self.path
+    }
+}
+
+/// A run being measured: its number, start, and the series for its figures.
 struct Open {
-    run: ReportRun,
-    start: Waypoint,
-    t0_ms: u64,
-    metrics: RunMetrics,
+    run: u32,
+    start_log_ns: u64,
+    path: Vec<(f64, f64)>,
+    velocity_error: Vec<(f64, f64)>,
+    /// Odometry through the run (receive time, pose, segment while running), to pair with truth.
     odom: Vec<crate::truth::OdomSample>,
-    v_r: f32,
 }
 
 /// Robots with telemetry in a log.
@@ -78,16 +96,34 @@ pub fn robots(bytes: &[u8]) -> anyhow::Result<Vec<String>> {
     Ok(set.into_iter().collect())
 }
 
-fn finish(o: Open, end: &str, out: &mut Vec<ReportRun>, truth: &[crate::truth::TimedPose]) {
-    let mut r = o.run;
-    let last = r.plan.last().copied().unwrap_or(o.start);
-    r.ground_truth = crate::truth::metrics::ground_truth_metrics(&o.odom, truth, last, o.v_r);
-    r.avg_cross_track_error_mm = o.metrics.avg_cross_track_error_mm();
-    r.avg_linear_velocity_error_mm_s = o.metrics.avg_linear_velocity_error_mm_s();
-    r.max_cross_track_error_mm = o.metrics.max_cross_track_error_mm() as f64;
-    r.end_state = end.to_string();
-    r.reached_final_waypoint = end == "completed";
-    out.push(r);
+/// The report of a run, ended or (still active) cut short by the end of the log.
+fn finish(
+    robot: &str,
+    o: Open,
+    run: &Run<Vec<Waypoint>>,
+    truth: &[crate::truth::TimedPose],
+) -> ReportRun {
+    let last = run.plan().last().copied().unwrap_or(run.start());
+    let ground_truth =
+        crate::truth::metrics::ground_truth_metrics(&o.odom, truth, last, run.v_r_mm_s());
+    ReportRun {
+        ground_truth,
+        robot: robot.to_string(),
+        run: o.run,
+        start_log_ns: o.start_log_ns,
+        waypoints: run.plan().len(),
+        avg_cross_track_error_mm: run.avg_cross_track_error_mm(),
+        avg_linear_velocity_error_mm_s: run.avg_linear_velocity_error_mm_s(),
+        max_cross_track_error_mm: run.max_cross_track_error_mm(),
+        duration_s: run.duration_s(),
+        reached_final_waypoint: run.reached_final_waypoint(),
+        end_state: run
+            .end()
+            .map_or_else(|| "unfinished".to_string(), |e| e.to_string()),
+        plan: run.plan().clone(),
+        path: o.path,
+        velocity_error: o.velocity_error,
+    }
 }
 
 /// Every run of `robot` in a log. Reads up to the first damaged record, so a
@@ -145,33 +181,38 @@ where
     I: Iterator<Item = mcap::McapResult<M>>,
     M: std::borrow::Borrow<mcap::Message<'a>>,
 {
-    let (plan_topic, tel_topic) = (format!("/{robot}/plan"), format!("/{robot}/telemetry"));
+    let (tel_topic, plan_topics) = (
+        format!("/{robot}/telemetry"),
+        [format!("/{robot}/plan_mm"), format!("/{robot}/plan")],
+    );
     let truth_topic = format!("/{robot}/ground_truth");
     let mut truth = Vec::new();
     // Every plan by id first: a run's first sample may come before its plan's message.
-    let mut by_id: std::collections::HashMap<u64, Vec<Waypoint>> = Default::default();
+    let mut by_id: std::collections::HashMap<u32, Vec<Waypoint>> = Default::default();
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
         if m.channel.topic == truth_topic {
-            truth.extend(true_pose(m.log_time, &m.data));
+            truth.extend(true_pose(m));
             continue;
         }
-        if m.channel.topic != plan_topic {
+        if !plan_topics.contains(&m.channel.topic) {
             continue;
         }
-        if let Ok(v) = serde_json::from_slice::<Value>(&m.data) {
-            if let Some(id) = v["plan_id"].as_u64() {
-                by_id.insert(id, plan_waypoints(&v));
-            }
+        if let Some(Record::Plan {
+            plan_id: Some(id),
+            waypoints,
+        }) = decode_message(m)
+        {
+            by_id.insert(id, waypoints);
         }
     }
     truth.sort_by_key(|p: &crate::truth::TimedPose| p.t_ns);
     let mut plan: Vec<Waypoint> = Vec::new();
+    let mut tracker: RunTracker<Vec<Waypoint>> = RunTracker::new();
     let mut open: Option<Open> = None;
     let mut out = Vec::new();
     let mut count = 0;
-    let mut skipping = false;
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
@@ -181,148 +222,90 @@ where
                 break;
             }
         }
-        if topic != plan_topic && topic != tel_topic {
+        if topic != tel_topic && !plan_topics.iter().any(|t| t == topic) {
             continue;
         }
-        let Ok(v) = serde_json::from_slice::<Value>(&m.data) else {
-            continue;
+        let rec = match decode_message(m) {
+            Some(Record::Plan { waypoints, .. }) => {
+                plan = waypoints;
+                continue;
+            }
+            Some(Record::Telemetry(t)) if topic == tel_topic => t,
+            _ => continue,
         };
-        if topic == plan_topic {
-            plan = plan_waypoints(&v);
-            continue;
-        }
-        let state = v["state"].as_str().unwrap_or("");
-        let pose = Pose::new(
-            v["x_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["y_mm"].as_f64().unwrap_or(0.0) as f32,
-            v["theta_rad"].as_f64().unwrap_or(0.0) as f32,
-        );
-        let t_ms = v["robot_time_ms"].as_u64().unwrap_or(0);
-        let speed = v["v_mm_s"].as_f64().unwrap_or(0.0);
-        let index = v["waypoint_index"].as_u64().unwrap_or(0) as usize;
+        let sample = Telemetry {
+            time_ms: rec.robot_time_ms,
+            pose: Pose::new(rec.x_mm, rec.y_mm, rec.theta_rad),
+            v_mm_s: rec.v_mm_s,
+            omega_rad_s: rec.omega_rad_s,
+            waypoint_index: rec.waypoint_index,
+            state: rec.state,
+            ..Telemetry::default()
+        };
         let v_r = v_r_mm_s
-            .or_else(|| v["v_r_mm_s"].as_f64())
+            .or(rec.v_r_mm_s.map(f64::from))
             .unwrap_or(PAPER_V_R_MM_S);
         // The run's own plan when the log says which (logs from before it: the last plan message).
-        let run_plan = v["plan_id"]
-            .as_u64()
-            .and_then(|id| by_id.get(&id))
-            .unwrap_or(&plan);
-        let in_window = window.is_none_or(|w| m.log_time >= w.from_ns);
-        if skipping {
-            // A run before the window: counted, so later runs keep their numbers, not measured.
-            skipping = matches!(state, "running" | "paused");
-            continue;
-        }
-        if state == "running" && open.is_none() && !run_plan.is_empty() && !in_window {
+        let run_plan = rec.plan_id.and_then(|id| by_id.get(&id)).unwrap_or(&plan);
+        let step = tracker.sample(&sample, Some(run_plan), v_r as f32);
+        if step.started {
             count += 1;
-            skipping = true;
-            continue;
-        }
-        if state == "running" && open.is_none() && !run_plan.is_empty() {
-            let plan = run_plan.clone();
-            count += 1;
-            open = Some(Open {
-                run: ReportRun {
-                    robot: robot.to_string(),
+            // A run before the window: counted, so later runs keep their numbers, not reported.
+            if window.is_none_or(|w| m.log_time >= w.from_ns) {
+                open = Some(Open {
                     run: count,
                     start_log_ns: m.log_time,
-                    waypoints: plan.len(),
-                    avg_cross_track_error_mm: 0.0,
-                    avg_linear_velocity_error_mm_s: 0.0,
-                    max_cross_track_error_mm: 0.0,
-                    duration_s: 0.0,
-                    reached_final_waypoint: false,
-                    end_state: String::new(),
-                    ground_truth: None,
-                    plan: plan.clone(),
                     path: Vec::new(),
                     velocity_error: Vec::new(),
-                },
-                start: Waypoint::new(pose.x_mm, pose.y_mm),
-                t0_ms: t_ms,
-                metrics: RunMetrics::new(),
-                odom: Vec::new(),
-                v_r: v_r as f32,
-            });
-        }
-        let Some(o) = open.as_mut() else { continue };
-        let t = t_ms.saturating_sub(o.t0_ms) as f64 / 1000.0;
-        o.run.duration_s = t;
-        match state {
-            "running" => {
-                let i = index.min(o.run.plan.len() - 1);
-                let prev = if i == 0 { o.start } else { o.run.plan[i - 1] };
-                let xte = cross_track_error_mm(&pose, &prev, &o.run.plan[i]);
-                o.metrics.record(xte, speed as f32, v_r as f32);
-                o.run.path.push((pose.x_mm as f64, pose.y_mm as f64));
-                o.run.velocity_error.push((t, speed - v_r));
-                o.odom.push(crate::truth::OdomSample {
-                    t_ns: m.log_time,
-                    pose,
-                    segment: Some((prev, o.run.plan[i])),
+                    odom: Vec::new(),
                 });
             }
-            "paused" => o.odom.push(crate::truth::OdomSample {
-                t_ns: m.log_time,
-                pose,
-                segment: None,
-            }),
-            end => {
-                if let Some(mut o) = open.take() {
-                    // The sample that ends the run is where odometry ended it.
-                    o.odom.push(crate::truth::OdomSample {
-                        t_ns: m.log_time,
-                        pose,
-                        segment: None,
-                    });
-                    finish(o, end, &mut out, &truth);
-                }
+        }
+        if let Some(o) = open.as_mut() {
+            // Every sample of the run, paused and the one ending it too (where odometry
+            // ended it); only running ones are on a segment.
+            if let Some(run) = step.ended.as_ref().or(tracker.active()) {
+                o.odom.push(crate::truth::OdomSample {
+                    t_ns: m.log_time,
+                    pose: sample.pose,
+                    segment: step.cross_track_error_mm.map(|_| run.segment(&sample)),
+                });
+            }
+        }
+        if let (Some(o), Some(_)) = (open.as_mut(), step.cross_track_error_mm) {
+            let run = step.ended.as_ref().or(tracker.active());
+            if let Some(run) = run {
+                o.path
+                    .push((sample.pose.x_mm as f64, sample.pose.y_mm as f64));
+                o.velocity_error.push((
+                    run.elapsed_s(sample.time_ms),
+                    (sample.v_mm_s - run.v_r_mm_s()) as f64,
+                ));
+            }
+        }
+        if let Some(run) = &step.ended {
+            if let Some(o) = open.take() {
+                out.push(finish(robot, o, run, &truth));
             }
         }
     }
-    if let Some(o) = open.take() {
-        finish(o, "unfinished", &mut out, &truth);
+    if let (Some(o), Some(run)) = (open.take(), tracker.active()) {
+        out.push(finish(robot, o, run, &truth));
     }
     Ok(out)
 }
 
-/// A `/ROBOT/ground_truth` message (`foxglove.PoseInFrame`, metres) back as a pose at its capture time.
-fn true_pose(log_time: u64, data: &[u8]) -> Option<crate::truth::TimedPose> {
-    let v: Value = serde_json::from_slice(data).ok()?;
-    let p = &v["pose"]["position"];
-    let q = &v["pose"]["orientation"];
-    let t_ns = match (
-        v["timestamp"]["sec"].as_u64(),
-        v["timestamp"]["nsec"].as_u64(),
-    ) {
-        (Some(s), Some(n)) => s * 1_000_000_000 + n,
-        _ => log_time,
-    };
-    let theta = 2.0 * q["z"].as_f64()?.atan2(q["w"].as_f64()?);
-    Some(crate::truth::TimedPose {
-        t_ns,
-        pose: Pose::new(
-            (p["x"].as_f64()? * 1000.0) as f32,
-            (p["y"].as_f64()? * 1000.0) as f32,
-            hilare_firmware_link::control::wrap_angle(theta as f32),
-        ),
-    })
+/// One of hilare's records, whichever format the file is in.
+fn decode_message(m: &mcap::Message<'_>) -> Option<Record> {
+    let schema = m.channel.schema.as_ref()?;
+    records::decode(&schema.name, &m.channel.message_encoding, &m.data)
 }
 
-fn plan_waypoints(v: &Value) -> Vec<Waypoint> {
-    v["poses"]
-        .as_array()
-        .map(|ps| {
-            ps.iter()
-                .filter_map(|p| {
-                    let x = p["position"]["x"].as_f64()? * 1000.0;
-                    let y = p["position"]["y"].as_f64()? * 1000.0;
-                    Some(Waypoint::new(x as f32, y as f32))
-                })
-                .collect()
-        })
-        .unwrap_or_default()
+/// A `/ROBOT/ground_truth` message (either format) back as a pose at its capture time.
+fn true_pose(m: &mcap::Message<'_>) -> Option<crate::truth::TimedPose> {
+    let schema = m.channel.schema.as_ref()?;
+    let (t_ns, pose) = records::decode_pose(&schema.name, &m.channel.message_encoding, &m.data)?;
+    Some(crate::truth::TimedPose { t_ns, pose })
 }
 
 /// The paper's experimental figures, for a report to print beside its own.
@@ -343,11 +326,7 @@ pub fn ground_truth_line(g: &crate::truth::GroundTruthMetrics) -> String {
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).
 pub fn path_svg(r: &ReportRun) -> String {
-    let plan: Vec<(f64, f64)> = r
-        .plan
-        .iter()
-        .map(|w| (w.x_mm as f64, w.y_mm as f64))
-        .collect();
+    let plan = r.planned_mm();
     let title = format!(
         "{} run {}: average cross-track error {:.2} mm",
         r.robot, r.run, r.avg_cross_track_error_mm
@@ -411,16 +390,39 @@ mod tests {
     use std::sync::Arc;
     use std::time::Duration;
 
-    use hilare_protocol::{RunState, Telemetry};
+    use hilare_protocol::{Pose, RunState, Telemetry};
 
     use super::*;
+    use crate::serve::log::LogFormat;
     use crate::serve::mcap_log::{LogItem, McapLogger};
 
+    /// The files of a log written in both formats: Foxglove's, then ROS 2's.
+    fn both_files(dir: &std::path::Path, log: McapLogger) -> [Vec<u8>; 2] {
+        let fox = dir.join(log.current_file());
+        log.finish().expect("finishes");
+        let name = fox.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let ros = dir.join(name.replace(".mcap", "-ros2.mcap"));
+        [
+            std::fs::read(fox).expect("foxglove file"),
+            std::fs::read(ros).expect("ros2 file"),
+        ]
+    }
+
+    fn both_formats(dir: &std::path::Path) -> McapLogger {
+        McapLogger::start_formats(
+            dir,
+            &[LogFormat::Foxglove, LogFormat::Ros2],
+            u64::MAX / 2,
+            Duration::from_secs(3600),
+            None,
+        )
+        .expect("starts")
+    }
+
     /// A log of one run at a steady 30 mm/s along x, with `v_r_mm_s` recorded.
-    fn log_of_a_run(v_r_mm_s: f32) -> Vec<u8> {
+    fn log_of_a_run(v_r_mm_s: f32) -> [Vec<u8>; 2] {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         log.log(LogItem::Plan {
             robot: "r".into(),
             log_ns: 1,
@@ -448,16 +450,25 @@ mod tests {
                 plan_id: Some(1),
             });
         }
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        std::fs::read(file).expect("log file")
+        both_files(dir.path(), log)
+    }
+
+    #[test]
+    fn both_formats_of_a_run_give_the_same_report() {
+        let [fox, ros] = log_of_a_run(35.0);
+        let a = runs(&fox, "r", None).expect("foxglove report");
+        let b = runs(&ros, "r", None).expect("ros2 report");
+        assert_eq!(a.len(), 1);
+        assert_eq!(a, b);
+        assert_eq!(a[0].waypoints, 2);
+        assert!((a[0].avg_linear_velocity_error_mm_s - 5.0).abs() < 1e-6);
+        assert_eq!(robots(&ros).expect("robots"), ["r"]);
     }
 
     #[test]
     fn a_run_is_matched_to_its_own_plan_even_when_its_message_comes_late() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = both_formats(dir.path());
         let plan = |log_ns, plan_id, n: usize| LogItem::Plan {
             robot: "r".into(),
             log_ns,
@@ -486,15 +497,14 @@ mod tests {
         log.log(plan(1_000 + 40_000_000, 22, 5));
         log.log(sample(2, RunState::Running));
         log.log(sample(3, RunState::Completed));
-        let file = dir.path().join(log.current_file());
-        log.finish().expect("finishes");
-        let bytes = std::fs::read(file).expect("log file");
-        let found = runs(&bytes, "r", None).expect("report");
-        assert_eq!(found.len(), 1);
-        assert_eq!(
-            found[0].waypoints, 5,
-            "plan 22's five waypoints, not plan 11's two"
-        );
+        for bytes in both_files(dir.path(), log) {
+            let found = runs(&bytes, "r", None).expect("report");
+            assert_eq!(found.len(), 1);
+            assert_eq!(
+                found[0].waypoints, 5,
+                "plan 22's five waypoints, not plan 11's two"
+            );
+        }
     }
 
     #[test]
@@ -548,7 +558,7 @@ mod tests {
 
     #[test]
     fn velocity_error_is_measured_against_the_recorded_reference() {
-        let bytes = log_of_a_run(30.0);
+        let [bytes, _] = log_of_a_run(30.0);
         let recorded = runs(&bytes, "r", None).expect("report");
         assert_eq!(recorded.len(), 1);
         assert!(
@@ -568,14 +578,21 @@ mod truth_tests {
 
     use hilare_protocol::{Pose, RunState, Telemetry, Waypoint};
 
+    use crate::serve::log::LogFormat;
     use crate::serve::mcap_log::{LogItem, McapLogger};
     use crate::truth::TimedPose;
 
     #[test]
     fn a_report_measures_runs_against_the_logged_ground_truth_too() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let log = McapLogger::start(dir.path(), u64::MAX / 2, Duration::from_secs(3600), None)
-            .expect("starts");
+        let log = McapLogger::start_formats(
+            dir.path(),
+            &[LogFormat::Foxglove, LogFormat::Ros2],
+            u64::MAX / 2,
+            Duration::from_secs(3600),
+            None,
+        )
+        .expect("starts");
         let t0: u64 = 1_765_000_000_000_000_000;
         log.log(LogItem::Plan {
             robot: "r".into(),
@@ -613,17 +630,21 @@ mod truth_tests {
                 },
             });
         }
-        let file = dir.path().join(log.current_file());
+        let fox = dir.path().join(log.current_file());
         log.finish().expect("finishes");
-        let bytes = std::fs::read(file).expect("log file");
-        let runs = super::runs(&bytes, "r", None).expect("report");
-        assert_eq!(runs.len(), 1);
-        let g = runs[0].ground_truth.expect("measured against truth");
-        assert!(runs[0].avg_cross_track_error_mm < 1e-6);
-        assert!((g.avg_cross_track_error_mm - 2.0).abs() < 1e-3, "{g:?}");
-        assert_eq!(g.samples, 101);
-        let drift = g.odometry_drift_mm.expect("end");
-        assert!((drift - 13f64.sqrt()).abs() < 1e-3, "{g:?}");
-        assert!(super::ground_truth_line(&g).contains("odometry drift 3.61 mm"));
+        let name = fox.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let ros = dir.path().join(name.replace(".mcap", "-ros2.mcap"));
+        for file in [fox, ros] {
+            let bytes = std::fs::read(&file).expect("log file");
+            let runs = super::runs(&bytes, "r", None).expect("report");
+            assert_eq!(runs.len(), 1, "{}", file.display());
+            let g = runs[0].ground_truth.expect("measured against truth");
+            assert!(runs[0].avg_cross_track_error_mm < 1e-6);
+            assert!((g.avg_cross_track_error_mm - 2.0).abs() < 1e-3, "{g:?}");
+            assert_eq!(g.samples, 101);
+            let drift = g.odometry_drift_mm.expect("end");
+            assert!((drift - 13f64.sqrt()).abs() < 1e-3, "{g:?}");
+            assert!(super::ground_truth_line(&g).contains("odometry drift 3.61 mm"));
+        }
     }
 }

@@ -28,7 +28,7 @@ pub const BOUNDS: [(f64, f64); 5] = [
 ];
 
 /// The paper's chosen point (section 4.1).
-pub const PAPER_POINT: [f64; 5] = [0.0247, 2.9671, 0.552, 41.0, 0.747];
+pub(crate) const PAPER_POINT: [f64; 5] = [0.0247, 2.9671, 0.552, 41.0, 0.747];
 
 /// One candidate and its objectives.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -127,7 +127,7 @@ pub struct TuneResult {
 }
 
 /// Evaluates one parameter vector on the trajectory.
-pub fn evaluate(x: &[f64; 5], cfg: &TuneConfig) -> Point {
+pub(crate) fn evaluate(x: &[f64; 5], cfg: &TuneConfig) -> Point {
     let params = ControllerParams {
         k1: x[0] as f32,
         k2: x[1] as f32,
@@ -245,6 +245,14 @@ fn leader<'a>(archive: &'a [Point], rng: &mut ChaCha8Rng) -> &'a Point {
 
 /// Runs MOPSO.
 pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
+    tune_with_progress(cfg, |_, _| {})
+}
+
+/// Runs MOPSO, telling `progress` the evaluations done and planned after each generation.
+pub fn tune_with_progress(
+    cfg: &TuneConfig,
+    progress: impl Fn(usize, usize),
+) -> anyhow::Result<TuneResult> {
     anyhow::ensure!(!cfg.waypoints.is_empty(), "the trajectory has no waypoints");
     anyhow::ensure!(
         cfg.evaluations >= cfg.particles.max(2),
@@ -260,6 +268,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
     let mut v: Vec<[f64; 5]> = vec![[0.0; 5]; n];
     let mut points: Vec<Point> = x.par_iter().map(|xi| evaluate(xi, cfg)).collect();
     let mut evaluations = n;
+    progress(evaluations, generations * n);
     let mut pbest = points.clone();
     let mut archive: Vec<Point> = Vec::new();
     for p in &points {
@@ -296,6 +305,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
         }
         points = x.par_iter().map(|xi| evaluate(xi, cfg)).collect();
         evaluations += n;
+        progress(evaluations, generations * n);
         for i in 0..n {
             let (new, old) = (points[i].f(), pbest[i].f());
             if dominates(&new, &old) || (!dominates(&old, &new) && rng.random::<bool>()) {
@@ -322,7 +332,7 @@ pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
 }
 
 /// The front point nearest the utopia point once both objectives are scaled to [0, 1].
-pub fn knee(front: &[Point]) -> Option<&Point> {
+pub(crate) fn knee(front: &[Point]) -> Option<&Point> {
     let fs: Vec<[f64; 2]> = front.iter().map(Point::f).collect();
     let lo = [
         fs.iter().map(|f| f[0]).fold(f64::INFINITY, f64::min),

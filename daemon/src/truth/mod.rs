@@ -106,6 +106,7 @@ const STALE_NS: u64 = 10_000_000_000;
 /// Runs whose results are kept.
 const KEPT_RUNS: usize = 1024;
 
+#[derive(Debug)]
 struct RunTruth {
     odom: Vec<OdomSample>,
     truth: Vec<TimedPose>,
@@ -121,7 +122,7 @@ impl RunTruth {
 }
 
 /// One robot's true poses and its runs' data, until each run is measured.
-#[derive(Default)]
+#[derive(Debug, Default)]
 pub struct TruthRecorder {
     recent: VecDeque<TimedPose>,
     open: BTreeMap<u32, RunTruth>,
