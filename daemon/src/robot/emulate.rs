@@ -443,7 +443,11 @@ fn run(
             if let Some((t, sink)) = tracker.as_mut() {
                 t.observe(sim_ms, robot.true_pose());
                 while let Some(s) = t.poll(sim_ms) {
-                    let t_ns = started_unix_ns + (s.capture_ms as f64 * 1e6 / scale) as u64;
+                    // Robot time lags the wall clock by what the emulator slipped
+                    // (a starved thread): add it back, so a capture is stamped
+                    // when it happened on the daemon's clock, as odometry is.
+                    let wall_ms = (s.capture_ms + slipped_ms) as f64 / scale;
+                    let t_ns = started_unix_ns + (wall_ms * 1e6) as u64;
                     let _ = sink.try_send(crate::truth::TimedPose { t_ns, pose: s.pose });
                 }
             }
