@@ -625,6 +625,7 @@ async fn get_log(
     ),
     paths(
         healthz,
+        super::truth_input::ground_truth_ws,
         list_robots,
         get_robot,
         put_plan,

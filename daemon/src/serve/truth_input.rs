@@ -97,6 +97,11 @@ async fn receive_udp(socket: tokio::net::UdpSocket, robot: Weak<Robot>) {
 /// sends the robot's true poses, one JSON object a line (a text message may
 /// hold one line or several). A line that is not a pose is answered with
 /// `{"error": "..."}` and the connection stays open.
+#[utoipa::path(get, path = "/api/v1/robots/{id}/ground_truth",
+    description = "A WebSocket (send `Upgrade: websocket`): the robot's tracker sends true poses, one JSON object a line: `{\"x_mm\", \"y_mm\", \"theta_rad\"}` and optionally `\"t\"`, capture time in s since the Unix epoch (docs/ground-truth.md). A bad line is answered `{\"error\": ...}` and the connection stays open.",
+    params(("id" = String, Path, description = "Robot id")),
+    responses((status = 101, description = "Switching to the WebSocket"),
+        (status = 404, body = super::api::Problem), (status = 409, body = super::api::Problem, description = "The robot takes no ground truth over the WebSocket")))]
 pub async fn ground_truth_ws(
     axum::extract::State(state): axum::extract::State<Arc<super::api::AppState>>,
     axum::extract::Path(id): axum::extract::Path<String>,
