@@ -116,8 +116,20 @@ struct RunTruth {
 }
 
 impl RunTruth {
-    fn metrics(&self) -> Option<GroundTruthMetrics> {
-        metrics::ground_truth_metrics(&self.odom, &self.truth, self.final_waypoint, self.v_r_mm_s)
+    /// `time_scale`: robot seconds per wall second. Truth is stamped on the wall
+    /// clock, so its speeds are in mm per wall second: compared with v_r scaled
+    /// likewise, and the error brought back to robot time.
+    fn metrics(&self, time_scale: f64) -> Option<GroundTruthMetrics> {
+        let n = if time_scale.is_finite() && time_scale > 0.0 {
+            time_scale
+        } else {
+            1.0
+        };
+        let v_r = (self.v_r_mm_s as f64 * n) as f32;
+        let mut m =
+            metrics::ground_truth_metrics(&self.odom, &self.truth, self.final_waypoint, v_r)?;
+        m.avg_linear_velocity_error_mm_s /= n;
+        Some(m)
     }
 }
 
@@ -130,6 +142,8 @@ pub struct TruthRecorder {
     latest: Option<TimedPose>,
     received: u64,
     corrector: Option<correct::Corrector>,
+    /// Robot seconds per wall second (1 but for tests' `--time-scale`); 0 means 1.
+    time_scale: f64,
 }
 
 fn insert_sorted(v: &mut Vec<TimedPose>, p: TimedPose) {
@@ -144,6 +158,12 @@ impl TruthRecorder {
     /// Nothing seen yet.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// The same for a robot whose clock runs `time_scale` robot seconds per wall second.
+    pub fn with_time_scale(mut self, time_scale: f64) -> Self {
+        self.time_scale = time_scale;
+        self
     }
 
     /// A recorder that also works out corrections, at most one every `period_ns`.
@@ -294,7 +314,7 @@ impl TruthRecorder {
             .collect();
         for id in settled {
             if let Some(run) = self.open.remove(&id) {
-                self.done.insert(id, run.metrics());
+                self.done.insert(id, run.metrics(self.time_scale));
             }
         }
         while self.done.len() > KEPT_RUNS {
@@ -305,7 +325,7 @@ impl TruthRecorder {
     /// Run `run_id`'s metrics against truth, as far as they go: `None` without true poses.
     pub fn metrics(&self, run_id: u32) -> Option<GroundTruthMetrics> {
         match self.open.get(&run_id) {
-            Some(run) => run.metrics(),
+            Some(run) => run.metrics(self.time_scale),
             None => self.done.get(&run_id).copied().flatten(),
         }
     }

@@ -232,7 +232,8 @@ impl RobotState {
                 match config.ground_truth.and_then(|g| g.correct_period_ms) {
                     Some(ms) => crate::truth::TruthRecorder::with_correction(ms as u64 * 1_000_000),
                     None => crate::truth::TruthRecorder::new(),
-                },
+                }
+                .with_time_scale(config.time_scale),
             ),
             params: config.params,
             pose_set: false,
