@@ -68,6 +68,14 @@ export class Runs {
       el("td", { text: `This run (#${run.run_id}, ${run.end_state || "running"})` }),
       el("td", { text: `${figure(run, run.avg_cross_track_error_mm, 2)} mm` }),
       el("td", { text: `${figure(run, run.avg_linear_velocity_error_mm_s, 2)} mm/s` }))];
+    const g = run.ground_truth;
+    if (g) {
+      // Odometry cannot see slip: the tracker's figures are the ones to hold against the paper's camera.
+      rows.push(el("tr", { class: "ours" },
+        el("td", { text: `This run against ground truth (${g.samples} poses; odometry drift ${fmt(g.odometry_drift_mm, 1)} mm)` }),
+        el("td", { text: `${fmt(g.avg_cross_track_error_mm, 2)} mm` }),
+        el("td", { text: `${fmt(g.avg_linear_velocity_error_mm_s, 2)} mm/s` })));
+    }
     if (paper) {
       rows.push(el("tr", {},
         el("td", { text: `Paper: ${paper.trajectory} (${paper.paper_waypoints} waypoints)` }),

@@ -16,3 +16,4 @@ pub mod robot;
 pub mod run;
 pub mod serve;
 pub mod tools;
+pub mod truth;

@@ -117,8 +117,13 @@ impl<P: AsRef<[Waypoint]>> Run<P> {
         self.end == Some(RunEnd::Completed)
     }
 
-    /// Cross-track error of `t` against the segment it is on.
-    fn cross_track_error_mm(&self, t: &Telemetry) -> f32 {
+    /// Where it started.
+    pub fn start(&self) -> Waypoint {
+        self.start
+    }
+
+    /// The segment (from, to) a sample of this run is on, by its waypoint index.
+    pub fn segment(&self, t: &Telemetry) -> (Waypoint, Waypoint) {
         let plan = self.plan.as_ref();
         let i = (t.waypoint_index as usize).min(plan.len().saturating_sub(1));
         let target = plan.get(i).copied().unwrap_or(self.start);
@@ -126,6 +131,12 @@ impl<P: AsRef<[Waypoint]>> Run<P> {
             Some(j) => plan[j],
             None => self.start,
         };
+        (from, target)
+    }
+
+    /// Cross-track error of `t` against the segment it is on.
+    fn cross_track_error_mm(&self, t: &Telemetry) -> f32 {
+        let (from, target) = self.segment(t);
         cross_track_error_mm(&t.pose, &from, &target)
     }
 }

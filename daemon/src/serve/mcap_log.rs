@@ -62,6 +62,14 @@ pub enum LogItem {
         /// Its waypoints.
         waypoints: Arc<Vec<Waypoint>>,
     },
+    /// A true pose from the robot's tracker: `/ROBOT/ground_truth`, stamped
+    /// (and logged) at its capture time on the daemon's clock.
+    GroundTruth {
+        /// Robot id.
+        robot: String,
+        /// The pose and its capture time.
+        pose: crate::truth::TimedPose,
+    },
     /// A line for `/ROBOT/events`.
     Event {
         /// Robot id.
@@ -82,6 +90,7 @@ impl LogItem {
             LogItem::Telemetry { log_ns, .. }
             | LogItem::Plan { log_ns, .. }
             | LogItem::Event { log_ns, .. } => *log_ns,
+            LogItem::GroundTruth { pose, .. } => pose.t_ns,
         }
     }
 }
@@ -349,6 +358,7 @@ impl Sinks {
                 .or_default()
                 .stamp(telemetry.time_ms, *log_ns),
             LogItem::Plan { log_ns, .. } | LogItem::Event { log_ns, .. } => *log_ns,
+            LogItem::GroundTruth { pose, .. } => pose.t_ns,
         }
     }
 

@@ -11,6 +11,7 @@ pub mod log;
 pub mod mcap_log;
 pub mod plan_cache;
 pub mod reference;
+pub mod truth_input;
 pub mod web;
 
 use std::sync::Arc;

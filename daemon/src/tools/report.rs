@@ -44,6 +44,8 @@ pub struct ReportRun {
     pub reached_final_waypoint: bool,
     /// How it ended, or `unfinished` if the log stops first.
     pub end_state: String,
+    /// The same run against the true poses in `/ROBOT/ground_truth`, if the log has any for it.
+    pub ground_truth: Option<crate::truth::GroundTruthMetrics>,
     #[serde(skip)]
     plan: Vec<Waypoint>,
     #[serde(skip)]
@@ -73,6 +75,8 @@ struct Open {
     start_log_ns: u64,
     path: Vec<(f64, f64)>,
     velocity_error: Vec<(f64, f64)>,
+    /// Odometry through the run (receive time, pose, segment while running), to pair with truth.
+    odom: Vec<crate::truth::OdomSample>,
 }
 
 /// Robots with telemetry in a log.
@@ -93,8 +97,17 @@ pub fn robots(bytes: &[u8]) -> anyhow::Result<Vec<String>> {
 }
 
 /// The report of a run, ended or (still active) cut short by the end of the log.
-fn finish(robot: &str, o: Open, run: &Run<Vec<Waypoint>>) -> ReportRun {
+fn finish(
+    robot: &str,
+    o: Open,
+    run: &Run<Vec<Waypoint>>,
+    truth: &[crate::truth::TimedPose],
+) -> ReportRun {
+    let last = run.plan().last().copied().unwrap_or(run.start());
+    let ground_truth =
+        crate::truth::metrics::ground_truth_metrics(&o.odom, truth, last, run.v_r_mm_s());
     ReportRun {
+        ground_truth,
         robot: robot.to_string(),
         run: o.run,
         start_log_ns: o.start_log_ns,
@@ -172,11 +185,17 @@ where
         format!("/{robot}/telemetry"),
         [format!("/{robot}/plan_mm"), format!("/{robot}/plan")],
     );
+    let truth_topic = format!("/{robot}/ground_truth");
+    let mut truth = Vec::new();
     // Every plan by id first: a run's first sample may come before its plan's message.
     let mut by_id: std::collections::HashMap<u32, Vec<Waypoint>> = Default::default();
     for m in messages()? {
         let Ok(m) = m else { break };
         let m = m.borrow();
+        if m.channel.topic == truth_topic {
+            truth.extend(true_pose(m));
+            continue;
+        }
         if !plan_topics.contains(&m.channel.topic) {
             continue;
         }
@@ -188,6 +207,7 @@ where
             by_id.insert(id, waypoints);
         }
     }
+    truth.sort_by_key(|p: &crate::truth::TimedPose| p.t_ns);
     let mut plan: Vec<Waypoint> = Vec::new();
     let mut tracker: RunTracker<Vec<Waypoint>> = RunTracker::new();
     let mut open: Option<Open> = None;
@@ -237,6 +257,18 @@ where
                     start_log_ns: m.log_time,
                     path: Vec::new(),
                     velocity_error: Vec::new(),
+                    odom: Vec::new(),
+                });
+            }
+        }
+        if let Some(o) = open.as_mut() {
+            // Every sample of the run, paused and the one ending it too (where odometry
+            // ended it); only running ones are on a segment.
+            if let Some(run) = step.ended.as_ref().or(tracker.active()) {
+                o.odom.push(crate::truth::OdomSample {
+                    t_ns: m.log_time,
+                    pose: sample.pose,
+                    segment: step.cross_track_error_mm.map(|_| run.segment(&sample)),
                 });
             }
         }
@@ -253,12 +285,12 @@ where
         }
         if let Some(run) = &step.ended {
             if let Some(o) = open.take() {
-                out.push(finish(robot, o, run));
+                out.push(finish(robot, o, run, &truth));
             }
         }
     }
     if let (Some(o), Some(run)) = (open.take(), tracker.active()) {
-        out.push(finish(robot, o, run));
+        out.push(finish(robot, o, run, &truth));
     }
     Ok(out)
 }
@@ -267,6 +299,29 @@ where
 fn decode_message(m: &mcap::Message<'_>) -> Option<Record> {
     let schema = m.channel.schema.as_ref()?;
     records::decode(&schema.name, &m.channel.message_encoding, &m.data)
+}
+
+/// A `/ROBOT/ground_truth` message (either format) back as a pose at its capture time.
+fn true_pose(m: &mcap::Message<'_>) -> Option<crate::truth::TimedPose> {
+    let schema = m.channel.schema.as_ref()?;
+    let (t_ns, pose) = records::decode_pose(&schema.name, &m.channel.message_encoding, &m.data)?;
+    Some(crate::truth::TimedPose { t_ns, pose })
+}
+
+/// The paper's experimental figures, for a report to print beside its own.
+pub const PAPER_FIGURES: &str = "paper, Table 3 (a real e-puck on the rectangle, measured by an overhead camera): average cross-track error 6.75 mm, average velocity error 2.91 mm/s (hilare's simulation without slip: 3.6 to 3.9 mm, docs/experiments.md)";
+
+/// One line of a run's metrics against ground truth.
+pub fn ground_truth_line(g: &crate::truth::GroundTruthMetrics) -> String {
+    let opt = |v: Option<f64>| v.map_or("unknown".to_string(), |v| format!("{v:.2} mm"));
+    format!(
+        "against ground truth ({} poses): average cross-track error {:.2} mm, average velocity error {:.2} mm/s, final position error {}, odometry drift {}",
+        g.samples,
+        g.avg_cross_track_error_mm,
+        g.avg_linear_velocity_error_mm_s,
+        opt(g.final_position_error_mm),
+        opt(g.odometry_drift_mm)
+    )
 }
 
 /// Planned waypoints against the driven path (like the paper's figures 10a–12a).
@@ -513,5 +568,83 @@ mod tests {
         );
         let told = runs(&bytes, "r", Some(40.0)).expect("report");
         assert!((told[0].avg_linear_velocity_error_mm_s - 10.0).abs() < 1e-6);
+    }
+}
+
+#[cfg(test)]
+mod truth_tests {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use hilare_protocol::{Pose, RunState, Telemetry, Waypoint};
+
+    use crate::serve::log::LogFormat;
+    use crate::serve::mcap_log::{LogItem, McapLogger};
+    use crate::truth::TimedPose;
+
+    #[test]
+    fn a_report_measures_runs_against_the_logged_ground_truth_too() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let log = McapLogger::start_formats(
+            dir.path(),
+            &[LogFormat::Foxglove, LogFormat::Ros2],
+            u64::MAX / 2,
+            Duration::from_secs(3600),
+            None,
+        )
+        .expect("starts");
+        let t0: u64 = 1_765_000_000_000_000_000;
+        log.log(LogItem::Plan {
+            robot: "r".into(),
+            log_ns: t0,
+            plan_id: 1,
+            waypoints: Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(300.0, 0.0)]),
+        });
+        for k in 0..=100u32 {
+            let t_ns = t0 + 1 + k as u64 * 20_000_000;
+            let x = k as f32 * 0.8;
+            log.log(LogItem::Telemetry {
+                robot: "r".into(),
+                log_ns: t_ns,
+                telemetry: Telemetry {
+                    time_ms: k * 20,
+                    pose: Pose::new(x, 0.0, 0.0),
+                    v_mm_s: 40.0,
+                    waypoint_index: 1,
+                    state: if k < 100 {
+                        RunState::Running
+                    } else {
+                        RunState::Completed
+                    },
+                    ..Telemetry::default()
+                },
+                v_r_mm_s: 40.0,
+                plan_id: Some(1),
+            });
+            // The tracker sees the robot 2 mm off the line and 3 mm behind.
+            log.log(LogItem::GroundTruth {
+                robot: "r".into(),
+                pose: TimedPose {
+                    t_ns,
+                    pose: Pose::new(x - 3.0, 2.0, 0.0),
+                },
+            });
+        }
+        let fox = dir.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let name = fox.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let ros = dir.path().join(name.replace(".mcap", "-ros2.mcap"));
+        for file in [fox, ros] {
+            let bytes = std::fs::read(&file).expect("log file");
+            let runs = super::runs(&bytes, "r", None).expect("report");
+            assert_eq!(runs.len(), 1, "{}", file.display());
+            let g = runs[0].ground_truth.expect("measured against truth");
+            assert!(runs[0].avg_cross_track_error_mm < 1e-6);
+            assert!((g.avg_cross_track_error_mm - 2.0).abs() < 1e-3, "{g:?}");
+            assert_eq!(g.samples, 101);
+            let drift = g.odometry_drift_mm.expect("end");
+            assert!((drift - 13f64.sqrt()).abs() < 1e-3, "{g:?}");
+            assert!(super::ground_truth_line(&g).contains("odometry drift 3.61 mm"));
+        }
     }
 }

@@ -76,21 +76,27 @@ impl Robot {
         log_file: Arc<Mutex<String>>,
         plans: PlanCache,
     ) -> anyhow::Result<Arc<Self>> {
+        let mut truth_feed = None;
         let (device, baud, emulator) = match &config.kind {
             RobotKind::Serial { device, baud } => (device.clone(), *baud, None),
             RobotKind::Emulated => {
                 let link = runtime_dir.join(&config.id);
                 let pty = Pty::open(Some(&link))
                     .map_err(|e| anyhow::anyhow!("cannot create the pty for {}: {e}", config.id))?;
-                let emu = Emulator::spawn(
+                let seed = config.id.bytes().map(u64::from).sum();
+                let emu = Emulator::spawn_tracked(
                     EmulatorConfig {
                         start: config.start.unwrap_or_default(),
                         protocol: config.protocol,
-                        seed: config.id.bytes().map(u64::from).sum(),
+                        seed,
                         time_scale: config.time_scale,
+                        slip: config.emulation.slip,
+                        noise: config.emulation.noise,
+                        world_seed: config.emulation.seed.unwrap_or(seed),
                         ..EmulatorConfig::default()
                     },
                     pty,
+                    crate::serve::truth_input::emulated_feed(&config, &mut truth_feed),
                 );
                 (link.to_string_lossy().into_owned(), 115_200, Some(emu))
             }
@@ -121,6 +127,7 @@ impl Robot {
             plans,
             _emulator: emulator,
         });
+        crate::serve::truth_input::spawn(&robot, truth_feed)?;
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
         if robot.config.protocol == RobotProtocol::Hilare {
@@ -168,6 +175,18 @@ impl Robot {
                     v_r_mm_s,
                     plan_id,
                 }),
+                Effect::LogGroundTruth(pose) => self.log.log(LogItem::GroundTruth {
+                    robot: id.clone(),
+                    pose,
+                }),
+                Effect::CorrectPose(pose) => {
+                    let me = self.clone();
+                    tokio::spawn(async move {
+                        if let Err(e) = me.request(HostMsg::SetPose(pose)).await {
+                            tracing::warn!(robot = %me.config.id, "ground-truth correction not applied: {e}");
+                        }
+                    });
+                }
                 Effect::LogPlan { plan_id, waypoints } => self.log.log(LogItem::Plan {
                     robot: id.clone(),
                     log_ns: now_ns(),
@@ -282,6 +301,15 @@ impl Robot {
             };
             self.apply(input);
         }
+    }
+
+    /// A true pose of this robot, from whichever source: logged, measured, and
+    /// a correction sent when one is due.
+    pub fn record_ground_truth(self: &Arc<Self>, pose: crate::truth::TimedPose) {
+        self.apply(Input::GroundTruth {
+            pose,
+            now_ns: now_ns(),
+        });
     }
 
     /// What the API shows.

@@ -4,10 +4,11 @@
 
 use std::sync::Arc;
 
-use hilare_protocol::{Telemetry, Waypoint};
+use hilare_protocol::{Pose, Telemetry, Waypoint};
 
 use super::view::RunView;
 use crate::run::{Run, RunEnd, RunTracker};
+use crate::truth::{OdomSample, TimedPose, TruthRecorder};
 
 /// What a run tracks, and how the API names it.
 #[derive(Clone, Debug, PartialEq)]
@@ -31,16 +32,35 @@ pub(super) struct Runs {
     tracker: RunTracker<RunLabel>,
     ended: Vec<RunView>,
     next_run: u32,
+    /// True poses and the runs measured against them: plain data fed the
+    /// receive times, so this stays as pure as the rest.
+    truth: TruthRecorder,
+    /// Receive time of the last sample, where a run ended from outside ended.
+    last_log_ns: u64,
 }
 
 impl Runs {
     /// None yet; the first is run 1.
-    pub(super) fn new() -> Self {
+    pub(super) fn new(truth: TruthRecorder) -> Self {
         Self {
             tracker: RunTracker::new(),
             ended: Vec::new(),
             next_run: 1,
+            truth,
+            last_log_ns: 0,
         }
+    }
+
+    /// A true pose of the robot, received at `now_ns`; returns the pose to set on
+    /// the robot when a correction is due (`uplink_ns`: how long a request takes to arrive).
+    pub(super) fn ground_truth(
+        &mut self,
+        p: TimedPose,
+        now_ns: u64,
+        uplink_ns: u64,
+    ) -> Option<Pose> {
+        self.truth.pose(p);
+        self.truth.correction(now_ns, uplink_ns)
     }
 
     /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
@@ -65,8 +85,24 @@ impl Runs {
             _ => None,
         };
         let step = self.tracker.sample(t, label.as_ref(), v_r_mm_s);
+        self.last_log_ns = log_ns;
         if step.started {
             self.next_run += 1;
+            if let Some(run) = self.tracker.active() {
+                let last = run.plan().waypoints.last().copied().unwrap_or(run.start());
+                self.truth
+                    .start_run(run.plan().run_id, last, run.v_r_mm_s());
+            }
+        }
+        // Every sample of a run, paused and the one ending it too (where odometry
+        // ended it); only running ones are on a segment.
+        if let Some(run) = step.ended.as_ref().or(self.tracker.active()) {
+            let sample = OdomSample {
+                t_ns: log_ns,
+                pose: t.pose,
+                segment: step.cross_track_error_mm.map(|_| run.segment(t)),
+            };
+            self.truth.odometry(run.plan().run_id, sample);
         }
         step.ended.map(|run| self.keep(run))
     }
@@ -90,11 +126,17 @@ impl Runs {
     pub(super) fn all(&self) -> Vec<RunView> {
         let mut v = self.ended.clone();
         v.extend(self.tracker.active().map(view));
+        // True poses still arrive for a while after a run ends (a tracker's latency).
+        for run in &mut v {
+            run.ground_truth = self.truth.metrics(run.run_id);
+        }
         v
     }
 
     fn keep(&mut self, run: Run<RunLabel>) -> RunView {
-        let v = view(&run);
+        let mut v = view(&run);
+        self.truth.end_run(v.run_id, self.last_log_ns);
+        v.ground_truth = self.truth.metrics(v.run_id);
         self.ended.push(v.clone());
         v
     }
@@ -115,5 +157,6 @@ fn view(run: &Run<RunLabel>) -> RunView {
         log_file: label.log_file.clone(),
         samples: run.samples(),
         start_log_ns: label.start_log_ns,
+        ground_truth: None,
     }
 }

@@ -55,6 +55,13 @@ pub enum Input {
     },
     /// An event the robot reported.
     RobotEvent(Event),
+    /// A true pose of the robot from its tracker, received at `now_ns`.
+    GroundTruth {
+        /// The pose, at its capture time on the daemon's clock.
+        pose: crate::truth::TimedPose,
+        /// Receive time, ns since the Unix epoch.
+        now_ns: u64,
+    },
     /// Something the session wants said.
     Notice(String),
     /// What the plan cache holds of the plan the robot said it holds ([`Effect::LoadHeldPlan`]).
@@ -136,6 +143,10 @@ pub enum Effect {
         /// The plan the robot is known to run.
         plan_id: Option<u32>,
     },
+    /// Log a true pose (`/ROBOT/ground_truth`).
+    LogGroundTruth(crate::truth::TimedPose),
+    /// Set the robot's odometry to this pose: a correction from ground truth.
+    CorrectPose(Pose),
     /// Log a plan the robot holds.
     LogPlan {
         /// Its id.
@@ -164,6 +175,9 @@ pub enum Effect {
     /// Give the robot back these parameters (an upload that brought others failed).
     RestoreParams(ControllerParams),
 }
+
+/// Time a correction takes to reach the robot (a frame at 115200 baud, and a little).
+const CORRECTION_UPLINK_NS: u64 = 5_000_000;
 
 /// How long after a link loss a run on hilare's firmware counts as ended by
 /// it: the robot's own link-loss timeout (1.5 s), and a second to spare.
@@ -214,7 +228,13 @@ impl RobotState {
             incompatible_version: None,
             telemetry: None,
             plan: None,
-            runs: Runs::new(),
+            runs: Runs::new(
+                match config.ground_truth.and_then(|g| g.correct_period_ms) {
+                    Some(ms) => crate::truth::TruthRecorder::with_correction(ms as u64 * 1_000_000),
+                    None => crate::truth::TruthRecorder::new(),
+                }
+                .with_time_scale(config.time_scale),
+            ),
             params: config.params,
             pose_set: false,
             telemetry_seen: 0,
@@ -275,6 +295,12 @@ impl RobotState {
                 log_ns,
                 log_file,
             } => self.on_telemetry(telemetry, log_ns, &log_file, &mut fx),
+            Input::GroundTruth { pose, now_ns } => {
+                fx.push(Effect::LogGroundTruth(pose));
+                if let Some(c) = self.runs.ground_truth(pose, now_ns, CORRECTION_UPLINK_NS) {
+                    fx.push(Effect::CorrectPose(c));
+                }
+            }
             Input::RobotEvent(e) => {
                 let msg = match e {
                     Event::WaypointReached { index } => format!("waypoint {index} reached"),
@@ -752,6 +778,8 @@ mod tests {
             on_link_loss,
             on_shutdown: ShutdownPolicy::Stop,
             time_scale: 1.0,
+            emulation: Default::default(),
+            ground_truth: None,
         }
     }
 
@@ -1183,5 +1211,48 @@ mod tests {
             (v.link_state, v.protocol_version),
             (LinkStateView::Incompatible, 99)
         );
+    }
+
+    #[test]
+    fn a_run_is_measured_against_the_true_poses_too_and_each_pose_is_logged() {
+        let mut s = with_plan(hilare(), 3);
+        const MS: u64 = 1_000_000;
+        let at = |time_ms: u32, state: RunState| Input::Telemetry {
+            telemetry: Telemetry {
+                time_ms,
+                pose: Pose::new(time_ms as f32 * 0.03, 3.0, 0.0),
+                v_mm_s: 30.0,
+                // On the segment from waypoint 0 to 1, along y = 0.
+                waypoint_index: 1,
+                state,
+                ..Telemetry::default()
+            },
+            log_ns: time_ms as u64 * MS,
+            log_file: "hilare-1.mcap".into(),
+        };
+        for k in 0..=50u32 {
+            s.apply(at(k * 20, RunState::Running));
+            // The tracker sees the robot 5 mm off the line where odometry says 3.
+            let truth = crate::truth::TimedPose {
+                t_ns: k as u64 * 20 * MS,
+                pose: Pose::new(k as f32 * 0.6, 5.0, 0.0),
+            };
+            let fx = s.apply(Input::GroundTruth {
+                pose: truth,
+                now_ns: truth.t_ns + 30 * MS,
+            });
+            assert_eq!(
+                fx,
+                vec![Effect::LogGroundTruth(truth)],
+                "no correction configured"
+            );
+        }
+        s.apply(at(1020, RunState::Completed));
+        let runs = s.runs();
+        assert_eq!(runs.len(), 1);
+        assert!((runs[0].avg_cross_track_error_mm - 3.0).abs() < 1e-3);
+        let g = runs[0].ground_truth.expect("measured against truth");
+        assert!((g.avg_cross_track_error_mm - 5.0).abs() < 1e-3, "{g:?}");
+        assert_eq!(g.samples, 51);
     }
 }

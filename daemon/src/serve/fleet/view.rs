@@ -203,6 +203,8 @@ pub struct RunView {
     pub samples: u32,
     /// Daemon receive time of the run's first sample, ns since the Unix epoch (its log time in the MCAP file).
     pub start_log_ns: u64,
+    /// The same run measured against the robot's ground truth (`null` when no true pose covered it).
+    pub ground_truth: Option<crate::truth::GroundTruthMetrics>,
 }
 
 /// What the API says about a robot.

@@ -10,6 +10,7 @@
 //! | `/ROBOT/plan` | `foxglove.PosesInFrame` |
 //! | `/ROBOT/plan_mm` | `hilare.Plan` (JSON) |
 //! | `/ROBOT/events` | `foxglove.Log` |
+//! | `/ROBOT/ground_truth` | `foxglove.PoseInFrame` |
 
 use std::borrow::Cow;
 use std::sync::LazyLock;
@@ -54,6 +55,7 @@ pub fn robot_channels(robot: &str) -> Vec<(String, &'static SchemaDef)> {
         (format!("/{robot}/plan"), &*POSES_IN_FRAME),
         (format!("/{robot}/plan_mm"), &*PLAN_JSON),
         (format!("/{robot}/events"), &*LOG),
+        (format!("/{robot}/ground_truth"), &*POSE_IN_FRAME),
     ]
 }
 
@@ -162,6 +164,21 @@ pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::
                 latched: true,
                 data: serde_json::to_vec(&PlanRecord::new(*log_ns, *plan_id, waypoints))?,
                 publish_ns: *log_ns,
+            });
+        }
+        LogItem::GroundTruth { robot, pose: truth } => {
+            let p = &truth.pose;
+            let m = PoseInFrame {
+                timestamp: timestamp(truth.t_ns),
+                frame_id: ARENA_FRAME.into(),
+                pose: Some(pose(p.x_mm, p.y_mm, p.theta_rad as f64)),
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/ground_truth"),
+                schema: &POSE_IN_FRAME,
+                latched: false,
+                data: protobuf(&m)?,
+                publish_ns: truth.t_ns,
             });
         }
         LogItem::Event {

@@ -257,6 +257,27 @@ pub fn decode(schema_name: &str, message_encoding: &str, data: &[u8]) -> Option<
     }
 }
 
+/// A stamped planar pose (a `/ROBOT/ground_truth` message) in either format: its
+/// stamp, ns since the epoch, and the pose in mm and rad; `None` for any other message.
+pub fn decode_pose(schema_name: &str, message_encoding: &str, data: &[u8]) -> Option<(u64, Pose)> {
+    let planar = |x_m: f64, y_m: f64, qz: f64, qw: f64| {
+        let theta = hilare_firmware_link::control::wrap_angle((2.0 * qz.atan2(qw)) as f32);
+        Pose::new((x_m * 1000.0) as f32, (y_m * 1000.0) as f32, theta)
+    };
+    match (schema_name, message_encoding) {
+        ("foxglove.PoseInFrame", "protobuf") => {
+            let m = <foxglove::schemas::PoseInFrame as prost::Message>::decode(data).ok()?;
+            let t = m.timestamp?;
+            let p = m.pose?;
+            let (pos, q) = (p.position?, p.orientation?);
+            let t_ns = t.sec() as u64 * 1_000_000_000 + t.nsec() as u64;
+            Some((t_ns, planar(pos.x, pos.y, q.z, q.w)))
+        }
+        ("geometry_msgs/msg/PoseStamped", "cdr") => super::ros2::decode_pose_stamped(data),
+        _ => None,
+    }
+}
+
 #[derive(Deserialize)]
 struct LegacyPlan {
     #[serde(default)]

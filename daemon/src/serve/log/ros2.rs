@@ -10,6 +10,7 @@
 //! | `/ROBOT/plan` | `nav_msgs/msg/Path` (transient local) |
 //! | `/ROBOT/plan_mm` | `hilare_msgs/msg/Plan` (transient local) |
 //! | `/rosout` | `rcl_interfaces/msg/Log` (levels 10–50, `name` the robot) |
+//! | `/ROBOT/ground_truth` | `geometry_msgs/msg/PoseStamped` (`arena`, stamped at capture) |
 //!
 //! hilare's own types are the files in `docs/ros2/hilare_msgs/msg/` (included here as they
 //! are), a package a ROS 2 workspace builds.
@@ -116,6 +117,9 @@ pub static TF_MESSAGE: LazyLock<SchemaDef> = LazyLock::new(|| schema("tf2_msgs/m
 pub static LOG: LazyLock<SchemaDef> = LazyLock::new(|| schema("rcl_interfaces/msg/Log"));
 /// `hilare_msgs/msg/Telemetry`.
 pub static TELEMETRY: LazyLock<SchemaDef> = LazyLock::new(|| schema("hilare_msgs/msg/Telemetry"));
+/// `geometry_msgs/msg/PoseStamped`.
+pub static POSE_STAMPED: LazyLock<SchemaDef> =
+    LazyLock::new(|| schema("geometry_msgs/msg/PoseStamped"));
 /// `hilare_msgs/msg/Plan`.
 pub static PLAN: LazyLock<SchemaDef> = LazyLock::new(|| schema("hilare_msgs/msg/Plan"));
 
@@ -163,14 +167,14 @@ struct Header<'a> {
     frame_id: &'a str,
 }
 
-#[derive(Serialize, Clone, Copy)]
+#[derive(Serialize, Deserialize, Clone, Copy)]
 struct Vector3 {
     x: f64,
     y: f64,
     z: f64,
 }
 
-#[derive(Serialize, Clone, Copy)]
+#[derive(Serialize, Deserialize, Clone, Copy)]
 struct Quaternion {
     x: f64,
     y: f64,
@@ -178,7 +182,7 @@ struct Quaternion {
     w: f64,
 }
 
-#[derive(Serialize, Clone, Copy)]
+#[derive(Serialize, Deserialize, Clone, Copy)]
 struct Pose {
     position: Vector3,
     orientation: Quaternion,
@@ -270,6 +274,28 @@ struct RosLogOwned {
     _level: u8,
     name: String,
     msg: String,
+}
+
+#[derive(Deserialize)]
+struct PoseStampedOwned {
+    stamp: Time,
+    _frame_id: String,
+    pose: Pose,
+}
+
+/// Reads a `geometry_msgs/msg/PoseStamped` message: its stamp (ns) and planar pose (mm, rad).
+pub fn decode_pose_stamped(data: &[u8]) -> Option<(u64, hilare_protocol::Pose)> {
+    let p: PoseStampedOwned = from_cdr(data)?;
+    let o = p.pose.orientation;
+    let theta_rad = 2.0 * o.z.atan2(o.w);
+    Some((
+        p.stamp.to_ns(),
+        hilare_protocol::Pose::new(
+            (p.pose.position.x * 1000.0) as f32,
+            (p.pose.position.y * 1000.0) as f32,
+            theta_rad as f32,
+        ),
+    ))
 }
 
 /// Reads an `rcl_interfaces/msg/Log` message: its name and text.
@@ -527,6 +553,23 @@ pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::
                 publish_ns: *log_ns,
             });
         }
+        LogItem::GroundTruth { robot, pose: truth } => {
+            let p = &truth.pose;
+            let m = PoseStamped {
+                header: Header {
+                    stamp: Time::from_ns(truth.t_ns),
+                    frame_id: ARENA_FRAME,
+                },
+                pose: pose(p.x_mm, p.y_mm, p.theta_rad as f64),
+            };
+            out.push(Encoded {
+                topic: format!("/{robot}/ground_truth"),
+                schema: &POSE_STAMPED,
+                latched: false,
+                data: cdr(&m)?,
+                publish_ns: truth.t_ns,
+            });
+        }
         LogItem::Event {
             robot,
             log_ns,
@@ -630,5 +673,38 @@ mod tests {
             decode_plan(&p.data),
             Some((8, vec![Waypoint::new(0.0, 0.0), Waypoint::new(100.0, 50.0)]))
         );
+    }
+
+    #[test]
+    fn ground_truth_is_a_pose_stamped_with_its_dependencies_and_reads_back() {
+        let d = full_definition("geometry_msgs/msg/PoseStamped");
+        let deps: Vec<&str> = d.lines().filter_map(|l| l.strip_prefix("MSG: ")).collect();
+        assert_eq!(
+            deps,
+            [
+                "std_msgs/msg/Header",
+                "builtin_interfaces/msg/Time",
+                "geometry_msgs/msg/Pose",
+                "geometry_msgs/msg/Point",
+                "geometry_msgs/msg/Quaternion",
+            ]
+        );
+        let item = LogItem::GroundTruth {
+            robot: "r".into(),
+            pose: crate::truth::TimedPose {
+                t_ns: 7_250_000_000,
+                pose: RobotPose::new(120.0, -40.0, 1.25),
+            },
+        };
+        let mut out = Vec::new();
+        encode(&item, 0, &mut out).expect("encodes");
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].topic, "/r/ground_truth");
+        assert_eq!(out[0].schema.name, "geometry_msgs/msg/PoseStamped");
+        assert_eq!(out[0].publish_ns, 7_250_000_000);
+        let (t_ns, p) = decode_pose_stamped(&out[0].data).expect("decodes");
+        assert_eq!(t_ns, 7_250_000_000);
+        assert!((p.x_mm - 120.0).abs() < 1e-3 && (p.y_mm + 40.0).abs() < 1e-3);
+        assert!((p.theta_rad - 1.25).abs() < 1e-5, "{}", p.theta_rad);
     }
 }
