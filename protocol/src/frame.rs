@@ -177,11 +177,11 @@ impl FrameDecoder {
             return None;
         }
         let mut body = [0u8; MAX_FRAME_LEN];
-        let report = match cobs::decode(&self.raw[..len], &mut body) {
-            Ok(r) => r,
+        let n = match cobs::decode(&self.raw[..len], &mut body) {
+            Ok(n) => n,
             Err(_) => return Some(Err(DecodeError::Cobs)),
         };
-        Some(decode_body(&body[..report.frame_size()]))
+        Some(decode_body(&body[..n]))
     }
 }
 
