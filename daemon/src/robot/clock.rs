@@ -1,9 +1,12 @@
 //! The clock a robot link runs on: the wall clock, or, for tests, a faster one.
 //!
 //! Everything both ends of a link time (heartbeats, retransmissions, the
-//! robot's link-loss stop, the stock driver's control cycle) is measured on
-//! this clock, so a link whose emulated robot runs `scale` times faster than
-//! real time keeps the same timing in robot seconds.
+//! robot's link-loss stop, the stock driver's control cycle, the emulator's
+//! virtual time) is measured on this clock, so a link whose emulated robot
+//! runs `scale` times faster than real time keeps the same timing in robot
+//! seconds. The one wall-clock-to-link-time clock of the daemon; the other
+//! clock, `serve::log::clock::RobotClock`, is not a clock but an estimate of
+//! a robot's clock offset from its samples.
 
 use std::time::{Duration, Instant};
 

@@ -13,7 +13,7 @@ use std::os::fd::{AsFd, OwnedFd};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use hilare_firmware_link::sim::radio::{Radio, RadioConfig, RadioStats};
 use hilare_firmware_link::sim::{SimConfig, SimRobot};
@@ -369,12 +369,7 @@ fn run(
     let mut boots = 1;
     let mut robot = Emulated::new(&config, &sim_config(&config, boots));
     let mut pty = Some(pty);
-    let scale = if config.time_scale.is_finite() && config.time_scale > 0.0 {
-        config.time_scale
-    } else {
-        1.0
-    };
-    let started = Instant::now();
+    let clock = crate::robot::clock::LinkClock::start(config.time_scale);
     // Virtual time 0 on the daemon's clock, to stamp the tracker's captures.
     let started_unix_ns = crate::serve::mcap_log::now_ns();
     let mut sim_ms: u64 = 0;
@@ -409,7 +404,7 @@ fn run(
                 Control::ReplacePty(p) => pty = Some(p),
             }
         }
-        let clock_ms = (started.elapsed().as_secs_f64() * 1000.0 * scale) as u64;
+        let clock_ms = clock.ms();
         // A starved emulator thread slips behind the wall clock rather than
         // leaping: a leap is host silence the host never made, in robot time,
         // and a long one stops the plan on a link loss that never happened
@@ -446,8 +441,8 @@ fn run(
                     // Robot time lags the wall clock by what the emulator slipped
                     // (a starved thread): add it back, so a capture is stamped
                     // when it happened on the daemon's clock, as odometry is.
-                    let wall_ms = (s.capture_ms + slipped_ms) as f64 / scale;
-                    let t_ns = started_unix_ns + (wall_ms * 1e6) as u64;
+                    let wall = clock.wall(s.capture_ms + slipped_ms);
+                    let t_ns = started_unix_ns + wall.as_nanos() as u64;
                     let _ = sink.try_send(crate::truth::TimedPose { t_ns, pose: s.pose });
                 }
             }

@@ -11,6 +11,8 @@ use serde::Serialize;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_serial::{SerialPortBuilderExt, SerialStream};
 
+use crate::robot::clock::LinkClock;
+
 /// Why talking to a robot failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
@@ -74,7 +76,8 @@ impl Default for LinkOptions {
 pub struct SerialLink {
     port: SerialStream,
     link: HostLink,
-    epoch: Instant,
+    /// The link's clock: real time, as a real robot's.
+    clock: LinkClock,
     rx: Vec<u8>,
     baud: u32,
     /// Events not yet taken by the caller.
@@ -185,7 +188,7 @@ impl SerialLink {
         Ok(Self {
             port,
             link: HostLink::new(opts.host_config(), fresh_nonce(), Millis::ZERO),
-            epoch: Instant::now(),
+            clock: LinkClock::start(1.0),
             rx: vec![0; 1024],
             baud: opts.baud.max(1),
             events: Vec::new(),
@@ -194,7 +197,7 @@ impl SerialLink {
 
     fn now(&self) -> Millis {
         // The link's clock wraps after 49.7 days; `Millis` is made for that.
-        Millis::from_ms(self.epoch.elapsed().as_millis() as u32)
+        Millis::from_ms(self.clock.ms() as u32)
     }
 
     /// The link state machine.
