@@ -1,11 +1,19 @@
-//! Entry point for the fuzz target in `fuzz/` and the corpus replay test:
-//! not part of the API.
+//! Entry point for the fuzz target in `fuzz/` (feature `fuzzing`, which
+//! `fuzz/Cargo.toml` turns on) and the corpus replay test below: not part
+//! of the API.
 
 use hilare_protocol::{Millis, RunState};
 
 use crate::geometry::Geometry;
 use crate::hal::ByteLink;
 use crate::robot::Robot;
+
+/// Steppers that do nothing: only the core's arithmetic matters here.
+struct NoSteppers;
+
+impl crate::hal::Steppers for NoSteppers {
+    fn step(&mut self, _wheel: crate::hal::Wheel, _forward: bool) {}
+}
 
 /// A link that reads from a byte slice and counts what is written.
 struct SliceLink<'a> {
@@ -32,7 +40,7 @@ impl ByteLink for SliceLink<'_> {
 /// byte of each piece says how long it is; the second how many ms pass after.
 pub fn fuzz_robot(mut data: &[u8]) {
     let mut robot = Robot::<64>::new(Geometry::EPUCK, "fuzz", 1);
-    let mut steppers = crate::hal::NoSteppers;
+    let mut steppers = NoSteppers;
     // A few seconds before the clock wraps, so long inputs cross it.
     let mut now = Millis::from_ms(u32::MAX - 5_000);
     while let [len, wait, rest @ ..] = data {
@@ -57,5 +65,25 @@ pub fn fuzz_robot(mut data: &[u8]) {
             assert!(robot.plan_info().is_some());
         }
         data = &rest[n..];
+    }
+}
+
+/// Replays the fuzz corpus (`fuzz/corpus/robot_handler`) through the fuzz target's checks.
+#[cfg(test)]
+mod corpus {
+    extern crate std;
+    use std::path::Path;
+
+    #[test]
+    fn robot_handler_corpus_replays_clean() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus/robot_handler");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).expect("corpus directory exists") {
+            let path = entry.expect("readable entry").path();
+            let data = std::fs::read(&path).expect("readable corpus file");
+            super::fuzz_robot(&data);
+            n += 1;
+        }
+        assert!(n >= 5, "corpus has only {n} inputs");
     }
 }

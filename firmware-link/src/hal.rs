@@ -22,11 +22,3 @@ pub trait ByteLink {
     /// Queues one whole frame; returns false if it was dropped for lack of room.
     fn write(&mut self, frame: &[u8]) -> bool;
 }
-
-/// Steppers that do nothing, for runs where only the core's arithmetic matters.
-#[derive(Default, Debug)]
-pub(crate) struct NoSteppers;
-
-impl Steppers for NoSteppers {
-    fn step(&mut self, _wheel: Wheel, _forward: bool) {}
-}

@@ -10,6 +10,7 @@
 #![warn(missing_docs)]
 
 pub mod control;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod geometry;

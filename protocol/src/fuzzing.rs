@@ -1,5 +1,6 @@
-//! Entry points for the fuzz targets in `fuzz/` and the corpus replay
-//! tests: not part of the API.
+//! Entry points for the fuzz targets in `fuzz/` (feature `fuzzing`, which
+//! `fuzz/Cargo.toml` turns on) and the corpus replay tests below: not part
+//! of the API.
 
 use serde::{de::DeserializeOwned, Serialize};
 
@@ -62,5 +63,35 @@ pub fn fuzz_host(data: &[u8]) {
         let t = link.poll_timeout(now);
         assert!(now.is_before(t), "timeout in the future");
         assert!(link.in_flight() as usize <= MAX_WINDOW);
+    }
+}
+
+/// Replays the fuzz corpus (`fuzz/corpus/`) through the fuzz targets' checks.
+#[cfg(test)]
+mod corpus {
+    use std::path::Path;
+
+    /// Runs every input of `fuzz/corpus/{name}` through `check`; there must be at least `min`.
+    fn replay(name: &str, min: usize, check: fn(&[u8])) {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fuzz/corpus")
+            .join(name);
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).expect("corpus directory exists") {
+            let path = entry.expect("readable entry").path();
+            check(&std::fs::read(&path).expect("readable corpus file"));
+            n += 1;
+        }
+        assert!(n >= min, "corpus {name} has only {n} inputs");
+    }
+
+    #[test]
+    fn frame_decoder_corpus_replays_clean() {
+        replay("frame_decoder", 5, super::fuzz_decode);
+    }
+
+    #[test]
+    fn host_link_corpus_replays_clean() {
+        replay("host_link", 3, super::fuzz_host);
     }
 }

@@ -15,6 +15,7 @@ extern crate std;
 pub mod asercom;
 pub mod crc;
 pub mod frame;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod link;
