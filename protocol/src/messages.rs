@@ -4,13 +4,16 @@
 //! their unit in the field name; postcard writes integers as varints and
 //! floats as 4 little-endian bytes.
 
-use heapless::{String, Vec};
 use serde::{Deserialize, Serialize};
+// The OpenAPI derive names `String` and `Vec` unqualified, so heapless' are named in full below.
+#[cfg(feature = "openapi")]
+use std::{string::String, vec::Vec};
 
 use crate::MAX_CHUNK_WAYPOINTS;
 
 /// One point of a plan, in the arena frame.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Waypoint {
     /// X coordinate, millimetres.
     pub x_mm: f32,
@@ -27,10 +30,12 @@ impl Waypoint {
 
 /// Position and heading of the robot's axle centre in the arena frame.
 ///
-/// The one pose type: on the wire, in telemetry, in configuration files and
-/// in JSON output. In a self-describing format (TOML, JSON) the heading may
-/// be left out (0) and unknown fields are refused; neither changes postcard.
+/// The one pose type: on the wire, in telemetry, in configuration files, in
+/// the HTTP API and in JSON output. In a self-describing format (TOML, JSON)
+/// the heading may be left out (0) and unknown fields are refused; neither
+/// changes postcard.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Pose {
     /// X coordinate, millimetres.
@@ -403,7 +408,7 @@ pub enum HostMsg {
         /// Index of the first waypoint in this chunk.
         first_index: u16,
         /// The waypoints themselves.
-        waypoints: Vec<Waypoint, MAX_CHUNK_WAYPOINTS>,
+        waypoints: heapless::Vec<Waypoint, MAX_CHUNK_WAYPOINTS>,
     },
     /// Makes the received plan the robot's plan, if it is whole and the CRC matches.
     PlanCommit {
@@ -682,7 +687,7 @@ pub enum RobotMsg {
         /// The host's nonce, echoed.
         nonce: u32,
         /// Firmware name and version, e.g. `hilare-sim 0.1.0`.
-        firmware_id: String<24>,
+        firmware_id: heapless::String<24>,
         /// Most waypoints a plan may have.
         plan_capacity: u16,
         /// Longest frame the robot accepts, delimiter included.

@@ -47,8 +47,10 @@ pub(super) fn run(cmd: ReportCmd) -> anyhow::Result<()> {
             if let Some(g) = &r.ground_truth {
                 println!("  {}", report::ground_truth_line(g));
             }
+            if let Some(p) = report::paper_line(r) {
+                println!("  {p}");
+            }
         }
-        println!("{}", report::PAPER_FIGURES);
     }
     Ok(())
 }

@@ -19,7 +19,7 @@ use tokio_stream::wrappers::{BroadcastStream, WatchStream};
 use tokio_stream::{Stream, StreamExt};
 use utoipa::{OpenApi, ToSchema};
 
-use super::fleet::{Fleet, PlanView, PoseView, Robot, RobotError, RobotView, RunView, StreamEvent};
+use super::fleet::{Fleet, PlanView, Robot, RobotError, RobotView, RunView, StreamEvent};
 use crate::tools::plan_file::{validate_waypoints, ParamsJson, PlanFileError, WaypointJson};
 
 /// Largest request body: a 4096-waypoint plan is about 200 kB of JSON.
@@ -328,18 +328,23 @@ async fn resume(
     command(&s, &id, HostMsg::Resume).await
 }
 
+/// Domain constants: the robot's radius and the paper's Table 3 with its trajectories.
+#[utoipa::path(get, path = "/api/v1/reference", responses((status = 200, body = crate::tools::paper::Reference)))]
+async fn get_reference() -> Json<crate::tools::paper::Reference> {
+    Json(crate::tools::paper::reference())
+}
+
 /// Sets the odometry pose (place the robot at a known pose before a run).
 #[utoipa::path(put, path = "/api/v1/robots/{id}/pose", params(("id" = String, Path, description = "Robot id")),
-    request_body = PoseView,
+    request_body = Pose,
     responses((status = 200, body = Done), (status = 400, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem), (status = 503, body = Problem)))]
 async fn put_pose(
     State(s): State<Arc<AppState>>,
     Path(id): Path<String>,
-    body: Result<Json<PoseView>, JsonRejection>,
+    body: Result<Json<Pose>, JsonRejection>,
 ) -> Result<Json<Done>, ApiError> {
     robot(&s, &id)?;
-    let Json(p) = body?;
-    let pose = Pose::new(p.x_mm as f32, p.y_mm as f32, p.theta_rad as f32);
+    let Json(pose) = body?;
     if !(coordinate_ok(pose.x_mm) && coordinate_ok(pose.y_mm) && pose.theta_rad.is_finite()) {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -652,7 +657,7 @@ pub fn log_name_ok(name: &str) -> bool {
         run_figure,
         run_trail,
         get_plan_waypoints,
-        super::reference::get_reference
+        get_reference
     ),
     components(schemas(
         Problem,
@@ -664,7 +669,7 @@ pub fn log_name_ok(name: &str) -> bool {
         super::fleet::UploadView,
         super::fleet::UploadStateView,
         Done,
-        PoseView,
+        Pose,
         RunView,
         LogFile,
         super::bus::forward::FleetRobotView,
@@ -676,8 +681,8 @@ pub fn log_name_ok(name: &str) -> bool {
         crate::tools::prm::Arena,
         PlanWaypoints,
         RunTrail,
-        super::reference::Reference,
-        super::reference::PaperRow
+        crate::tools::paper::Reference,
+        crate::tools::paper::PaperRow
     )),
     modifiers(&ProblemResponses)
 )]
@@ -831,7 +836,7 @@ pub fn router(state: Arc<AppState>) -> Router {
             "/api/v1/robots/{id}/plan/waypoints",
             get(get_plan_waypoints),
         )
-        .route("/api/v1/reference", get(super::reference::get_reference))
+        .route("/api/v1/reference", get(get_reference))
         .layer(DefaultBodyLimit::max(BODY_LIMIT))
         // The robot lookup's remote case: after the token check, before any handler.
         .layer(middleware::from_fn_with_state(

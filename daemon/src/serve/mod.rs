@@ -10,7 +10,6 @@ pub mod live;
 pub mod log;
 pub mod mcap_log;
 pub mod plan_cache;
-pub mod reference;
 pub mod truth_input;
 pub mod web;
 

@@ -1,6 +1,7 @@
 //! Offline tools: plan files and the planner, the simulator, the parameter tuner, run reports
-//! and the SVG figures they draw.
+//! and the SVG figures they draw, and the paper's figures they are compared with.
 
+pub mod paper;
 pub mod plan_file;
 pub mod prm;
 pub mod report;

@@ -308,8 +308,16 @@ fn true_pose(m: &mcap::Message<'_>) -> Option<crate::truth::TimedPose> {
     Some(crate::truth::TimedPose { t_ns, pose })
 }
 
-/// The paper's experimental figures, for a report to print beside its own.
-pub const PAPER_FIGURES: &str = "paper, Table 3 (a real e-puck on the rectangle, measured by an overhead camera): average cross-track error 6.75 mm, average velocity error 2.91 mm/s (hilare's simulation without slip: 3.6 to 3.9 mm, docs/experiments.md)";
+/// The paper's figures (Table 3) for the trajectory the run drove, when it is one of the
+/// paper's: one line for a report to print beside the run's own.
+pub fn paper_line(r: &ReportRun) -> Option<String> {
+    let reference = crate::tools::paper::reference();
+    let row = reference.row_for(&r.plan)?;
+    Some(format!(
+        "paper, Table 3, {} (a real e-puck, measured by an overhead camera): average cross-track error {:.2} mm, average velocity error {:.2} mm/s",
+        row.trajectory, row.avg_cross_track_error_mm, row.avg_linear_velocity_error_mm_s
+    ))
+}
 
 /// One line of a run's metrics against ground truth.
 pub fn ground_truth_line(g: &crate::truth::GroundTruthMetrics) -> String {

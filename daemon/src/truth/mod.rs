@@ -22,6 +22,10 @@ pub use metrics::{GroundTruthMetrics, OdomSample, TimedPose};
 
 /// One pose from a tracker, as sent over the WebSocket (one JSON object a
 /// line or message) or over UDP (one JSON object a datagram).
+///
+/// The tracker's wire format, flat with its capture time and every field
+/// required (a tracker that leaves out the heading is refused rather than
+/// read as 0, which `Pose` allows); parsed straight into a [`TimedPose`].
 #[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PoseMessage {

@@ -30,8 +30,8 @@ pub use history::{Published, REPLAY_EVENTS};
 pub use robot::{Robot, RobotError, HELLO_PATIENCE};
 pub use state::{Effect, Input, RobotState, LINK_LOSS_GRACE};
 pub use view::{
-    LinkStateView, PlanStateView, PlanView, PoseView, RobotView, RunStateView, RunView,
-    StreamEvent, TelemetryView, UploadStateView, UploadView,
+    LinkStateView, PlanStateView, PlanView, RobotView, RunStateView, RunView, StreamEvent,
+    TelemetryView, UploadStateView, UploadView,
 };
 
 /// All robots, by id.

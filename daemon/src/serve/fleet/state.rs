@@ -536,7 +536,7 @@ impl RobotState {
                 .unwrap_or(hilare_protocol::PROTOCOL_VERSION),
             plan_capacity: self.info.as_ref().map(|i| i.plan_capacity),
             v_r_mm_s: self.params.v_r_mm_s,
-            pose: self.telemetry.map(|t| t.pose.into()),
+            pose: self.telemetry.map(|t| t.pose),
             telemetry: self.telemetry.as_ref().map(Into::into),
             plan: self.plan(),
             log_error,

@@ -40,35 +40,13 @@ pub enum PlanStateView {
     Stopped,
 }
 
-/// A pose in the API.
-#[derive(Clone, Copy, Debug, Serialize, serde::Deserialize, ToSchema, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct PoseView {
-    /// X, millimetres.
-    pub x_mm: f64,
-    /// Y, millimetres.
-    pub y_mm: f64,
-    /// Heading, radians.
-    pub theta_rad: f64,
-}
-
-impl From<Pose> for PoseView {
-    fn from(p: Pose) -> Self {
-        Self {
-            x_mm: p.x_mm as f64,
-            y_mm: p.y_mm as f64,
-            theta_rad: p.theta_rad as f64,
-        }
-    }
-}
-
 /// Live figures from the last telemetry sample.
 #[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
 pub struct TelemetryView {
     /// Robot clock, ms since boot.
     pub time_ms: u32,
     /// Odometry pose.
-    pub pose: PoseView,
+    pub pose: Pose,
     /// Left wheel steps since boot.
     pub steps_left: i32,
     /// Right wheel steps since boot.
@@ -87,7 +65,7 @@ impl From<&Telemetry> for TelemetryView {
     fn from(t: &Telemetry) -> Self {
         Self {
             time_ms: t.time_ms,
-            pose: t.pose.into(),
+            pose: t.pose,
             steps_left: t.steps_left,
             steps_right: t.steps_right,
             v_mm_s: t.v_mm_s as f64,
@@ -227,7 +205,7 @@ pub struct RobotView {
     /// Reference velocity `v_r` of the controller parameters in force.
     pub v_r_mm_s: f32,
     /// Current pose, from telemetry.
-    pub pose: Option<PoseView>,
+    pub pose: Option<Pose>,
     /// Last telemetry sample.
     pub telemetry: Option<TelemetryView>,
     /// The plan.

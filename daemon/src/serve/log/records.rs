@@ -90,15 +90,6 @@ impl TelemetryRecord {
     }
 }
 
-/// A waypoint in millimetres.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct PointMm {
-    /// x.
-    pub x_mm: f32,
-    /// y.
-    pub y_mm: f32,
-}
-
 /// `hilare.Plan`: a committed plan, exactly as uploaded, with its id.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct PlanRecord {
@@ -109,7 +100,7 @@ pub struct PlanRecord {
     pub plan_id: u32,
     /// Its waypoints.
     #[schema(inline)]
-    pub waypoints: Vec<PointMm>,
+    pub waypoints: Vec<Waypoint>,
 }
 
 impl PlanRecord {
@@ -118,22 +109,8 @@ impl PlanRecord {
         Self {
             timestamp: Time::from_ns(log_ns),
             plan_id,
-            waypoints: waypoints
-                .iter()
-                .map(|w| PointMm {
-                    x_mm: w.x_mm,
-                    y_mm: w.y_mm,
-                })
-                .collect(),
+            waypoints: waypoints.to_vec(),
         }
-    }
-
-    /// The waypoints.
-    pub fn waypoints(&self) -> Vec<Waypoint> {
-        self.waypoints
-            .iter()
-            .map(|p| Waypoint::new(p.x_mm, p.y_mm))
-            .collect()
     }
 }
 
@@ -205,7 +182,7 @@ pub fn decode(schema_name: &str, message_encoding: &str, data: &[u8]) -> Option<
             let p: PlanRecord = serde_json::from_slice(data).ok()?;
             Some(Record::Plan {
                 plan_id: Some(p.plan_id),
-                waypoints: p.waypoints(),
+                waypoints: p.waypoints,
             })
         }
         // Logs from before hilare.Plan: the plan was a JSON PosesInFrame with a `plan_id` beside.
@@ -286,6 +263,7 @@ struct LegacyPlan {
     poses: Vec<LegacyPose>,
 }
 
+/// A `foxglove.Pose` of an old log's plan: only its position is read.
 #[derive(Deserialize)]
 struct LegacyPose {
     position: LegacyPoint,

@@ -182,6 +182,9 @@ struct Quaternion {
     w: f64,
 }
 
+/// `geometry_msgs/msg/Pose` as CDR lays it out (metres, a quaternion): a ROS
+/// message's shape, not a second pose type; converted from and to
+/// `hilare_protocol::Pose` at this file's edge.
 #[derive(Serialize, Deserialize, Clone, Copy)]
 struct Pose {
     position: Vector3,

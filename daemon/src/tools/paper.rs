@@ -1,7 +1,8 @@
-//! Domain constants clients draw and compare with, served so the web UI keeps no copies:
-//! the robot's radius and the paper's Table 3 with the trajectories it was measured on.
+//! Domain constants clients draw and compare with: the robot's radius and the paper's
+//! Table 3 with the trajectories it was measured on. The one copy: `GET /api/v1/reference`
+//! serves it (so the web UI keeps none) and `hilare report` prints the row a run is on.
 
-use axum::Json;
+use hilare_protocol::Waypoint;
 use serde::Serialize;
 use utoipa::ToSchema;
 
@@ -89,10 +90,19 @@ pub fn reference() -> Reference {
     }
 }
 
-/// Domain constants: the robot's radius and the paper's Table 3 with its trajectories.
-#[utoipa::path(get, path = "/api/v1/reference", responses((status = 200, body = Reference)))]
-pub async fn get_reference() -> Json<Reference> {
-    Json(reference())
+impl Reference {
+    /// The row of Table 3 whose trajectory `plan` is: as many waypoints, each
+    /// within `match_tolerance_mm` of its counterpart (as the web UI matches).
+    pub fn row_for(&self, plan: &[Waypoint]) -> Option<&PaperRow> {
+        self.paper_table3.iter().find(|r| {
+            !plan.is_empty()
+                && r.waypoints.len() == plan.len()
+                && r.waypoints.iter().zip(plan).all(|(a, b)| {
+                    (a.x_mm - b.x_mm as f64).hypot(a.y_mm - b.y_mm as f64)
+                        <= self.match_tolerance_mm
+                })
+        })
+    }
 }
 
 #[cfg(test)]
@@ -110,5 +120,24 @@ mod tests {
         }
         let so = &r.paper_table3[2];
         assert_eq!(so.waypoints.len(), 43);
+    }
+
+    #[test]
+    fn a_plan_is_a_row_only_when_it_is_that_trajectory() {
+        let r = reference();
+        let rect: Vec<Waypoint> = r.paper_table3[1]
+            .waypoints
+            .iter()
+            .map(|w| Waypoint::new(w.x_mm as f32 + 3.0, w.y_mm as f32))
+            .collect();
+        assert_eq!(
+            r.row_for(&rect).map(|row| row.trajectory),
+            Some("Rectangular")
+        );
+        let mut off = rect.clone();
+        off[2].y_mm += 6.0;
+        assert!(r.row_for(&off).is_none(), "one waypoint 6 mm away");
+        assert!(r.row_for(&rect[..3]).is_none(), "fewer waypoints");
+        assert!(r.row_for(&[]).is_none());
     }
 }
