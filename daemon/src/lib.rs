@@ -6,14 +6,18 @@
 //! [`bench`] measures all of it. [`run`] is what a run is and how it is measured, for the
 //! daemon's live records and `hilare report` alike. [`commands`] holds each subcommand's body,
 //! [`cli`] its flags.
+//!
+//! Public is only what the `hilare` binary and the workspace's tests use: `commands::main`,
+//! `robot::{emulate, link, session, session_sim}`, `serve::log::records`, `tools::report`
+//! (and `serve::bus` while its work is under way); everything else is `pub(crate)`.
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
-pub mod bench;
-pub mod cli;
+pub(crate) mod bench;
+pub(crate) mod cli;
 pub mod commands;
 pub mod robot;
-pub mod run;
+pub(crate) mod run;
 pub mod serve;
 pub mod tools;
-pub mod truth;
+pub(crate) mod truth;

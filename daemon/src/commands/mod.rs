@@ -14,8 +14,20 @@ use anyhow::Context;
 
 use crate::cli::{Cli, Command};
 
+/// The `hilare` command: parses the command line, runs the subcommand, reports an error.
+pub fn main() -> std::process::ExitCode {
+    use clap::Parser;
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 /// Runs the subcommand `cli` asks for.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Simulate(cmd) => simulate::run(cmd),
         Command::Emulate(cmd) => runtime()?.block_on(emulate::run(cmd)),

@@ -321,6 +321,7 @@ impl Driver {
     }
 
     /// Run state of the plan.
+    #[cfg(test)]
     pub fn run_state(&self) -> RunState {
         self.robot.core.state()
     }
@@ -954,11 +955,13 @@ impl VirtualRig {
     }
 
     /// While set, every byte is lost both ways (the robot out of range).
+    #[cfg(test)]
     pub fn set_outage(&mut self, on: bool) {
         self.outage = on;
     }
 
     /// Bytes that reach the robot after what the driver has sent so far.
+    #[cfg(test)]
     pub fn inject_to_robot(&mut self, bytes: &[u8]) {
         self.up.send(self.now_ms * 1000, bytes);
     }

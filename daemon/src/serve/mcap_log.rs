@@ -13,7 +13,7 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -119,7 +119,6 @@ pub struct McapLogger {
     current: Arc<Mutex<String>>,
     dropped: Arc<AtomicU64>,
     error: tokio::sync::watch::Receiver<Option<String>>,
-    dir: PathBuf,
 }
 
 const QUEUE: usize = 16_384;
@@ -155,6 +154,7 @@ impl Seek for LogFile {
 
 impl McapLogger {
     /// Starts logging into a new file in `dir`.
+    #[cfg(test)]
     pub fn start(
         dir: &Path,
         rotate_bytes: u64,
@@ -242,7 +242,6 @@ impl McapLogger {
             current,
             dropped: Arc::new(AtomicU64::new(0)),
             error,
-            dir: dir.to_path_buf(),
         })
     }
 
@@ -252,9 +251,10 @@ impl McapLogger {
     }
 
     /// Queues an item; if the disk cannot keep up it is dropped and counted.
+    #[cfg(test)]
     pub fn log(&self, item: LogItem) {
         if let Some(tx) = &self.tx {
-            if let Err(TrySendError::Full(_)) = tx.try_send(Msg::Item(item)) {
+            if let Err(mpsc::TrySendError::Full(_)) = tx.try_send(Msg::Item(item)) {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -287,11 +287,6 @@ impl McapLogger {
     /// Items dropped because the queue was full.
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
-    }
-
-    /// The log directory.
-    pub fn dir(&self) -> &Path {
-        &self.dir
     }
 
     /// Writes what is queued and closes the file with its summary and index.

@@ -1,17 +1,18 @@
 //! `hilare serve`: robots, HTTP API and MCAP logging in one daemon.
 
-pub mod api;
+pub(crate) mod api;
+// Public only while its own work is under way elsewhere (issue 14).
 pub mod bus;
-pub mod config;
-pub mod conn;
-pub mod fleet;
-pub mod guard;
-pub mod live;
+pub(crate) mod config;
+pub(crate) mod conn;
+pub(crate) mod fleet;
+pub(crate) mod guard;
+pub(crate) mod live;
 pub mod log;
-pub mod mcap_log;
-pub mod plan_cache;
-pub mod truth_input;
-pub mod web;
+pub(crate) mod mcap_log;
+pub(crate) mod plan_cache;
+pub(crate) mod truth_input;
+pub(crate) mod web;
 
 use std::sync::Arc;
 

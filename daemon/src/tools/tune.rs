@@ -74,18 +74,6 @@ impl Point {
             self.avg_linear_velocity_error_mm_s + penalty,
         ]
     }
-
-    /// These parameters on top of `base`.
-    pub fn params(&self, base: &ControllerParams) -> ControllerParams {
-        ControllerParams {
-            k1: self.k1 as f32,
-            k2: self.k2 as f32,
-            k3: self.k3 as f32,
-            v_max_mm_s: self.v_max_mm_s as f32,
-            omega_max_rad_s: self.omega_max_rad_s as f32,
-            ..*base
-        }
-    }
 }
 
 fn dominates(a: &[f64; 2], b: &[f64; 2]) -> bool {
@@ -244,6 +232,7 @@ fn leader<'a>(archive: &'a [Point], rng: &mut ChaCha8Rng) -> &'a Point {
 }
 
 /// Runs MOPSO.
+#[cfg(test)]
 pub fn tune(cfg: &TuneConfig) -> anyhow::Result<TuneResult> {
     tune_with_progress(cfg, |_, _| {})
 }

@@ -223,11 +223,13 @@ impl TruthRecorder {
     }
 
     /// True poses received so far.
+    #[cfg(test)]
     pub fn received(&self) -> u64 {
         self.received
     }
 
     /// The newest true pose by capture time.
+    #[cfg(test)]
     pub fn latest(&self) -> Option<TimedPose> {
         self.latest
     }

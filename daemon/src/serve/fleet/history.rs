@@ -90,7 +90,7 @@ mod tests {
         let mut h = History::new();
         h.publish(event(1));
         h.publish(StreamEvent::Telemetry(
-            crate::serve::fleet::TelemetryView::from(&hilare_protocol::Telemetry::default()),
+            super::super::view::TelemetryView::from(&hilare_protocol::Telemetry::default()),
         ));
         h.publish(event(3));
         let (missed, mut rx) = h.subscribe(Some(1));

@@ -26,12 +26,9 @@ mod state;
 mod upload;
 mod view;
 
-pub use history::{Published, REPLAY_EVENTS};
-pub use robot::{Robot, RobotError, HELLO_PATIENCE};
-pub use state::{Effect, Input, RobotState, LINK_LOSS_GRACE};
+pub use robot::{Robot, RobotError};
 pub use view::{
-    LinkStateView, PlanStateView, PlanView, RobotView, RunStateView, RunView, StreamEvent,
-    TelemetryView, UploadStateView, UploadView,
+    LinkStateView, PlanView, RobotView, RunView, StreamEvent, UploadStateView, UploadView,
 };
 
 /// All robots, by id.

@@ -29,6 +29,7 @@ pub struct RobotClock {
 
 impl RobotClock {
     /// A clock that has seen nothing.
+    #[cfg(test)]
     pub fn new() -> Self {
         Self::default()
     }
@@ -68,6 +69,7 @@ impl RobotClock {
     }
 
     /// The current offset estimate (host ns − robot ns), once a sample came.
+    #[cfg(test)]
     pub fn offset_ns(&self) -> Option<i128> {
         self.samples.front().map(|&(_, o)| o)
     }

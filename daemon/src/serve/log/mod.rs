@@ -8,10 +8,10 @@
 //! [`records`] holds hilare's own records, shared by the writers and `hilare report`;
 //! [`clock`] maps robot time onto the host's clock.
 
-pub mod clock;
-pub mod foxglove;
+pub(crate) mod clock;
+pub(crate) mod foxglove;
 pub mod records;
-pub mod ros2;
+pub(crate) mod ros2;
 
 use std::borrow::Cow;
 
