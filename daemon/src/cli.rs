@@ -221,7 +221,7 @@ pub struct ServeCmd {
     /// Directory for MCAP files [default: logs].
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
-    /// MCAP formats to write, one file each: foxglove, ros2, or foxglove,ros2 (default foxglove).
+    /// MCAP formats to write, one file each: foxglove, ros2, or foxglove,ros2 [default: foxglove].
     #[arg(long, value_name = "FORMAT", value_delimiter = ',', value_enum)]
     pub log_format: Vec<crate::serve::log::LogFormat>,
     /// A robot on a serial device, e.g. epuck-4711=/dev/rfcomm0@115200, `:asercom` for a stock one (repeatable).
@@ -230,7 +230,7 @@ pub struct ServeCmd {
     /// Emulated robots to start, named sim-1, sim-2, … [default: 1 when no robot is configured, else 0].
     #[arg(long, value_name = "N")]
     pub emulated: Option<u32>,
-    /// Name the emulated robots PREFIX-1, PREFIX-2, … (default sim); on a fleet bus ids must be unique.
+    /// Name the emulated robots PREFIX-1, PREFIX-2, …; on a fleet bus ids must be unique [default: sim].
     #[arg(long, value_name = "PREFIX")]
     pub emulated_prefix: Option<String>,
     /// File with the bearer token every request must carry (or set HILARE_TOKEN).
@@ -256,7 +256,7 @@ pub struct ServeCmd {
     /// A Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; implies --zenoh).
     #[arg(long, value_name = "ENDPOINT")]
     pub zenoh_listen: Vec<String>,
-    /// This daemon's name on the bus (default: the host name).
+    /// This daemon's name on the bus [default: the host name].
     #[arg(long, value_name = "NAME")]
     pub zenoh_name: Option<String>,
     /// No UDP multicast scouting: only the endpoints given.
@@ -273,7 +273,8 @@ pub struct SimulateCmd {
     /// Start pose of the robot.
     #[arg(long, value_name = "X,Y,THETA_RAD", default_value = "0,0,0", value_parser = parse_pose, allow_hyphen_values = true)]
     pub start: Pose,
-    /// Controller parameters (JSON object, or a file with a "params" object); overrides the plan file's.
+    /// Controller parameters (JSON object, or a file with a "params" object); overrides the plan
+    /// file's [default: the plan file's, else the paper's].
     #[arg(long, value_name = "FILE")]
     pub params: Option<PathBuf>,
     /// Print one JSON object instead of a summary.
@@ -291,11 +292,11 @@ pub struct SimulateCmd {
     /// Seed of the slip and noise generator.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Wheel diameter of the emulated robot, which its odometry also uses
-    /// (default: the paper's Table 1, 40 mm; hilare's e-puck2 firmware uses 41).
+    /// Wheel diameter of the emulated robot, which its odometry also uses (hilare's e-puck2
+    /// firmware uses 41) [default: 40, the paper's Table 1].
     #[arg(long, value_name = "MM", value_parser = parse_length_mm)]
     pub wheel_diameter_mm: Option<f32>,
-    /// Distance between the emulated robot's wheels (default: Table 1, 54 mm; the firmware's 53).
+    /// Distance between the emulated robot's wheels (the firmware's 53) [default: 54, Table 1].
     #[arg(long, value_name = "MM", value_parser = parse_length_mm)]
     pub axle_mm: Option<f32>,
 }
@@ -386,7 +387,7 @@ pub struct BenchUploadCmd {
     /// Probability that a frame is lost, each way.
     #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
     pub loss: f64,
-    /// Only this window (1 = stop-and-wait); without it, both the robot's window and 1 are measured.
+    /// Only this window (1 = stop-and-wait) [default: both the robot's window and 1, each measured].
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
     pub window: Option<u8>,
     /// Runs per setting, seeds 1 to N.
@@ -475,6 +476,56 @@ mod tests {
             assert!(help.contains(default), "{default} in {help}");
         }
         assert!(!help.contains("time-scale"), "{help}");
+    }
+
+    /// Every option that takes a value and may be left out says what leaving it out means,
+    /// as clap's `[default: …]` or in its help; only those whose absence is plainly "none"
+    /// (no file, no such fault) are exempt.
+    #[test]
+    fn every_subcommands_help_shows_each_options_default() {
+        use clap::CommandFactory;
+        const NONE_MEANS_NONE: &[&str] = &["config", "token_file", "trace", "drop_set_speed_at_ms"];
+        fn walk(cmd: &mut clap::Command, path: String, missing: &mut Vec<String>) {
+            let help = cmd.render_long_help().to_string();
+            for arg in cmd.get_arguments() {
+                let id = arg.get_id().as_str();
+                let multiple = matches!(arg.get_action(), clap::ArgAction::Append);
+                if !arg.get_action().takes_values()
+                    || arg.is_required_set()
+                    || arg.is_positional()
+                    || arg.is_hide_set()
+                    || multiple
+                    || !arg.get_default_values().is_empty()
+                    || NONE_MEANS_NONE.contains(&id)
+                {
+                    continue;
+                }
+                let long = arg.get_long().unwrap_or(id);
+                // The option's entry: from its name to the next option's.
+                let entry = help
+                    .find(&format!("--{long} "))
+                    .map(|at| {
+                        let rest = &help[at..];
+                        let end = ["\n  -", "\n      --"]
+                            .iter()
+                            .filter_map(|next| rest.find(next))
+                            .min()
+                            .unwrap_or(rest.len());
+                        &rest[..end]
+                    })
+                    .unwrap_or("");
+                if !entry.contains("[default") {
+                    missing.push(format!("{path} --{long}"));
+                }
+            }
+            for sub in cmd.get_subcommands_mut() {
+                let name = format!("{path} {}", sub.get_name());
+                walk(sub, name, missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&mut Cli::command(), "hilare".into(), &mut missing);
+        assert!(missing.is_empty(), "no default shown: {missing:?}");
     }
 
     #[test]
