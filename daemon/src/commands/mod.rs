@@ -41,6 +41,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// A progress bar on stderr in `template`, for a terminal only: hidden when stderr is piped
+/// or the output is JSON, so scripts get clean output.
+fn progress_bar(json: bool, len: u64, template: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if json || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(template) {
+        bar.set_style(style);
+    }
+    bar
+}
+
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));

@@ -1,7 +1,5 @@
 //! `hilare tune`.
 
-use std::io::IsTerminal;
-
 use anyhow::Context;
 
 use crate::cli::TuneCmd;
@@ -18,18 +16,12 @@ pub(super) fn run(cmd: TuneCmd) -> anyhow::Result<()> {
         particles: cmd.particles.max(2),
         seed: cmd.seed,
     };
-    // A bar on a terminal (a run takes seconds to minutes); nothing when piped or with --json.
-    let bar = if cmd.json || !std::io::stderr().is_terminal() {
-        indicatif::ProgressBar::hidden()
-    } else {
-        let b = indicatif::ProgressBar::new(cfg.evaluations as u64);
-        if let Ok(style) = indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} evaluations {elapsed_precise} (about {eta} left)",
-        ) {
-            b.set_style(style);
-        }
-        b
-    };
+    // A run takes seconds to minutes.
+    let bar = super::progress_bar(
+        cmd.json,
+        cfg.evaluations as u64,
+        "{bar:40} {pos}/{len} evaluations {elapsed_precise} (about {eta} left)",
+    );
     let r = crate::tools::tune::tune_with_progress(&cfg, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);

@@ -1,6 +1,5 @@
 //! `hilare upload`.
 
-use std::io::IsTerminal;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -39,17 +38,11 @@ pub(super) async fn run(cmd: UploadCmd) -> anyhow::Result<()> {
             .await
             .context("setting controller parameters")?;
     }
-    let bar = if cmd.json || !std::io::stderr().is_terminal() {
-        indicatif::ProgressBar::hidden()
-    } else {
-        let b = indicatif::ProgressBar::new(wps.len() as u64);
-        if let Ok(style) = indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} waypoints {elapsed_precise}",
-        ) {
-            b.set_style(style);
-        }
-        b
-    };
+    let bar = super::progress_bar(
+        cmd.json,
+        wps.len() as u64,
+        "{bar:40} {pos}/{len} waypoints {elapsed_precise}",
+    );
     // The plan's CRC is its id, so uploading the same file again is skipped.
     let plan_id = plan_crc32(&wps);
     let report = link
