@@ -14,8 +14,20 @@ use anyhow::Context;
 
 use crate::cli::{Cli, Command};
 
+/// The `hilare` command: parses the command line, runs the subcommand, reports an error.
+pub fn main() -> std::process::ExitCode {
+    use clap::Parser;
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 /// Runs the subcommand `cli` asks for.
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Simulate(cmd) => simulate::run(cmd),
         Command::Emulate(cmd) => runtime()?.block_on(emulate::run(cmd)),
@@ -27,6 +39,20 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plan(cmd) => plan::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     }
+}
+
+/// A progress bar on stderr in `template`, for a terminal only: hidden when stderr is piped
+/// or the output is JSON, so scripts get clean output.
+fn progress_bar(json: bool, len: u64, template: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if json || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(template) {
+        bar.set_style(style);
+    }
+    bar
 }
 
 fn init_tracing() {
