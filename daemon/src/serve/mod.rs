@@ -79,7 +79,7 @@ pub async fn run_until(
         &runtime_dir,
         logger.sender(),
         logger.current_file_handle(),
-        plan_cache::PlanCache::new(cfg.log_dir.join("plans")),
+        plan_cache::PlanCache::open(cfg.log_dir.join("plans")),
     )?;
     for r in fleet.robots.values() {
         tracing::info!(robot = %r.config.id, kind = ?r.config.kind, "serving robot");

@@ -4,33 +4,65 @@
 //! hello (id, count, CRC). With the waypoints kept here, a restarted daemon
 //! shows that plan again and can measure its runs, instead of knowing only
 //! that the robot holds "something".
+//!
+//! The kept plans are read once when the daemon starts and then served from
+//! memory: a robot's hello is handled on its event task, which must never wait
+//! on the disk. Writes go to disk through [`PlanCache::store`], which callers
+//! run off the event tasks.
 
+use std::collections::HashMap;
 use std::fs;
 use std::io;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use hilare_protocol::{plan_crc32, PlanInfo, Waypoint};
 
 /// How many plans are kept; the least recently stored go first.
 pub(crate) const KEEP_PLANS: usize = 64;
 
-/// A directory of `plan-XXXXXXXX.json` files, one per plan id.
+/// A directory of `plan-XXXXXXXX.json` files, one per plan id, mirrored in memory.
 #[derive(Clone, Debug)]
 pub struct PlanCache {
     dir: PathBuf,
+    kept: Arc<Mutex<HashMap<u32, Arc<Vec<Waypoint>>>>>,
 }
 
 impl PlanCache {
-    /// A cache in `dir`, created on the first store.
-    pub fn new(dir: impl Into<PathBuf>) -> Self {
-        Self { dir: dir.into() }
+    /// The cache in `dir` with the plans it already holds read into memory
+    /// (none if `dir` does not exist yet; damaged files are skipped).
+    pub fn open(dir: impl Into<PathBuf>) -> Self {
+        let dir = dir.into();
+        let mut kept = HashMap::new();
+        if let Ok(entries) = fs::read_dir(&dir) {
+            for path in entries.filter_map(Result::ok).map(|e| e.path()) {
+                let Some(plan_id) = plan_id_of(&path) else {
+                    continue;
+                };
+                let Ok(bytes) = fs::read(&path) else {
+                    continue;
+                };
+                if let Ok(waypoints) = serde_json::from_slice::<Vec<Waypoint>>(&bytes) {
+                    kept.insert(plan_id, Arc::new(waypoints));
+                }
+            }
+        }
+        Self {
+            dir,
+            kept: Arc::new(Mutex::new(kept)),
+        }
     }
 
     fn path(&self, plan_id: u32) -> PathBuf {
         self.dir.join(format!("plan-{plan_id:08x}.json"))
     }
 
+    fn kept(&self) -> std::sync::MutexGuard<'_, HashMap<u32, Arc<Vec<Waypoint>>>> {
+        self.kept.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Keeps `waypoints` under `plan_id`, then drops the oldest beyond [`KEEP_PLANS`].
+    /// It writes to disk: call it off the robots' event tasks.
     pub fn store(&self, plan_id: u32, waypoints: &[Waypoint]) -> io::Result<()> {
         fs::create_dir_all(&self.dir)?;
         let path = self.path(plan_id);
@@ -41,22 +73,22 @@ impl PlanCache {
             serde_json::to_vec(waypoints).map_err(io::Error::other)?,
         )?;
         fs::rename(&tmp, &path)?;
+        self.kept().insert(plan_id, Arc::new(waypoints.to_vec()));
         self.prune()
     }
 
     /// The waypoints of the plan a robot says it holds, if this cache has
-    /// exactly that plan (same count and CRC-32).
+    /// exactly that plan (same count and CRC-32). From memory: never waits on the disk.
     pub fn load(&self, info: &PlanInfo) -> Option<Vec<Waypoint>> {
-        let bytes = fs::read(self.path(info.plan_id)).ok()?;
-        let waypoints: Vec<Waypoint> = serde_json::from_slice(&bytes).ok()?;
-        (waypoints.len() == info.count as usize && plan_crc32(&waypoints) == info.crc32)
-            .then_some(waypoints)
+        let waypoints = self.kept().get(&info.plan_id).cloned()?;
+        (waypoints.len() == info.count as usize && plan_crc32(&waypoints[..]) == info.crc32)
+            .then(|| waypoints.to_vec())
     }
 
     fn prune(&self) -> io::Result<()> {
         let mut plans: Vec<(std::time::SystemTime, PathBuf)> = fs::read_dir(&self.dir)?
             .filter_map(Result::ok)
-            .filter(|e| is_plan_file(&e.path()))
+            .filter(|e| plan_id_of(&e.path()).is_some())
             .filter_map(|e| Some((e.metadata().ok()?.modified().ok()?, e.path())))
             .collect();
         if plans.len() <= KEEP_PLANS {
@@ -65,15 +97,19 @@ impl PlanCache {
         plans.sort();
         for (_, p) in &plans[..plans.len() - KEEP_PLANS] {
             fs::remove_file(p)?;
+            if let Some(id) = plan_id_of(p) {
+                self.kept().remove(&id);
+            }
         }
         Ok(())
     }
 }
 
-fn is_plan_file(p: &Path) -> bool {
-    p.file_name()
-        .and_then(|n| n.to_str())
-        .is_some_and(|n| n.starts_with("plan-") && n.ends_with(".json"))
+/// The plan id a `plan-XXXXXXXX.json` file is named after.
+fn plan_id_of(p: &Path) -> Option<u32> {
+    let name = p.file_name()?.to_str()?;
+    let hex = name.strip_prefix("plan-")?.strip_suffix(".json")?;
+    u32::from_str_radix(hex, 16).ok()
 }
 
 #[cfg(test)]
@@ -95,7 +131,7 @@ mod tests {
     #[test]
     fn a_stored_plan_is_found_only_by_its_exact_identity() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let cache = PlanCache::new(dir.path().join("plans"));
+        let cache = PlanCache::open(dir.path().join("plans"));
         let w = plan(10, 3.0);
         let i = info(&w);
         assert_eq!(cache.load(&i), None, "nothing stored yet");
@@ -107,15 +143,35 @@ mod tests {
         let mut other_crc = i;
         other_crc.crc32 ^= 1;
         assert_eq!(cache.load(&other_crc), None);
-        // A damaged file is not a plan.
-        fs::write(cache.path(i.plan_id), b"[{\"x_mm\":").expect("write");
-        assert_eq!(cache.load(&i), None);
+    }
+
+    #[test]
+    fn a_restarted_daemon_finds_the_plans_kept_before_and_skips_damaged_ones() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (w, damaged) = (plan(10, 3.0), plan(5, 2.0));
+        let before = PlanCache::open(dir.path());
+        before.store(info(&w).plan_id, &w).expect("stored");
+        before
+            .store(info(&damaged).plan_id, &damaged)
+            .expect("stored");
+        fs::write(before.path(info(&damaged).plan_id), b"[{\"x_mm\":").expect("write");
+        fs::write(dir.path().join("notes.txt"), b"not a plan").expect("write");
+        let after = PlanCache::open(dir.path());
+        assert_eq!(after.load(&info(&w)), Some(w.clone()));
+        assert_eq!(
+            after.load(&info(&damaged)),
+            None,
+            "a damaged file is not a plan"
+        );
+        // Read from memory: the file can go without the daemon noticing until it restarts.
+        fs::remove_file(after.path(info(&w).plan_id)).expect("rm");
+        assert_eq!(after.load(&info(&w)), Some(w));
     }
 
     #[test]
     fn only_the_most_recent_plans_are_kept() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let cache = PlanCache::new(dir.path());
+        let cache = PlanCache::open(dir.path());
         let plans: Vec<_> = (0..KEEP_PLANS + 3)
             .map(|k| plan(4, k as f32 + 1.0))
             .collect();
