@@ -33,9 +33,41 @@ pub enum Command {
     Report(ReportCmd),
     /// Finish an MCAP log left unfinished by a daemon killed outright (summary and index).
     Recover(RecoverCmd),
+    /// Overhead-camera tracker: AprilTag robots' poses from a V4L2 camera or image files, sent to a daemon.
+    Track(TrackCmd),
     /// Measure performance.
     #[command(subcommand)]
     Bench(BenchCmd),
+}
+
+/// `hilare track`.
+#[derive(Debug, clap::Args)]
+pub struct TrackCmd {
+    /// Tracker configuration: corner tags, robots' tags and where their poses go (docs/ground-truth.md).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// Camera calibration (TOML: width, height, fx, fy, cx, cy, k1, k2, p1, p2, k3).
+    #[arg(long, value_name = "FILE", required_unless_present = "write_tags")]
+    pub calibration: Option<PathBuf>,
+    /// V4L2 camera to capture from.
+    #[arg(long, value_name = "PATH", conflicts_with = "frames", required_unless_present_any = ["frames", "write_tags"])]
+    pub device: Option<PathBuf>,
+    /// Write a printable PNG of every tag the config names (tag-ID.png) to this directory, and exit.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["device", "frames"])]
+    pub write_tags: Option<PathBuf>,
+    /// Image files (PNG, PGM), or directories of them read in name order, instead of a camera.
+    #[arg(long, value_name = "PATH", num_args = 1..)]
+    pub frames: Vec<PathBuf>,
+    /// Frames a second to read files at (0: as fast as they are tracked).
+    #[arg(long, default_value_t = 0.0)]
+    pub fps: f64,
+    /// Camera only: time from exposure to the frame's arrival, taken off its arrival time to
+    /// stamp its capture time.
+    #[arg(long, default_value_t = 0)]
+    pub latency_ms: u32,
+    /// Print every pose as a JSON line on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `hilare recover`.
@@ -303,6 +335,21 @@ pub struct SimulateCmd {
 /// `hilare bench …`.
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
+    /// `hilare track` on synthetic frames: accuracy (mm, rad) and time a frame at 1280×720 and 640×480.
+    Track {
+        /// Frames per setting, three robots each.
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+        /// Seed of the poses and the noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also write each setting's first frame (PNG) and where its tags were rendered (truth.json) here.
+        #[arg(long, value_name = "DIR")]
+        save: Option<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Simulated seconds per wall second of one emulated robot on one core.
     Sim {
         /// Run for at least this many wall-clock seconds.

@@ -6,7 +6,9 @@
 //! [`bench`] measures all of it. [`run`] is what a run is and how it is measured, for the
 //! daemon's live records and `hilare report` alike. [`commands`] holds each subcommand's body,
 //! [`cli`] its flags.
-#![forbid(unsafe_code)]
+// One exception, allowed where it is: reading a tag's bitmap from the AprilTag C library
+// (`tools::track::synth::TagBitmap`), which its safe binding does not expose.
+#![deny(unsafe_code)]
 #![warn(missing_docs)]
 
 pub mod bench;

@@ -4,6 +4,27 @@ use crate::cli::BenchCmd;
 
 pub(super) fn run(cmd: BenchCmd) -> anyhow::Result<()> {
     match cmd {
+        BenchCmd::Track {
+            frames,
+            seed,
+            save,
+            json,
+        } => {
+            let results = crate::tools::track::bench::run(frames, seed, save.as_deref())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&results)?);
+            } else {
+                for b in &results {
+                    println!(
+                        "track: {}x{} decimate {} blur {} px noise {}: {}/{} tags found; error mean {:.2} mm max {:.2} mm, mean {:.4} rad max {:.4} rad; {:.1} ms a frame (max {:.1}){}",
+                        b.width, b.height, b.decimate, b.blur_px, b.noise, b.found, b.tags,
+                        b.mean_error_mm, b.max_error_mm, b.mean_error_rad, b.max_error_rad,
+                        b.mean_latency_ms, b.max_latency_ms,
+                        if b.optimized_build { "" } else { ", DEBUG build: use --release" }
+                    );
+                }
+            }
+        }
         BenchCmd::Sim { seconds, json } => {
             let b = crate::bench::sim(seconds)?;
             if json {

@@ -7,6 +7,7 @@ mod recover;
 mod report;
 mod serve;
 mod simulate;
+mod track;
 mod tune;
 mod upload;
 
@@ -25,6 +26,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Recover(cmd) => recover::run(cmd),
         Command::Report(cmd) => report::run(cmd),
         Command::Plan(cmd) => plan::run(cmd),
+        Command::Track(cmd) => track::run(cmd),
         Command::Bench(cmd) => bench::run(cmd),
     }
 }
