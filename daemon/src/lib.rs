@@ -8,9 +8,12 @@
 //! [`cli`] its flags.
 //!
 //! Public is only what the `hilare` binary and the workspace's tests use: `commands::main`,
-//! `robot::{emulate, link, session, session_sim}`, `serve::log::records`, `tools::report`
-//! (and `serve::bus` while its work is under way); everything else is `pub(crate)`.
-#![forbid(unsafe_code)]
+//! `robot::{emulate, link, session, session_sim}`, `serve::log::records`, `tools::report`,
+//! `tools::track::{source, synth}` (synthetic frames for the tracker's end-to-end test) and
+//! `serve::bus`; everything else is `pub(crate)`.
+// One exception, allowed where it is: reading a tag's bitmap from the AprilTag C library
+// (`tools::track::synth::TagBitmap`), which its safe binding does not expose.
+#![deny(unsafe_code)]
 #![warn(missing_docs)]
 
 pub(crate) mod bench;

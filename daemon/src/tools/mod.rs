@@ -1,5 +1,6 @@
 //! Offline tools: plan files and the planner, the simulator, the parameter tuner, run reports
-//! and the SVG figures they draw, and the paper's figures they are compared with.
+//! and the SVG figures they draw, the paper's figures they are compared with, and the
+//! overhead-camera tracker.
 
 pub(crate) mod paper;
 pub(crate) mod plan_file;
@@ -7,4 +8,5 @@ pub(crate) mod prm;
 pub mod report;
 pub(crate) mod simulate;
 pub(crate) mod svg;
+pub mod track;
 pub(crate) mod tune;
