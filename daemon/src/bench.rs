@@ -558,8 +558,22 @@ pub struct StockBench {
 /// Runs the paper's rectangle through the stock driver and the emulated
 /// stock robot at each round trip, pipelined and stop-and-wait.
 pub fn stock(rtts_ms: &[u32]) -> anyhow::Result<Vec<StockBench>> {
+    use crate::robot::stock::PIPELINE_DEPTH;
+
+    let mut out = Vec::new();
+    for &rtt_ms in rtts_ms {
+        for depth in [PIPELINE_DEPTH, 1] {
+            out.push(stock_run(rtt_ms, depth)?);
+        }
+    }
+    Ok(out)
+}
+
+/// The paper's rectangle through the stock driver keeping `depth` exchanges
+/// in flight and the emulated stock robot, at `rtt_ms`, in virtual time.
+fn stock_run(rtt_ms: u32, depth: usize) -> anyhow::Result<StockBench> {
     use crate::robot::session::LinkLossPolicy;
-    use crate::robot::stock::{VirtualRig, PIPELINE_DEPTH};
+    use crate::robot::stock::VirtualRig;
     use hilare_firmware_link::metrics::{cross_track_error_mm, RunMetrics};
     use hilare_firmware_link::sim::asercom::Impairments;
     use hilare_protocol::HostMsg;
@@ -569,57 +583,68 @@ pub fn stock(rtts_ms: &[u32]) -> anyhow::Result<Vec<StockBench>> {
         start,
         ..SimConfig::default()
     };
-    let mut out = Vec::new();
-    for &rtt_ms in rtts_ms {
-        for depth in [PIPELINE_DEPTH, 1] {
-            let mut rig = VirtualRig::new(
-                sim.geometry,
-                &sim,
-                Impairments::default(),
-                rtt_ms,
-                depth,
-                LinkLossPolicy::Stop,
-            );
-            anyhow::ensure!(
-                rig.run_until(5_000, |r| r.driver.is_up()),
-                "the emulated stock robot did not come up"
-            );
-            rig.request(HostMsg::SetPose(start))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            rig.upload(wps.clone(), true)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            let t0 = rig.now_ms();
-            let first = rig.driver.stats().exchanges;
-            let mut seen = first;
-            let mut metrics = RunMetrics::new();
-            let step_mm = sim.geometry.step_mm();
-            let v_r = hilare_protocol::ControllerParams::PAPER.v_r_mm_s;
-            while !rig.completed() {
-                anyhow::ensure!(
-                    rig.now_ms() - t0 < 300_000,
-                    "the rectangle did not complete at {rtt_ms} ms"
-                );
-                rig.step_ms();
-                let n = rig.driver.stats().exchanges;
-                if n != seen {
-                    seen = n;
-                    let (a, b) = rig.driver.segment();
-                    let (l, r) = rig.driver.commanded();
-                    let v = (l as f32 + r as f32) * step_mm / 2.0;
-                    metrics.record(cross_track_error_mm(&rig.robot.true_pose(), &a, &b), v, v_r);
-                }
-            }
-            let duration_s = (rig.now_ms() - t0) as f64 / 1000.0;
-            out.push(StockBench {
-                rtt_ms,
-                depth,
-                avg_cross_track_error_mm: metrics.avg_cross_track_error_mm(),
-                avg_velocity_error_mm_s: metrics.avg_linear_velocity_error_mm_s(),
-                duration_s,
-                cycles_per_s: (seen - first) as f64 / duration_s,
-                final_odometry_error_mm: rig.odometry_error_mm(),
-            });
+    let mut rig = VirtualRig::new(
+        sim.geometry,
+        &sim,
+        Impairments::default(),
+        rtt_ms,
+        depth,
+        LinkLossPolicy::Stop,
+    );
+    anyhow::ensure!(
+        rig.run_until(5_000, |r| r.driver.is_up()),
+        "the emulated stock robot did not come up"
+    );
+    rig.request(HostMsg::SetPose(start))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    rig.upload(wps, true)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let t0 = rig.now_ms();
+    let first = rig.driver.stats().exchanges;
+    let mut seen = first;
+    let mut metrics = RunMetrics::new();
+    let step_mm = sim.geometry.step_mm();
+    let v_r = hilare_protocol::ControllerParams::PAPER.v_r_mm_s;
+    while !rig.completed() {
+        anyhow::ensure!(
+            rig.now_ms() - t0 < 300_000,
+            "the rectangle did not complete at {rtt_ms} ms"
+        );
+        rig.step_ms();
+        let n = rig.driver.stats().exchanges;
+        if n != seen {
+            seen = n;
+            let (a, b) = rig.driver.segment();
+            let (l, r) = rig.driver.commanded();
+            let v = (l as f32 + r as f32) * step_mm / 2.0;
+            metrics.record(cross_track_error_mm(&rig.robot.true_pose(), &a, &b), v, v_r);
         }
     }
-    Ok(out)
+    let duration_s = (rig.now_ms() - t0) as f64 / 1000.0;
+    Ok(StockBench {
+        rtt_ms,
+        depth,
+        avg_cross_track_error_mm: metrics.avg_cross_track_error_mm(),
+        avg_velocity_error_mm_s: metrics.avg_linear_velocity_error_mm_s(),
+        duration_s,
+        cycles_per_s: (seen - first) as f64 / duration_s,
+        final_odometry_error_mm: rig.odometry_error_mm(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    /// docs/benchmarks.md's rectangle on the stock robot (20 ms round trip,
+    /// pipelined), to 10 % (the duration to 2 %): the figures the end-to-end
+    /// stock tests, which run short paths in real time, no longer pin.
+    #[test]
+    fn the_stock_robots_rectangle_keeps_its_documented_figures() {
+        let b = super::stock_run(20, crate::robot::stock::PIPELINE_DEPTH).expect("runs");
+        let near = |got: f64, want: f64, tol: f64| (got / want - 1.0).abs() < tol;
+        assert!(near(b.avg_cross_track_error_mm, 3.61, 0.10), "{b:?}");
+        assert!(near(b.avg_velocity_error_mm_s, 4.45, 0.10), "{b:?}");
+        assert!(near(b.duration_s, 29.00, 0.02), "{b:?}");
+        assert!(near(b.cycles_per_s, 50.0, 0.02), "{b:?}");
+        assert!(b.final_odometry_error_mm < 0.5, "{b:?}");
+    }
 }
