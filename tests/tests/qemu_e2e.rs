@@ -124,7 +124,7 @@ fn steps_from_bsrr_log(log: &str) -> (i64, i64, usize) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() {
+async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     let Some(elf) = std::env::var_os("HILARE_QEMU_ELF") else {
         eprintln!(
             "SKIPPED: HILARE_QEMU_ELF is not set; .ci/run builds hilare-epuck2-qemu and sets it"
@@ -171,11 +171,14 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
         .await
         .expect("sent");
     assert_eq!(r.status(), 200, "{:?}", r.text().await);
-    let rectangle =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/trajectories/rectangle.json");
-    let mut plan: Value =
-        serde_json::from_str(&std::fs::read_to_string(&rectangle).expect("plan")).expect("json");
-    plan["start"] = json!(true);
+    // A straight, a left turn and a second straight, about 6 s: the firmware
+    // tracking a path and turning, in real time. The rectangle's figures are
+    // the emulator's (simulate_cli, serve_e2e); this compares the image with it.
+    let path = dir.path().join("path.json");
+    let waypoints =
+        json!([{"x_mm": 200, "y_mm": 200}, {"x_mm": 350, "y_mm": 200}, {"x_mm": 350, "y_mm": 280}]);
+    std::fs::write(&path, json!({ "waypoints": waypoints }).to_string()).expect("plan file");
+    let plan = json!({"waypoints": waypoints, "start": true});
     let r = c
         .put(format!("{base}/api/v1/robots/q/plan"))
         .json(&plan)
@@ -183,8 +186,8 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
         .await
         .expect("sent");
     assert_eq!(r.status(), 202, "{:?}", r.text().await);
-    // The emulator takes 29 s; QEMU runs in real time.
-    let end = robot_until(&c, &base, "the run's end", Duration::from_secs(90), |v| {
+    // QEMU runs in real time.
+    let end = robot_until(&c, &base, "the run's end", Duration::from_secs(60), |v| {
         v["plan"]["state"] == "completed"
     })
     .await;
@@ -204,7 +207,7 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
             "53",
             "--waypoints",
         ])
-        .arg(&rectangle)
+        .arg(&path)
         .output()
         .expect("simulate runs");
     assert!(out.status.success(), "{out:?}");
@@ -233,7 +236,7 @@ async fn the_firmware_image_on_qemu_drives_the_rectangle_as_the_emulator_does() 
     eprintln!("GPIOE BSRR writes {writes}: left {left}, right {right}; telemetry {told:?}");
     assert!(
         told.0 > 1000 && told.1 > 1000,
-        "the rectangle is 1400 mm: {t}"
+        "the path is 230 mm, 1800 steps a wheel: {t}"
     );
     assert_eq!((left, right), told, "{writes} BSRR writes");
 }
