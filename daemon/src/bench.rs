@@ -597,8 +597,7 @@ fn stock_run(rtt_ms: u32, depth: usize) -> anyhow::Result<StockBench> {
     );
     rig.request(HostMsg::SetPose(start))
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    rig.upload(wps, true)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    rig.upload(wps, true).map_err(|e| anyhow::anyhow!("{e}"))?;
     let t0 = rig.now_ms();
     let first = rig.driver.stats().exchanges;
     let mut seen = first;

@@ -132,16 +132,34 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
     start_plan(&c, &base, short_path()).await;
     let run = wait_run_end(&c, &base).await;
     assert_eq!(run["reached_final_waypoint"], true, "{run}");
-    // The tracker ran in the daemon: the path followed, at the paper's speed.
-    let figure = |key: &str| {
-        run[key]
+    // The tracker in the daemon drives the path as the emulated hilare
+    // firmware does (`hilare simulate`, the same geometry): to 10 % (the
+    // rectangle's host-side loop cost about 4 %), the duration to 2 %.
+    let path = dir.path().join("path.json");
+    std::fs::write(&path, json!({ "waypoints": short_path() }).to_string()).expect("path");
+    let out = std::process::Command::new(hilare_tests::hilare_bin())
+        .args(["simulate", "--json", "--start", "200,200,0", "--waypoints"])
+        .arg(&path)
+        .output()
+        .expect("simulate runs");
+    assert!(out.status.success(), "{out:?}");
+    let sim: Value = serde_json::from_slice(&out.stdout).expect("json");
+    for (key, tol) in [
+        ("avg_cross_track_error_mm", 0.10),
+        ("avg_linear_velocity_error_mm_s", 0.10),
+        ("duration_s", 0.02),
+    ] {
+        let stock = run[key]
             .as_f64()
-            .unwrap_or_else(|| panic!("{key} in {run}"))
-    };
-    let xte = figure("avg_cross_track_error_mm");
-    assert!(xte < 6.0, "cross-track error: {run}");
-    let verr = figure("avg_linear_velocity_error_mm_s");
-    assert!(verr < 10.0, "velocity error: {run}");
+            .unwrap_or_else(|| panic!("{key} in {run}"));
+        let emulated = sim[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} in {sim}"));
+        assert!(
+            (stock / emulated - 1.0).abs() < tol,
+            "{key}: stock {stock}, emulator {emulated}; {run}"
+        );
+    }
     let pose = get_json(&c, format!("{base}/api/v1/robots/stock")).await;
     let (x, y) = (
         pose["pose"]["x_mm"].as_f64().expect("x"),
