@@ -469,6 +469,39 @@ fn run(
         if pending_out.len() > 64 * 1024 || pty.is_none() {
             pending_out.clear();
         }
-        std::thread::sleep(Duration::from_micros(500));
+        let in_flight_until_ns = uplink.busy_until_ns().max(downlink.busy_until_ns())
+            + u64::from(config.latency_ms) * 1_000_000;
+        let idle = matches!(robot, Emulated::Hilare(_))
+            && pending_out.is_empty()
+            && in_flight_until_ns < sim_ms * 1_000_000;
+        match pty.as_ref() {
+            Some(p) if idle => wait_for_host(&p.master),
+            _ => std::thread::sleep(TICK),
+        }
+    }
+}
+
+/// The emulator's step while bytes are on the air (or the robot is a stock one).
+const TICK: Duration = Duration::from_micros(500);
+
+/// Longest an idle emulator sleeps: what the robot sends of its own accord
+/// (telemetry, events) leaves at most this late. Most of an emulated robot's
+/// CPU is waking up, not physics: 2,000 wake-ups a second each at [`TICK`],
+/// 200,000 for the fleet benchmark's 100 robots on two cores.
+const IDLE_WAIT_MS: u8 = 2;
+
+/// Waits until the host writes (at once, so a command is not held back) or
+/// [`IDLE_WAIT_MS`] passes.
+fn wait_for_host(master: &File) {
+    use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+    let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
+    match poll(&mut fds, PollTimeout::from(IDLE_WAIT_MS)) {
+        // Readable (or timed out): the loop reads it at once.
+        Ok(_)
+            if fds[0]
+                .revents()
+                .is_none_or(|r| !r.intersects(PollFlags::POLLHUP | PollFlags::POLLERR)) => {}
+        // Hung up or failed: no waiting on it, but no spinning either.
+        _ => std::thread::sleep(TICK),
     }
 }
