@@ -39,6 +39,11 @@ pub(super) fn run(cmd: BenchCmd) -> anyhow::Result<()> {
                     "fleet: gateway {:.0} % of one core (one owner daemon {:.0} %), {:.0} bytes/s per robot on the bus into it, telemetry payload {:.0} bytes, state payload {:.0} bytes",
                     b.gateway_cpu_pct, b.owner_cpu_pct, b.gateway_rx_bytes_per_s_per_robot, b.telemetry_payload_bytes, b.state_payload_bytes
                 );
+                println!(
+                    "fleet: at the owners (before the bus) {:.1} Hz per robot (slowest {:.1}); CPU % of one core: all {} owners {:.0} (their emulated robots {:.0}), gateway {:.0}, this benchmark's SSE clients {:.0}; machine busy {:.0} of {}",
+                    b.owner_rate_median_hz, b.owner_rate_min_hz, b.daemons, b.owners_cpu_pct, b.emulators_cpu_pct,
+                    b.gateway_cpu_pct, b.bench_cpu_pct, b.machine_busy_pct, b.cores * 100
+                );
             }
         }
         BenchCmd::Stock { rtt_ms, json } => {

@@ -31,6 +31,11 @@ pub struct FleetBench {
     pub rate_min_hz: f64,
     /// The median robot.
     pub rate_median_hz: f64,
+    /// Telemetry rate per robot at its owner's own SSE (before the bus): the median robot.
+    /// Below 50 Hz the robots themselves are short of it (emulators starved of CPU).
+    pub owner_rate_median_hz: f64,
+    /// The slowest robot at its owner.
+    pub owner_rate_min_hz: f64,
     /// Latency the bus path adds, median.
     pub latency_p50_ms: f64,
     /// 99th percentile.
@@ -41,6 +46,16 @@ pub struct FleetBench {
     pub gateway_cpu_pct: f64,
     /// One robot-driving daemon's CPU, % of one core, for comparison.
     pub owner_cpu_pct: f64,
+    /// Every robot-driving daemon's CPU together, % of one core.
+    pub owners_cpu_pct: f64,
+    /// Of which the emulated robots' threads (`hilare-emulator`), % of one core.
+    pub emulators_cpu_pct: f64,
+    /// This benchmark's own process (its 2 × robots SSE clients), % of one core.
+    pub bench_cpu_pct: f64,
+    /// The whole machine's busy time, % of one core, out of `cores` × 100.
+    pub machine_busy_pct: f64,
+    /// Cores of the machine.
+    pub cores: usize,
     /// Bytes per second the daemons sent the gateway over the bus (TCP payload), per robot.
     pub gateway_rx_bytes_per_s_per_robot: f64,
     /// Mean JSON payload of one telemetry sample.
@@ -96,7 +111,12 @@ fn start(exe: &Path, args: &[String]) -> anyhow::Result<Daemon> {
 
 /// utime + stime of `pid`, seconds.
 fn cpu_s(pid: u32) -> f64 {
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+    cpu_s_at(&format!("/proc/{pid}/stat"))
+}
+
+/// utime + stime in a `/proc/…/stat` file, seconds.
+fn cpu_s_at(path: &str) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(path) else {
         return 0.0;
     };
     // Fields after the command name, which may hold spaces, closed by ')'.
@@ -106,11 +126,44 @@ fn cpu_s(pid: u32) -> f64 {
         .iter()
         .filter_map(|&i| f.get(i).and_then(|v| v.parse::<f64>().ok()))
         .sum();
-    let hz = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK)
+    ticks / clk_tck()
+}
+
+/// utime + stime of the threads of `pid` named `name`, seconds.
+fn thread_cpu_s(pid: u32, name: &str) -> f64 {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return 0.0;
+    };
+    tasks
+        .flatten()
+        .filter(|t| std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim() == name))
+        .filter_map(|t| t.file_name().to_str().and_then(|s| s.parse::<u32>().ok()))
+        .map(|tid| cpu_s_at(&format!("/proc/{pid}/task/{tid}/stat")))
+        .sum()
+}
+
+/// The machine's busy seconds (all cores, not idle nor iowait), from `/proc/stat`.
+fn machine_busy_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/stat") else {
+        return 0.0;
+    };
+    let v: Vec<f64> = stat
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let idle = v.get(3).copied().unwrap_or(0.0) + v.get(4).copied().unwrap_or(0.0);
+    (v.iter().sum::<f64>() - idle) / clk_tck()
+}
+
+fn clk_tck() -> f64 {
+    nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK)
         .ok()
         .flatten()
-        .unwrap_or(100) as f64;
-    ticks / hz
+        .unwrap_or(100) as f64
 }
 
 /// A TCP relay to the gateway's bus port that counts the bytes the daemons send it:
@@ -206,14 +259,16 @@ async fn follow(
                 continue;
             };
             let key = (robot.clone(), id);
+            let measured = measuring.load(std::sync::atomic::Ordering::Relaxed);
             if !is_gateway {
+                seen.count += u64::from(measured);
                 owner
                     .lock()
                     .unwrap_or_else(|e| e.into_inner())
                     .insert(key, now);
                 continue;
             }
-            if !measuring.load(std::sync::atomic::Ordering::Relaxed) {
+            if !measured {
                 continue;
             }
             seen.count += 1;
@@ -316,32 +371,61 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
         for r in 1..=robots {
             let id = format!("d{}-{r}", d + 1);
             for (base, is_gw) in [(&owner.base, false), (&gateway.base, true)] {
-                tasks.push(tokio::spawn(follow(
-                    format!("{base}/api/v1/robots/{id}/telemetry"),
-                    id.clone(),
-                    arrivals.clone(),
+                tasks.push((
                     is_gw,
-                    measuring.clone(),
-                    until,
-                )));
+                    tokio::spawn(follow(
+                        format!("{base}/api/v1/robots/{id}/telemetry"),
+                        id.clone(),
+                        arrivals.clone(),
+                        is_gw,
+                        measuring.clone(),
+                        until,
+                    )),
+                ));
             }
         }
     }
     tokio::time::sleep(warmup).await;
     let gw_pid = gateway.child.id();
     let owner_pid = owners.first().map(|o| o.child.id()).unwrap_or(0);
+    let owner_pids: Vec<u32> = owners.iter().map(|o| o.child.id()).collect();
+    let all_owners = || owner_pids.iter().map(|&p| cpu_s(p)).sum::<f64>();
+    let emulators = || {
+        owner_pids
+            .iter()
+            .map(|&p| thread_cpu_s(p, "hilare-emulator"))
+            .sum::<f64>()
+    };
+    let me = std::process::id();
     let (cpu0, own0, rx0, m0) = (
         cpu_s(gw_pid),
         cpu_s(owner_pid),
         wire(&wire_bytes),
         Instant::now(),
     );
+    let (owners0, emu0, me0, busy0) = (all_owners(), emulators(), cpu_s(me), machine_busy_s());
     measuring.store(true, std::sync::atomic::Ordering::Relaxed);
     let mut per_robot = Vec::new();
+    let mut at_owner = Vec::new();
     let mut lat = Vec::new();
     let mut payload = (0u64, 0u64);
-    for t in tasks {
+    let mut ends = None;
+    for (is_gw, t) in tasks {
         let seen = t.await?;
+        // Taken when the first stream ends, at the window's end, before the rest are read.
+        ends.get_or_insert_with(|| {
+            (
+                all_owners(),
+                emulators(),
+                cpu_s(me),
+                machine_busy_s(),
+                m0.elapsed().as_secs_f64(),
+            )
+        });
+        if !is_gw {
+            at_owner.push(seen.count as f64);
+            continue;
+        }
         if seen.count > 0 || !seen.latencies_ms.is_empty() {
             per_robot.push(seen.count as f64);
             payload.0 += seen.payload_bytes;
@@ -351,6 +435,10 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
     }
     let span = m0.elapsed().as_secs_f64();
     let (cpu1, own1, rx1) = (cpu_s(gw_pid), cpu_s(owner_pid), wire(&wire_bytes));
+    let (owners1, emu1, me1, busy1, w) = ends.unwrap_or((owners0, emu0, me0, busy0, span));
+    let w = w.max(1e-9);
+    at_owner.resize(want.max(at_owner.len()), 0.0);
+    let mut owner_rates: Vec<f64> = at_owner.iter().map(|n| n / span).collect();
     // Gateway streams only: an owner's stream counts nothing.
     per_robot.resize(want.max(per_robot.len()), 0.0);
     let mut rates: Vec<f64> = per_robot.iter().map(|n| n / span).collect();
@@ -361,11 +449,18 @@ pub async fn run(daemons: u32, robots: u32, seconds: f64) -> anyhow::Result<Flee
         seconds: span,
         rate_min_hz: rates.iter().copied().fold(f64::INFINITY, f64::min),
         rate_median_hz: quantile(&mut rates, 0.5),
+        owner_rate_min_hz: owner_rates.iter().copied().fold(f64::INFINITY, f64::min),
+        owner_rate_median_hz: quantile(&mut owner_rates, 0.5),
         latency_samples: lat.len(),
         latency_p50_ms: quantile(&mut lat, 0.5),
         latency_p99_ms: quantile(&mut lat, 0.99),
         gateway_cpu_pct: (cpu1 - cpu0) / span * 100.0,
         owner_cpu_pct: (own1 - own0) / span * 100.0,
+        owners_cpu_pct: (owners1 - owners0) / w * 100.0,
+        emulators_cpu_pct: (emu1 - emu0) / w * 100.0,
+        bench_cpu_pct: (me1 - me0) / w * 100.0,
+        machine_busy_pct: (busy1 - busy0) / w * 100.0,
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         gateway_rx_bytes_per_s_per_robot: (rx1 - rx0) / span / want as f64,
         telemetry_payload_bytes: payload.0 as f64 / payload.1.max(1) as f64,
         state_payload_bytes: state_bytes,
