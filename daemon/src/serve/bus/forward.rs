@@ -25,7 +25,7 @@ use utoipa::ToSchema;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
 use super::owner::{FROM_BUS, LOG_CHUNK};
-use super::{keys, Bus, Location};
+use super::{keys, Bus, Location, RemoteEvent};
 use crate::serve::api::{ApiError, AppState, BODY_LIMIT};
 use crate::serve::fleet::RobotView;
 
@@ -106,7 +106,12 @@ pub async fn route(State(s): State<Arc<AppState>>, req: Request, next: Next) -> 
         .into_response(),
         Location::Remote(host) => {
             if is_get && sub == "telemetry" {
-                return remote_sse(&s, &bus, &id).await;
+                let after = req
+                    .headers()
+                    .get("last-event-id")
+                    .and_then(|v| v.to_str().ok())
+                    .and_then(|v| v.trim().parse::<u64>().ok());
+                return remote_sse(&s, &bus, &id, after).await;
             }
             forward(&bus, &host, &id, &sub, req).await
         }
@@ -427,16 +432,42 @@ async fn forward(bus: &Bus, host: &str, id: &str, sub: &str, req: Request) -> Re
 }
 
 /// The SSE stream of a remote robot, from the bus's telemetry and events.
-async fn remote_sse(s: &AppState, bus: &Arc<Bus>, id: &str) -> Response {
+///
+/// With `Last-Event-ID: N` (`after`), it starts as the owner's own stream
+/// would: the kept events after `N`, asked of the owner, then the live ones.
+/// The live subscription is made first, so nothing falls between the two;
+/// what both carry is sent once (by id).
+async fn remote_sse(s: &AppState, bus: &Arc<Bus>, id: &str, after: Option<u64>) -> Response {
     let rx = match bus.subscribe(id).await {
         Ok(rx) => rx,
         Err(e) => {
             return ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()).into_response()
         }
     };
-    let live = BroadcastStream::new(rx).filter_map(|r| r.ok()).map(Some);
+    let missed = match after {
+        Some(n) => match replay(bus, id, n).await {
+            Ok(m) => m,
+            Err(e) => return e.into_response(),
+        },
+        None => Vec::new(),
+    };
+    // Live events the replay already carried (or older) are not sent again.
+    let mut last = missed.iter().filter_map(|e| e.id).max().or(after);
+    let live = BroadcastStream::new(rx)
+        .filter_map(|r| r.ok())
+        .filter(move |e| match (e.id, last) {
+            (Some(i), Some(l)) if i <= l => false,
+            (Some(i), _) => {
+                last = Some(i);
+                true
+            }
+            (None, _) => true,
+        })
+        .map(Some);
     let stopping = WatchStream::from_changes(s.shutdown.clone()).map(|_| None);
-    let stream = live
+    let stream = tokio_stream::iter(missed)
+        .map(Some)
+        .chain(live)
         .merge(stopping)
         .take_while(Option::is_some)
         .filter_map(|e| e)
@@ -450,4 +481,29 @@ async fn remote_sse(s: &AppState, bus: &Arc<Bus>, id: &str) -> Response {
     Sse::new(stream)
         .keep_alive(KeepAlive::default())
         .into_response()
+}
+
+/// The events the owner kept after SSE id `after` (`hilare/ROBOT/events?after=N`).
+async fn replay(bus: &Bus, id: &str, after: u64) -> Result<Vec<RemoteEvent>, ApiError> {
+    let selector = format!("{}?after={after}", keys::events(id));
+    let (bytes, _) = first_reply(bus, &selector, Vec::new(), READ_TIMEOUT).await??;
+    let list: Vec<Value> = serde_json::from_slice(&bytes).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_GATEWAY,
+            format!("the owner's replay of {id}'s events is not JSON: {e}"),
+        )
+    })?;
+    Ok(list
+        .into_iter()
+        .filter_map(|item| {
+            let id = item.get("id")?.as_u64()?;
+            let event = item.get("event")?;
+            let name = event.get("type")?.as_str()?.to_string();
+            Some(RemoteEvent {
+                name,
+                id: Some(id),
+                data: event.to_string(),
+            })
+        })
+        .collect())
 }

@@ -201,6 +201,29 @@ async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
         }
         return;
     }
+    if sub == "events" {
+        // `hilare/ROBOT/events?after=N`: what a client that saw event N missed,
+        // as the owner's own SSE replays it for `Last-Event-ID: N`.
+        let after = query
+            .parameters()
+            .get("after")
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .unwrap_or(0);
+        let missed: Vec<Value> = robot
+            .subscribe(Some(after))
+            .0
+            .into_iter()
+            .map(|p| serde_json::json!({"id": p.id, "event": p.event}))
+            .collect();
+        if let Ok(bytes) = serde_json::to_vec(&missed) {
+            let _ = query
+                .reply(ke.clone(), bytes)
+                .encoding(Encoding::APPLICATION_JSON)
+                .attachment("200")
+                .await;
+        }
+        return;
+    }
     let Some((method, path)) = keys::key_to_http(sub) else {
         reply_problem(
             &query,
