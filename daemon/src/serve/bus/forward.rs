@@ -325,6 +325,17 @@ async fn first_reply(
         Err(e) => {
             let bytes = e.payload().to_bytes();
             let problem: Value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+            // Not the owner's problem but Zenoh's own error reply ("Timeout"
+            // when the query's time ran out): nobody answered in time.
+            if problem.get("status").is_none() {
+                return Err(ApiError::new(
+                    StatusCode::GATEWAY_TIMEOUT,
+                    format!(
+                        "no answer on the bus to {selector} within {secs} s ({})",
+                        String::from_utf8_lossy(&bytes)
+                    ),
+                ));
+            }
             let status = problem
                 .get("status")
                 .and_then(Value::as_u64)
