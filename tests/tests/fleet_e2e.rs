@@ -52,6 +52,15 @@ async fn next_event<B: AsRef<[u8]>>(
     stream: &mut (impl futures_util::Stream<Item = reqwest::Result<B>> + Unpin),
     buf: &mut String,
 ) -> (String, Value) {
+    let (_, event, data) = next_event_id(stream, buf).await;
+    (event, data)
+}
+
+/// The next SSE event, as (SSE id, event name, JSON data).
+async fn next_event_id<B: AsRef<[u8]>>(
+    stream: &mut (impl futures_util::Stream<Item = reqwest::Result<B>> + Unpin),
+    buf: &mut String,
+) -> (Option<u64>, String, Value) {
     loop {
         while let Some(end) = buf.find("\n\n") {
             let block: String = buf.drain(..end + 2).collect();
@@ -62,7 +71,8 @@ async fn next_event<B: AsRef<[u8]>>(
                     .map(str::to_string)
             };
             if let (Some(event), Some(data)) = (field("event: "), field("data: ")) {
-                return (event, serde_json::from_str(&data).expect("JSON"));
+                let id = field("id: ").and_then(|i| i.trim().parse().ok());
+                return (id, event, serde_json::from_str(&data).expect("JSON"));
             }
         }
         let chunk = tokio::time::timeout(Duration::from_secs(10), stream.next())
@@ -259,4 +269,200 @@ async fn a_robot_of_another_daemon_is_listed_driven_streamed_and_gone_when_it_di
     );
     eprintln!("bravo-1 gone from A's list {gone_after:?} after B was killed");
     drop(a);
+}
+
+/// A and B on one bus, A listening; waits until A lists B's robot with its link up.
+async fn pair(
+    dir: &std::path::Path,
+    extra_a: &[&str],
+) -> (tokio::process::Child, String, tokio::process::Child, String) {
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let mut bus_a = vec!["--zenoh-listen", listen.as_str()];
+    bus_a.extend_from_slice(extra_a);
+    let (a, base_a) = serve(&args("alpha", &dir.join("a"), &bus_a)).await;
+    let (b, base_b) = serve(&args(
+        "bravo",
+        &dir.join("b"),
+        &["--zenoh-connect", &listen],
+    ))
+    .await;
+    let c = reqwest::Client::new();
+    let t0 = Instant::now();
+    while find(&list(&c, &base_a).await, "bravo-1").is_none_or(|r| r["link_state"] != "up") {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "A never listed bravo-1 up"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    (a, base_a, b, base_b)
+}
+
+fn signal(child: &tokio::process::Child, s: nix::sys::signal::Signal) {
+    let pid = child.id().expect("running") as i32;
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), s).expect("signal");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_that_stops_answering_gives_504_then_503_when_its_lease_ends_and_comes_back() {
+    use nix::sys::signal::Signal;
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A forwarded command waits 0.5 s, less than the bus's 1.5 s lease: a
+    // frozen owner is still on the bus when the command gives up.
+    let conf = dir.path().join("a.toml");
+    std::fs::write(&conf, "[zenoh]\nquery_timeout_s = 0.5\n").expect("config");
+    let conf = conf.display().to_string();
+    let (a, base_a, b, _) = pair(dir.path(), &["--config", &conf]).await;
+    let c = reqwest::Client::new();
+    let robot = format!("{base_a}/api/v1/robots/bravo-1");
+
+    // B frozen (SIGSTOP): its liveliness token stays until its lease ends, but it answers nothing.
+    signal(&b, Signal::SIGSTOP);
+    let t0 = Instant::now();
+    let r = c.post(format!("{robot}/stop")).send().await.expect("stop");
+    let waited = t0.elapsed();
+    assert_eq!(r.status(), 504, "B is on the bus but does not answer");
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let p: Value = r.json().await.expect("problem");
+    assert_eq!(p["status"], 504);
+    assert!(
+        waited >= Duration::from_millis(450) && waited < Duration::from_secs(5),
+        "the command waited its query timeout (0.5 s), not {waited:?}"
+    );
+
+    // Its lease (1.5 s) ends: B is gone, a command is refused at once with 503.
+    let t0 = Instant::now();
+    while find(&list(&c, &base_a).await, "bravo-1").is_some() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "A still lists frozen B's robot"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let t0 = Instant::now();
+    let r = c.post(format!("{robot}/stop")).send().await.expect("stop");
+    assert_eq!(r.status(), 503, "B has left the bus");
+    assert!(t0.elapsed() < Duration::from_millis(400), "503 at once");
+    let p: Value = r.json().await.expect("problem");
+    assert!(
+        p["detail"].as_str().is_some_and(|d| d.contains("bravo")),
+        "{p}"
+    );
+
+    // B thaws: it joins again, and A drives its robot again.
+    signal(&b, Signal::SIGCONT);
+    let t0 = Instant::now();
+    loop {
+        let r = c.get(&robot).send().await.expect("get");
+        if r.status() == 200 {
+            assert_eq!(r.json::<Value>().await.expect("json")["id"], "bravo-1");
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "B never came back ({})",
+            r.status()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    drop((a, b));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_robots_stream_resumes_from_last_event_id_as_its_owners_does() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (a, base_a, b, base_b) = pair(dir.path(), &[]).await;
+    let c = reqwest::Client::new();
+    let robot = format!("{base_a}/api/v1/robots/bravo-1");
+
+    // A client follows B's robot through A, and goes away after a telemetry sample.
+    let resp = c
+        .get(format!("{robot}/telemetry"))
+        .send()
+        .await
+        .expect("sse");
+    let mut stream = resp.bytes_stream();
+    let mut buf = String::new();
+    let seen = loop {
+        if let (Some(id), event, _) = next_event_id(&mut stream, &mut buf).await {
+            if event == "telemetry" {
+                break id;
+            }
+        }
+    };
+    drop(stream);
+
+    // Meanwhile a plan is uploaded: events the client missed.
+    let r = c
+        .put(format!("{robot}/plan"))
+        .json(&json!({"waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 300, "y_mm": 0}]}))
+        .send()
+        .await
+        .expect("plan");
+    assert_eq!(r.status(), 202);
+    let t0 = Instant::now();
+    while get_json(&c, format!("{robot}/plan")).await["state"] != "ready" {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "the plan never got ready"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    // What B's own stream replays for that Last-Event-ID: its events up to the first live sample.
+    let from = |base: String| {
+        let c = c.clone();
+        async move {
+            let resp = c
+                .get(format!("{base}/api/v1/robots/bravo-1/telemetry"))
+                .header("Last-Event-ID", seen.to_string())
+                .send()
+                .await
+                .expect("sse");
+            assert_eq!(resp.status(), 200);
+            resp.bytes_stream()
+        }
+    };
+    let mut own = from(base_b.clone()).await;
+    let mut buf = String::new();
+    let mut replayed = Vec::new();
+    loop {
+        let (id, event, data) = next_event_id(&mut own, &mut buf).await;
+        if event == "telemetry" {
+            break;
+        }
+        replayed.push((id.expect("an id"), event, data));
+    }
+    assert!(
+        replayed.iter().any(|(_, e, _)| e == "plan"),
+        "B replays the plan's events: {replayed:?}"
+    );
+    let last = replayed.iter().map(|(i, _, _)| *i).max().expect("some");
+
+    // Through A, the same Last-Event-ID: the same events, then live ones, none twice.
+    let mut via_a = from(base_a.clone()).await;
+    let mut buf = String::new();
+    let mut got = Vec::new();
+    let mut ids = Vec::new();
+    let mut telemetry_after = 0;
+    while telemetry_after < 25 {
+        let (id, event, data) = next_event_id(&mut via_a, &mut buf).await;
+        let id = id.expect("every event has the owner's id");
+        ids.push(id);
+        if id <= last && event != "telemetry" {
+            got.push((id, event, data));
+        } else if id > last && event == "telemetry" {
+            telemetry_after += 1;
+        }
+    }
+    assert!(
+        ids[0] > seen,
+        "nothing from before Last-Event-ID {seen}: {ids:?}"
+    );
+    assert!(
+        ids.windows(2).all(|w| w[0] < w[1]),
+        "ids strictly increase (no duplicate, no reordering): {ids:?}"
+    );
+    assert_eq!(got, replayed, "A replays what B does, in order");
+    drop((a, b));
 }
