@@ -72,7 +72,7 @@ export class Runs {
     if (g) {
       // Odometry cannot see slip: the tracker's figures are the ones to hold against the paper's camera.
       rows.push(el("tr", { class: "ours" },
-        el("td", { text: `This run against ground truth (${g.samples} poses; odometry drift ${fmt(g.odometry_drift_mm, 1)} mm)` }),
+        el("td", { text: `This run against ground truth (${g.samples} poses, ${fmt(g.coverage * 100, 0)} % covered; final position error ${fmt(g.final_position_error_mm, 1)} mm, odometry drift ${fmt(g.odometry_drift_mm, 1)} mm)` }),
         el("td", { text: `${fmt(g.avg_cross_track_error_mm, 2)} mm` }),
         el("td", { text: `${fmt(g.avg_linear_velocity_error_mm_s, 2)} mm/s` })));
     }

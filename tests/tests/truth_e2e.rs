@@ -144,8 +144,14 @@ start = { x_mm = 200, y_mm = 200 }
             (samples - 100.0 * duration).abs() < 0.15 * 100.0 * duration,
             "a pose every 10 ms of the run: {samples} in {duration} s"
         );
-        let v = f(&truth["avg_linear_velocity_error_mm_s"]);
-        assert!(v > 0.5 && v < 15.0, "{truth}");
+        assert!(f(&truth["coverage"]) > 0.95, "{truth}");
+        // The true speed is fitted to the tracker's poses, odometry's is the
+        // robot's own: on the same run they differ by slip and noise, little.
+        let (v_true, v_odom) = (
+            f(&truth["avg_linear_velocity_error_mm_s"]),
+            f(&run["avg_linear_velocity_error_mm_s"]),
+        );
+        assert!((v_true - v_odom).abs() < 1.5, "{v_true} vs {v_odom}: {run}");
     }
     let (odom_s, truth_s) = (
         f(&slippy["avg_cross_track_error_mm"]),
@@ -175,6 +181,9 @@ start = { x_mm = 200, y_mm = 200 }
     // Fed the true pose once a second, odometry stops drifting.
     let truth_f = &fixed["ground_truth"];
     assert_eq!(fixed["end_state"], "completed", "{fixed}");
+    let input = &get_json(&c, format!("{base}/api/v1/robots/fixed")).await["ground_truth"];
+    assert!(f(&input["corrections"]) >= 5.0, "{input}");
+    assert!(input["correction_stopped"].is_null(), "{input}");
     let drift_f = f(&truth_f["odometry_drift_mm"]);
     assert!(
         drift_f < drift / 2.0,
@@ -214,7 +223,7 @@ ground_truth = {{ source = "websocket", latency_ms = 20 }}
 id = "udp"
 emulated = true
 start = {{ x_mm = 0, y_mm = 0 }}
-ground_truth = {{ source = "udp", port = {udp_port} }}
+ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_period_ms = 300 }}
 "#
         ),
     );
@@ -264,45 +273,105 @@ ground_truth = {{ source = "udp", port = {udp_port} }}
         .await
         .expect("udp");
 
-    // One straight 80 mm leg each; our trackers report the robots 4 mm
-    // left of where odometry has them, which is then their true error.
-    put_plan(&c, &base, "ws", json!([{"x_mm": 80, "y_mm": 0}])).await;
-    put_plan(&c, &base, "udp", json!([{"x_mm": 80, "y_mm": 0}])).await;
+    // The WebSocket tracker reports where odometry had the robot, but 300 ms
+    // late, stamped with the capture time: only a daemon that places each
+    // pose at its t_s (not at its receive time less the configured 20 ms)
+    // finds the true path on the odometric one. The leg turns a corner, so
+    // a pose placed 280 ms late (56 mm of path at time scale 5) would count
+    // against the wrong segment, and the drift at the end would show it.
+    // The UDP tracker reports the robot 3 mm left of odometry, without
+    // stamps or a configured latency, and the daemon corrects odometry.
+    put_plan(
+        &c,
+        &base,
+        "ws",
+        json!([{"x_mm": 300, "y_mm": 0}, {"x_mm": 300, "y_mm": 300}]),
+    )
+    .await;
+    put_plan(&c, &base, "udp", json!([{"x_mm": 400, "y_mm": 0}])).await;
     let t0 = Instant::now();
     let mut done = [false, false];
-    while !(done[0] && done[1]) {
+    let mut delayed: std::collections::VecDeque<(Instant, String)> = Default::default();
+    let mut udp_y_max = 0.0f64;
+    let now_s = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .expect("clock")
+            .as_secs_f64()
+    };
+    while !(done[0] && done[1] && delayed.is_empty()) {
         assert!(
-            t0.elapsed() < Duration::from_secs(30),
+            t0.elapsed() < Duration::from_secs(60),
             "the runs did not end"
         );
         for (i, id) in ["ws", "udp"].into_iter().enumerate() {
             let v = get_json(&c, format!("{base}/api/v1/robots/{id}")).await;
-            let (x, y) = (f(&v["pose"]["x_mm"]), f(&v["pose"]["y_mm"]));
-            let line = json!({"x_mm": x, "y_mm": y + 4.0, "theta_rad": 0.0}).to_string();
+            let t_s = now_s();
+            let p = &v["pose"];
+            let (x, y, th) = (f(&p["x_mm"]), f(&p["y_mm"]), f(&p["theta_rad"]));
             if i == 0 {
-                // Two poses in one message, as JSON lines.
-                ws.send(tokio_tungstenite::tungstenite::Message::text(format!(
-                    "{line}\n{line}\n"
-                )))
-                .await
-                .expect("send");
+                let line = json!({"t_s": t_s, "x_mm": x, "y_mm": y, "theta_rad": th}).to_string();
+                delayed.push_back((Instant::now() + Duration::from_millis(300), line));
             } else {
+                udp_y_max = udp_y_max.max(y);
+                let line = json!({"x_mm": x, "y_mm": y + 3.0, "theta_rad": th}).to_string();
                 udp.send_to(line.as_bytes(), ("127.0.0.1", udp_port))
                     .await
                     .expect("send");
             }
             done[i] = v["plan"]["state"] == "completed";
         }
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let mut batch = Vec::new();
+        while delayed.front().is_some_and(|(at, _)| *at <= Instant::now()) {
+            batch.extend(delayed.pop_front().map(|(_, l)| l));
+        }
+        if !batch.is_empty() {
+            // Several poses in one message, as JSON lines.
+            ws.send(tokio_tungstenite::tungstenite::Message::text(
+                batch.join("\n") + "\n",
+            ))
+            .await
+            .expect("send");
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    for id in ["ws", "udp"] {
-        let run = finished_run(&c, &base, id, Duration::from_secs(10)).await;
-        let truth = &run["ground_truth"];
-        assert!(f(&truth["samples"]) > 20.0, "{id}: {run}");
-        let xte = f(&truth["avg_cross_track_error_mm"]);
-        assert!((xte - 4.0).abs() < 0.5, "{id}: {run}");
-        assert!(f(&run["avg_cross_track_error_mm"]) < 0.5, "{id}: {run}");
-    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let run = finished_run(&c, &base, "ws", Duration::from_secs(10)).await;
+    let truth = &run["ground_truth"];
+    assert!(f(&truth["samples"]) > 20.0, "{run}");
+    assert!(f(&truth["coverage"]) > 0.9, "{run}");
+    let (xte, xte_odom) = (
+        f(&truth["avg_cross_track_error_mm"]),
+        f(&run["avg_cross_track_error_mm"]),
+    );
+    assert!(
+        (xte - xte_odom).abs() < 1.0,
+        "true {xte} vs odometric {xte_odom}: {run}"
+    );
+    assert!(f(&truth["odometry_drift_mm"]) < 3.0, "{run}");
+    let ws_input = &get_json(&c, format!("{base}/api/v1/robots/ws")).await["ground_truth"];
+    let delay = f(&ws_input["last_delay_ms"]);
+    assert!(
+        (250.0..800.0).contains(&delay),
+        "the delay measured: {ws_input}"
+    );
+    assert!(
+        f(&ws_input["refused"]) >= 1.0,
+        "the bad line counted: {ws_input}"
+    );
+
+    let run = finished_run(&c, &base, "udp", Duration::from_secs(10)).await;
+    assert!(f(&run["ground_truth"]["samples"]) > 20.0, "{run}");
+    let udp_input = &get_json(&c, format!("{base}/api/v1/robots/udp")).await["ground_truth"];
+    assert!(
+        f(&udp_input["corrections"]) >= 1.0,
+        "corrected: {udp_input}"
+    );
+    assert!(udp_input["correction_stopped"].is_null(), "{udp_input}");
+    assert!(
+        udp_y_max > 1.5,
+        "odometry moved toward the tracker's pose: at most {udp_y_max} mm"
+    );
     assert!(stop(server, nix::sys::signal::Signal::SIGINT)
         .await
         .success());

@@ -12,7 +12,7 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -62,11 +62,13 @@ pub enum LogItem {
         /// Its waypoints.
         waypoints: Arc<Vec<Waypoint>>,
     },
-    /// A true pose from the robot's tracker: `/ROBOT/ground_truth`, stamped
-    /// (and logged) at its capture time on the daemon's clock.
+    /// A true pose from the robot's tracker: `/ROBOT/ground_truth`, logged at
+    /// its receive time and stamped with its capture time on the daemon's clock.
     GroundTruth {
         /// Robot id.
         robot: String,
+        /// Receive time (the log time: a tracker's clock cannot move the file's).
+        log_ns: u64,
         /// The pose and its capture time.
         pose: crate::truth::TimedPose,
     },
@@ -89,8 +91,8 @@ impl LogItem {
         match self {
             LogItem::Telemetry { log_ns, .. }
             | LogItem::Plan { log_ns, .. }
-            | LogItem::Event { log_ns, .. } => *log_ns,
-            LogItem::GroundTruth { pose, .. } => pose.t_ns,
+            | LogItem::Event { log_ns, .. }
+            | LogItem::GroundTruth { log_ns, .. } => *log_ns,
         }
     }
 }
@@ -118,11 +120,38 @@ pub struct McapLogger {
     thread: Option<JoinHandle<anyhow::Result<()>>>,
     current: Arc<Mutex<String>>,
     dropped: Arc<AtomicU64>,
+    /// Ground-truth items in the queue.
+    truth_queued: Arc<AtomicUsize>,
     error: tokio::sync::watch::Receiver<Option<String>>,
     dir: PathBuf,
 }
 
 const QUEUE: usize = 16_384;
+
+/// Most ground-truth items queued at once: a tracker's flood is dropped
+/// before it can crowd telemetry (any robot's) out of the queue.
+const TRUTH_QUEUE: usize = QUEUE / 4;
+
+/// Queues an item, or drops and counts it: ground truth beyond its share, anything when full.
+fn queue(tx: &SyncSender<Msg>, dropped: &AtomicU64, truth_queued: &AtomicUsize, item: LogItem) {
+    let truth = matches!(item, LogItem::GroundTruth { .. });
+    if truth && truth_queued.fetch_add(1, Ordering::AcqRel) >= TRUTH_QUEUE {
+        truth_queued.fetch_sub(1, Ordering::AcqRel);
+        dropped.fetch_add(1, Ordering::Relaxed);
+        return;
+    }
+    match tx.try_send(Msg::Item(item)) {
+        Ok(()) => {}
+        Err(e) => {
+            if truth {
+                truth_queued.fetch_sub(1, Ordering::AcqRel);
+            }
+            if matches!(e, TrySendError::Full(_)) {
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
 
 /// The file under the MCAP writer; tests make its writes fail as a full disk does.
 struct LogFile {
@@ -209,6 +238,8 @@ impl McapLogger {
             scratch: Vec::new(),
             error_tx,
         };
+        let truth_queued = Arc::new(AtomicUsize::new(0));
+        let truth_out = truth_queued.clone();
         let thread = std::thread::Builder::new()
             .name("hilare-mcap".into())
             .spawn(move || -> anyhow::Result<()> {
@@ -216,7 +247,12 @@ impl McapLogger {
                 loop {
                     let wait = Duration::from_secs(1).saturating_sub(last_flush.elapsed());
                     match rx.recv_timeout(wait) {
-                        Ok(Msg::Item(item)) => sinks.item(&item),
+                        Ok(Msg::Item(item)) => {
+                            if matches!(item, LogItem::GroundTruth { .. }) {
+                                truth_out.fetch_sub(1, Ordering::AcqRel);
+                            }
+                            sinks.item(&item)
+                        }
                         Ok(Msg::Finish) => break,
                         Err(RecvTimeoutError::Timeout) => {}
                         Err(RecvTimeoutError::Disconnected) => break,
@@ -241,6 +277,7 @@ impl McapLogger {
             thread: Some(thread),
             current,
             dropped: Arc::new(AtomicU64::new(0)),
+            truth_queued,
             error,
             dir: dir.to_path_buf(),
         })
@@ -254,9 +291,7 @@ impl McapLogger {
     /// Queues an item; if the disk cannot keep up it is dropped and counted.
     pub fn log(&self, item: LogItem) {
         if let Some(tx) = &self.tx {
-            if let Err(TrySendError::Full(_)) = tx.try_send(Msg::Item(item)) {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+            queue(tx, &self.dropped, &self.truth_queued, item);
         }
     }
 
@@ -265,6 +300,7 @@ impl McapLogger {
         LogSender {
             tx: self.tx.clone(),
             dropped: self.dropped.clone(),
+            truth_queued: self.truth_queued.clone(),
             error: self.error.clone(),
         }
     }
@@ -314,6 +350,7 @@ impl McapLogger {
 pub struct LogSender {
     tx: Option<SyncSender<Msg>>,
     dropped: Arc<AtomicU64>,
+    truth_queued: Arc<AtomicUsize>,
     error: tokio::sync::watch::Receiver<Option<String>>,
 }
 
@@ -326,9 +363,7 @@ impl LogSender {
     /// Queues an item; dropped and counted if the queue is full.
     pub fn log(&self, item: LogItem) {
         if let Some(tx) = &self.tx {
-            if tx.try_send(Msg::Item(item)).is_err() {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+            queue(tx, &self.dropped, &self.truth_queued, item);
         }
     }
 }
@@ -860,6 +895,46 @@ impl Files {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ground_truth_flood_leaves_the_queue_to_telemetry() {
+        let (tx, _rx) = mpsc::sync_channel(QUEUE);
+        let (dropped, truth) = (AtomicU64::new(0), AtomicUsize::new(0));
+        let pose = |i: u64| LogItem::GroundTruth {
+            robot: "flood".into(),
+            log_ns: i,
+            pose: crate::truth::TimedPose {
+                t_ns: i,
+                pose: hilare_protocol::Pose::default(),
+            },
+        };
+        for i in 0..QUEUE as u64 {
+            queue(&tx, &dropped, &truth, pose(i));
+        }
+        assert_eq!(
+            dropped.load(Ordering::Relaxed),
+            (QUEUE - TRUTH_QUEUE) as u64
+        );
+        // A bystander's telemetry still has room.
+        for i in 0..(QUEUE - TRUTH_QUEUE) as u64 {
+            queue(
+                &tx,
+                &dropped,
+                &truth,
+                LogItem::Telemetry {
+                    robot: "bystander".into(),
+                    log_ns: i,
+                    telemetry: Telemetry::default(),
+                    v_r_mm_s: 40.0,
+                    plan_id: None,
+                },
+            );
+        }
+        assert_eq!(
+            dropped.load(Ordering::Relaxed),
+            (QUEUE - TRUTH_QUEUE) as u64
+        );
+    }
 
     #[test]
     fn recover_by_hand_refuses_a_file_a_running_daemon_writes() {

@@ -11,8 +11,15 @@ use super::config::RobotConfig;
 use super::fleet::Robot;
 use super::mcap_log::now_ns;
 use crate::robot::emulate::TrackerFeed;
-use crate::truth::config::TruthSource;
+use crate::truth::config::{AllowList, TruthSource};
 use crate::truth::{PoseError, PoseMessage, TimedPose};
+
+/// Largest WebSocket message a tracker may send (about 500 poses as JSON lines):
+/// a bigger one closes the connection.
+pub const MAX_WS_MESSAGE: usize = 64 * 1024;
+
+/// Lines of one message handled between yields.
+const YIELD_EVERY: usize = 32;
 
 /// Sightings the emulated tracker may have queued before they are lost.
 const FEED_QUEUE: usize = 4096;
@@ -40,9 +47,16 @@ impl Robot {
     /// Parses one pose message received now and records it.
     pub fn ground_truth_message(self: &Arc<Self>, text: &str) -> Result<TimedPose, PoseError> {
         let latency_ms = self.config.ground_truth.map_or(0, |g| g.latency_ms);
-        let p = PoseMessage::parse(text, now_ns(), latency_ms)?;
-        self.record_ground_truth(p);
-        Ok(p)
+        match PoseMessage::parse(text, now_ns(), latency_ms) {
+            Ok(p) => {
+                self.record_ground_truth(p);
+                Ok(p)
+            }
+            Err(e) => {
+                self.ground_truth_refused(e.to_string());
+                Err(e)
+            }
+        }
     }
 }
 
@@ -57,7 +71,7 @@ pub fn spawn(robot: &Arc<Robot>, feed: Option<mpsc::Receiver<TimedPose>>) -> any
             }
         });
     }
-    if let Some(TruthSource::Udp(addr)) = robot.config.ground_truth.map(|g| g.source) {
+    if let Some(TruthSource::Udp(addr, allow)) = robot.config.ground_truth.map(|g| g.source) {
         let socket = std::net::UdpSocket::bind(addr).map_err(|e| {
             anyhow::anyhow!(
                 "robot {}: cannot receive ground truth on UDP {addr}: {e}",
@@ -67,22 +81,39 @@ pub fn spawn(robot: &Arc<Robot>, feed: Option<mpsc::Receiver<TimedPose>>) -> any
         socket.set_nonblocking(true)?;
         let socket = tokio::net::UdpSocket::from_std(socket)?;
         tracing::info!(robot = %robot.config.id, %addr, "ground truth over UDP");
-        tokio::spawn(receive_udp(socket, Arc::downgrade(robot)));
+        tokio::spawn(receive_udp(socket, allow, Arc::downgrade(robot)));
     }
     Ok(())
 }
 
-async fn receive_udp(socket: tokio::net::UdpSocket, robot: Weak<Robot>) {
+async fn receive_udp(socket: tokio::net::UdpSocket, allow: AllowList, robot: Weak<Robot>) {
     let mut buf = [0u8; 2048];
     let mut refused: u64 = 0;
     loop {
-        let Ok((n, from)) = socket.recv_from(&mut buf).await else {
-            continue;
+        let (n, from) = match socket.recv_from(&mut buf).await {
+            Ok(got) => got,
+            Err(e) => {
+                // A socket error that repeats must not spin a core.
+                tracing::debug!("ground-truth UDP receive failed: {e}");
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+                continue;
+            }
         };
         let Some(r) = robot.upgrade() else { break };
-        let result = std::str::from_utf8(&buf[..n])
-            .map_err(|_| PoseError::Malformed("not UTF-8 text".into()))
-            .and_then(|text| r.ground_truth_message(text));
+        let result = if !allow.allows(from.ip()) {
+            let why = format!("sender {} is not in ground_truth.allow_from", from.ip());
+            r.ground_truth_refused(why.clone());
+            Err(PoseError::OutOfRange(why))
+        } else {
+            match std::str::from_utf8(&buf[..n]) {
+                Ok(text) => r.ground_truth_message(text),
+                Err(_) => {
+                    let e = PoseError::Malformed("not UTF-8 text".into());
+                    r.ground_truth_refused(e.to_string());
+                    Err(e)
+                }
+            }
+        };
         if let Err(e) = result {
             refused += 1;
             // The first, then every thousandth: a misconfigured tracker at 100 Hz must not flood the log.
@@ -120,6 +151,9 @@ pub async fn ground_truth_ws(
         ));
     }
     let mut shutdown = state.shutdown.clone();
+    let ws = ws
+        .max_message_size(MAX_WS_MESSAGE)
+        .max_frame_size(MAX_WS_MESSAGE);
     Ok(ws.on_upgrade(move |mut socket| async move {
         use axum::extract::ws::Message;
         loop {
@@ -141,7 +175,11 @@ pub async fn ground_truth_ws(
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 Some(Ok(_)) => continue,
             };
-            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            for (i, line) in text.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+                // Let the daemon's other tasks (telemetry, the API) run between a long message's lines.
+                if i % YIELD_EVERY == YIELD_EVERY - 1 {
+                    tokio::task::yield_now().await;
+                }
                 if let Err(e) = robot.ground_truth_message(line) {
                     let answer = serde_json::json!({ "error": e.to_string() }).to_string();
                     if socket.send(Message::Text(answer.into())).await.is_err() {

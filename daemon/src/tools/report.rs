@@ -315,10 +315,12 @@ pub const PAPER_FIGURES: &str = "paper, Table 3 (a real e-puck on the rectangle,
 pub fn ground_truth_line(g: &crate::truth::GroundTruthMetrics) -> String {
     let opt = |v: Option<f64>| v.map_or("unknown".to_string(), |v| format!("{v:.2} mm"));
     format!(
-        "against ground truth ({} poses): average cross-track error {:.2} mm, average velocity error {:.2} mm/s, final position error {}, odometry drift {}",
+        "against ground truth ({} poses, {:.0} % of the run covered): average cross-track error {}, average velocity error {}, final position error {}, odometry drift {}",
         g.samples,
-        g.avg_cross_track_error_mm,
-        g.avg_linear_velocity_error_mm_s,
+        g.coverage * 100.0,
+        opt(g.avg_cross_track_error_mm),
+        g.avg_linear_velocity_error_mm_s
+            .map_or("unknown".to_string(), |v| format!("{v:.2} mm/s")),
         opt(g.final_position_error_mm),
         opt(g.odometry_drift_mm)
     )
@@ -624,6 +626,7 @@ mod truth_tests {
             // The tracker sees the robot 2 mm off the line and 3 mm behind.
             log.log(LogItem::GroundTruth {
                 robot: "r".into(),
+                log_ns: t_ns + 30_000_000,
                 pose: TimedPose {
                     t_ns,
                     pose: Pose::new(x - 3.0, 2.0, 0.0),
@@ -640,8 +643,11 @@ mod truth_tests {
             assert_eq!(runs.len(), 1, "{}", file.display());
             let g = runs[0].ground_truth.expect("measured against truth");
             assert!(runs[0].avg_cross_track_error_mm < 1e-6);
-            assert!((g.avg_cross_track_error_mm - 2.0).abs() < 1e-3, "{g:?}");
-            assert_eq!(g.samples, 101);
+            assert!(
+                (g.avg_cross_track_error_mm.expect("xte") - 2.0).abs() < 1e-3,
+                "{g:?}"
+            );
+            assert_eq!(g.samples, 100, "the poses while running");
             let drift = g.odometry_drift_mm.expect("end");
             assert!((drift - 13f64.sqrt()).abs() < 1e-3, "{g:?}");
             assert!(super::ground_truth_line(&g).contains("odometry drift 3.61 mm"));

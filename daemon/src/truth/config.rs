@@ -81,8 +81,107 @@ pub struct GroundTruthToml {
     /// Feed the true pose back to the robot during runs (default false).
     #[serde(default)]
     pub correct: bool,
-    /// At most one correction this often, ms (default 1000, at least 100).
+    /// At most one correction this often, ms (default 1000, at least 100, and
+    /// more than `latency_ms`).
     pub correct_period_ms: Option<u32>,
+    /// Largest position change of one correction, mm (default 20).
+    pub correct_max_mm: Option<f64>,
+    /// Largest heading change of one correction, rad (default 0.1).
+    pub correct_max_rad: Option<f64>,
+    /// UDP: senders whose datagrams are taken, addresses or CIDR networks
+    /// (default: loopback only; needed when `bind` is not a loopback address).
+    pub allow_from: Option<Vec<String>>,
+}
+
+/// An address or network datagrams may come from (`allow_from`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AllowedNet {
+    addr: IpAddr,
+    prefix: u8,
+}
+
+impl AllowedNet {
+    /// Parses `192.168.1.20`, `10.0.0.0/24`, `::1` or `fd00::/8`.
+    pub fn parse(s: &str) -> Option<Self> {
+        let (a, p) = match s.split_once('/') {
+            Some((a, p)) => (a, Some(p)),
+            None => (s, None),
+        };
+        let addr: IpAddr = a.trim().parse().ok()?;
+        let max = if addr.is_ipv4() { 32 } else { 128 };
+        let prefix = match p {
+            Some(p) => p.trim().parse::<u8>().ok().filter(|p| *p <= max)?,
+            None => max,
+        };
+        Some(Self { addr, prefix })
+    }
+
+    /// Whether `ip` is in it (an IPv4 address mapped into IPv6 counts as IPv4).
+    pub fn contains(&self, ip: IpAddr) -> bool {
+        let ip = match ip {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
+            v4 => v4,
+        };
+        match (self.addr, ip) {
+            (IpAddr::V4(n), IpAddr::V4(a)) => {
+                let mask = u32::MAX.checked_shl(32 - self.prefix as u32).unwrap_or(0);
+                u32::from(n) & mask == u32::from(a) & mask
+            }
+            (IpAddr::V6(n), IpAddr::V6(a)) => {
+                let mask = u128::MAX.checked_shl(128 - self.prefix as u32).unwrap_or(0);
+                u128::from(n) & mask == u128::from(a) & mask
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Most entries in `allow_from`.
+pub const MAX_ALLOWED: usize = 16;
+
+/// The senders a UDP input takes datagrams from (fixed-size, so the config stays `Copy`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AllowList {
+    nets: [AllowedNet; MAX_ALLOWED],
+    len: usize,
+}
+
+impl AllowList {
+    /// The loopback networks, the default.
+    pub fn loopback() -> Self {
+        Self::new(&[
+            AllowedNet {
+                addr: IpAddr::V4(Ipv4Addr::new(127, 0, 0, 0)),
+                prefix: 8,
+            },
+            AllowedNet {
+                addr: IpAddr::V6(std::net::Ipv6Addr::LOCALHOST),
+                prefix: 128,
+            },
+        ])
+        .unwrap_or_else(|| unreachable!("two entries fit"))
+    }
+
+    /// These networks; `None` if more than [`MAX_ALLOWED`].
+    pub fn new(nets: &[AllowedNet]) -> Option<Self> {
+        if nets.len() > MAX_ALLOWED {
+            return None;
+        }
+        let mut a = [nets.first().copied().unwrap_or(AllowedNet {
+            addr: IpAddr::V4(Ipv4Addr::UNSPECIFIED),
+            prefix: 32,
+        }); MAX_ALLOWED];
+        a[..nets.len()].copy_from_slice(nets);
+        Some(Self {
+            nets: a,
+            len: nets.len(),
+        })
+    }
+
+    /// Whether `ip` may send.
+    pub fn allows(&self, ip: IpAddr) -> bool {
+        self.nets[..self.len].iter().any(|n| n.contains(ip))
+    }
 }
 
 /// A resolved ground-truth source.
@@ -92,8 +191,8 @@ pub enum TruthSource {
     Emulated(EmulatedTrackerConfig),
     /// The WebSocket endpoint.
     Websocket,
-    /// A UDP socket.
-    Udp(SocketAddr),
+    /// A UDP socket, and the senders it takes datagrams from.
+    Udp(SocketAddr, AllowList),
 }
 
 /// A robot's ground truth, resolved.
@@ -103,8 +202,8 @@ pub struct GroundTruthConfig {
     pub source: TruthSource,
     /// Latency assumed for poses without a capture time.
     pub latency_ms: u32,
-    /// Corrections during runs, at most one this often, if on.
-    pub correct_period_ms: Option<u32>,
+    /// Corrections during runs, if on.
+    pub correct: Option<super::correct::CorrectorConfig>,
 }
 
 impl GroundTruthToml {
@@ -128,8 +227,12 @@ impl GroundTruthToml {
                 );
             }
         }
-        if self.source != SourceKind::Udp && (self.port.is_some() || self.bind.is_some()) {
-            anyhow::bail!("robot {id:?}: ground_truth.port and bind are for source = \"udp\"");
+        if self.source != SourceKind::Udp
+            && (self.port.is_some() || self.bind.is_some() || self.allow_from.is_some())
+        {
+            anyhow::bail!(
+                "robot {id:?}: ground_truth.port, bind and allow_from are for source = \"udp\""
+            );
         }
         let latency_ms = self.latency_ms.unwrap_or(match self.source {
             SourceKind::Emulated => 30,
@@ -180,10 +283,32 @@ impl GroundTruthToml {
                 let port = self.port.ok_or_else(|| {
                     anyhow::anyhow!("robot {id:?}: ground_truth source = \"udp\" needs a port")
                 })?;
-                TruthSource::Udp(SocketAddr::new(
-                    self.bind.unwrap_or(IpAddr::V4(Ipv4Addr::LOCALHOST)),
-                    port,
-                ))
+                let bind = self.bind.unwrap_or(IpAddr::V4(Ipv4Addr::LOCALHOST));
+                let allow = match &self.allow_from {
+                    None if !bind.is_loopback() => anyhow::bail!(
+                        "robot {id:?}: ground_truth.bind = {bind} takes datagrams from other machines: list the trackers' addresses in allow_from (e.g. allow_from = [\"192.168.1.20\"] or [\"192.168.1.0/24\"]); anyone who can send to it could otherwise steer the robot when correct = true"
+                    ),
+                    None => AllowList::loopback(),
+                    Some(list) => {
+                        let nets = list
+                        .iter()
+                        .map(|s| {
+                            AllowedNet::parse(s).ok_or_else(|| {
+                                anyhow::anyhow!(
+                                    "robot {id:?}: ground_truth.allow_from: {s:?} is not an IP address or network (192.168.1.20, 10.0.0.0/24)"
+                                )
+                            })
+                        })
+                        .collect::<anyhow::Result<Vec<_>>>()?;
+                        AllowList::new(&nets).ok_or_else(|| {
+                            anyhow::anyhow!(
+                                "robot {id:?}: ground_truth.allow_from has {} entries, at most {MAX_ALLOWED}: use networks",
+                                nets.len()
+                            )
+                        })?
+                    }
+                };
+                TruthSource::Udp(SocketAddr::new(bind, port), allow)
             }
         };
         let period = self.correct_period_ms.unwrap_or(1000);
@@ -191,10 +316,32 @@ impl GroundTruthToml {
             (100..=60_000).contains(&period),
             "robot {id:?}: ground_truth.correct_period_ms = {period} must be between 100 and 60000"
         );
+        if self.correct {
+            anyhow::ensure!(
+                period > latency_ms + 50,
+                "robot {id:?}: ground_truth.correct_period_ms = {period} must be more than latency_ms + 50 = {}: a correction is only judged once the tracker has seen its effect",
+                latency_ms + 50
+            );
+        }
+        let d = super::correct::CorrectorConfig::default();
+        let max_mm = self.correct_max_mm.unwrap_or(d.max_mm);
+        anyhow::ensure!(
+            max_mm.is_finite() && max_mm > 0.0 && max_mm <= 100.0,
+            "robot {id:?}: ground_truth.correct_max_mm = {max_mm} must be in (0, 100]"
+        );
+        let max_rad = self.correct_max_rad.unwrap_or(d.max_rad);
+        anyhow::ensure!(
+            max_rad.is_finite() && max_rad > 0.0 && max_rad <= 0.5,
+            "robot {id:?}: ground_truth.correct_max_rad = {max_rad} must be in (0, 0.5]"
+        );
         Ok(GroundTruthConfig {
             source,
             latency_ms,
-            correct_period_ms: self.correct.then_some(period),
+            correct: self.correct.then_some(super::correct::CorrectorConfig {
+                period_ns: period as u64 * 1_000_000,
+                max_mm,
+                max_rad,
+            }),
         })
     }
 }
@@ -242,8 +389,21 @@ mod tests {
         .expect("valid");
         assert_eq!(
             c.robots[0].ground_truth.map(|g| g.source),
-            Some(TruthSource::Udp("127.0.0.1:9870".parse().expect("addr")))
+            Some(TruthSource::Udp(
+                "127.0.0.1:9870".parse().expect("addr"),
+                AllowList::loopback()
+            ))
         );
+        let c = resolve(
+            "[[robots]]\nid = \"u\"\ndevice = \"/dev/x\"\nground_truth = { source = \"udp\", port = 9870, bind = \"0.0.0.0\", allow_from = [\"192.168.1.0/24\", \"10.0.0.7\"] }\n",
+        )
+        .expect("valid");
+        let Some(TruthSource::Udp(_, allow)) = c.robots[0].ground_truth.map(|g| g.source) else {
+            panic!("udp")
+        };
+        let ok = |a: &str| allow.allows(a.parse().expect("ip"));
+        assert!(ok("192.168.1.77") && ok("10.0.0.7") && ok("::ffff:10.0.0.7"));
+        assert!(!ok("192.168.2.1") && !ok("10.0.0.8") && !ok("127.0.0.1"));
         for (body, says) in [
             ("[[robots]]\nid = \"a\"\n", "no device given"),
             ("[[robots]]\nid = \"a\"\ndevice = \"/dev/x\"\nemulated = true\n", "not both"),
@@ -268,6 +428,18 @@ mod tests {
             (
                 "[[robots]]\nid = \"a\"\nemulated = true\nground_truth = { source = \"emulated\", dropout = 1 }\n",
                 "dropout = 1",
+            ),
+            (
+                "[[robots]]\nid = \"a\"\nemulated = true\nground_truth = { source = \"udp\", port = 9, bind = \"0.0.0.0\" }\n",
+                "list the trackers' addresses in allow_from",
+            ),
+            (
+                "[[robots]]\nid = \"a\"\nemulated = true\nground_truth = { source = \"udp\", port = 9, allow_from = [\"10.0.0.0/33\"] }\n",
+                "\"10.0.0.0/33\" is not an IP address",
+            ),
+            (
+                "[[robots]]\nid = \"a\"\nemulated = true\nground_truth = { source = \"emulated\", latency_ms = 200, correct = true, correct_period_ms = 100 }\n",
+                "must be more than latency_ms + 50 = 250",
             ),
         ] {
             let e = resolve(body).expect_err(body);

@@ -35,17 +35,64 @@ pub struct OdomSample {
 #[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq)]
 pub struct GroundTruthMetrics {
     /// Average distance of the true pose from the line of the segment being tracked.
-    pub avg_cross_track_error_mm: f64,
-    /// Average |v_true − v_r|, the true speed fitted over half a second of true poses.
-    pub avg_linear_velocity_error_mm_s: f64,
+    pub avg_cross_track_error_mm: Option<f64>,
+    /// Average |v_true − v_r|, the true speed fitted over half a second of true
+    /// poses (`null` when no pose had its half second covered: a tracker below 6 Hz).
+    pub avg_linear_velocity_error_mm_s: Option<f64>,
     /// Distance from the true pose at the end of the run to the final waypoint
     /// (`null` when the true poses stop before the run's end).
     pub final_position_error_mm: Option<f64>,
     /// Distance between the odometry and the true position at the end of the
     /// run: how far odometry drifted (`null` likewise).
     pub odometry_drift_mm: Option<f64>,
-    /// True poses within the run that the averages were taken over.
+    /// True poses taken while the run was running: those the cross-track
+    /// average was taken over (paused time is left out).
     pub samples: u32,
+    /// Fraction of the running time within 250 ms of a true pose; below
+    /// [`MIN_COVERAGE`] the run has no ground-truth record at all.
+    pub coverage: f64,
+}
+
+/// Least [`GroundTruthMetrics::coverage`] for a run to be measured against truth:
+/// a tracker that saw only part of a run would report that part as the run.
+pub const MIN_COVERAGE: f64 = 0.9;
+
+/// Fraction of the running time (intervals between successive odometry
+/// samples, the earlier of which was running) within [`MAX_GAP_NS`] of a true pose.
+fn coverage(odom: &[OdomSample], truth: &[TimedPose]) -> f64 {
+    // The union of the poses' reach, merged (truth is sorted).
+    let mut reach: Vec<(u64, u64)> = Vec::new();
+    for p in truth {
+        let (a, b) = (
+            p.t_ns.saturating_sub(MAX_GAP_NS),
+            p.t_ns.saturating_add(MAX_GAP_NS),
+        );
+        match reach.last_mut() {
+            Some(last) if a <= last.1 => last.1 = last.1.max(b),
+            _ => reach.push((a, b)),
+        }
+    }
+    let (mut running, mut covered) = (0u64, 0u64);
+    let mut j = 0;
+    for w in odom.windows(2) {
+        if w[0].segment.is_none() {
+            continue;
+        }
+        let (a, b) = (w[0].t_ns, w[1].t_ns.max(w[0].t_ns));
+        running += b - a;
+        while j < reach.len() && reach[j].1 <= a {
+            j += 1;
+        }
+        let mut k = j;
+        while k < reach.len() && reach[k].0 < b {
+            covered += reach[k].1.min(b).saturating_sub(reach[k].0.max(a));
+            k += 1;
+        }
+    }
+    if running == 0 {
+        return 0.0;
+    }
+    covered as f64 / running as f64
 }
 
 /// Window the true speed is fitted over: long enough that a tracker's
@@ -115,8 +162,8 @@ fn distance_mm(a: &Pose, x_mm: f32, y_mm: f32) -> f64 {
 }
 
 /// The run's metrics against truth: `odom` and `truth` sorted by time, the
-/// run from the first to the last odometry sample. `None` when no true pose
-/// falls within the run.
+/// run from the first to the last odometry sample. `None` when true poses
+/// cover less than [`MIN_COVERAGE`] of its running time.
 pub fn ground_truth_metrics(
     odom: &[OdomSample],
     truth: &[TimedPose],
@@ -127,6 +174,10 @@ pub fn ground_truth_metrics(
     let lo = truth.partition_point(|p| p.t_ns < first.t_ns);
     let hi = truth.partition_point(|p| p.t_ns <= last.t_ns);
     let within = truth.get(lo..hi).filter(|w| !w.is_empty())?;
+    let coverage = coverage(odom, truth);
+    if coverage < MIN_COVERAGE {
+        return None;
+    }
     let (mut sum_xte, mut n_xte) = (0.0f64, 0u32);
     let (mut sum_verr, mut n_verr) = (0.0f64, 0u32);
     for p in within {
@@ -142,13 +193,15 @@ pub fn ground_truth_metrics(
         }
     }
     let end = pose_at(truth, last.t_ns);
+    let avg = |sum: f64, n: u32| (n > 0).then(|| sum / n as f64);
     Some(GroundTruthMetrics {
-        avg_cross_track_error_mm: sum_xte / n_xte.max(1) as f64,
-        avg_linear_velocity_error_mm_s: sum_verr / n_verr.max(1) as f64,
+        avg_cross_track_error_mm: avg(sum_xte, n_xte),
+        avg_linear_velocity_error_mm_s: avg(sum_verr, n_verr),
         final_position_error_mm: end
             .map(|e| distance_mm(&e, final_waypoint.x_mm, final_waypoint.y_mm)),
         odometry_drift_mm: end.map(|e| distance_mm(&e, last.pose.x_mm, last.pose.y_mm)),
-        samples: within.len() as u32,
+        samples: n_xte,
+        coverage,
     })
 }
 
@@ -186,9 +239,13 @@ mod tests {
         let truth = straight_truth(3.0, 40.0, 0.0);
         let m =
             ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0).expect("covered");
-        assert!((m.avg_cross_track_error_mm - 3.0).abs() < 1e-4, "{m:?}");
-        assert!(m.avg_linear_velocity_error_mm_s < 1e-3, "{m:?}");
+        assert!(
+            (m.avg_cross_track_error_mm.expect("xte") - 3.0).abs() < 1e-4,
+            "{m:?}"
+        );
+        assert!(m.avg_linear_velocity_error_mm_s.expect("v") < 1e-3, "{m:?}");
         assert_eq!(m.samples, 1001);
+        assert!((m.coverage - 1.0).abs() < 1e-9, "{m:?}");
         assert!((m.final_position_error_mm.expect("end") - 3.0).abs() < 1e-3);
         assert!((m.odometry_drift_mm.expect("end") - 3.0).abs() < 1e-3);
     }
@@ -201,7 +258,7 @@ mod tests {
         let m =
             ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0).expect("covered");
         assert!(
-            (m.avg_linear_velocity_error_mm_s - 0.8).abs() < 1e-3,
+            (m.avg_linear_velocity_error_mm_s.expect("v") - 0.8).abs() < 1e-3,
             "{m:?}"
         );
         assert!(
@@ -209,7 +266,7 @@ mod tests {
             "{m:?}"
         );
         assert!((m.final_position_error_mm.expect("end") - 8.0).abs() < 1e-3);
-        assert!(m.avg_cross_track_error_mm < 1e-6);
+        assert!(m.avg_cross_track_error_mm.expect("xte") < 1e-6);
     }
 
     #[test]
@@ -230,8 +287,19 @@ mod tests {
         );
         let m =
             ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0).expect("covered");
-        assert_eq!(m.samples, 1001, "the pose before the start is left out");
-        assert!((m.avg_cross_track_error_mm - 2.0).abs() < 1e-4, "{m:?}");
+        // Running from 1000 to 6020 ms: the poses at 1000, 1010, …, 6010 ms.
+        assert_eq!(
+            m.samples, 502,
+            "the pose before the start and paused ones left out"
+        );
+        assert!(
+            (m.avg_cross_track_error_mm.expect("xte") - 2.0).abs() < 1e-4,
+            "{m:?}"
+        );
+        assert!(
+            (m.coverage - 1.0).abs() < 1e-9,
+            "paused time is not owed a pose: {m:?}"
+        );
     }
 
     #[test]
@@ -249,16 +317,43 @@ mod tests {
             ground_truth_metrics(&odom, &late, Waypoint::new(400.0, 0.0), 40.0),
             None
         );
-        // The tracker lost the robot after 2 s: no true end pose to compare.
+        // The tracker lost the robot after 2 s of the 10 s: that is not a
+        // measure of the run, however good those 2 s were.
         let truth: Vec<_> = straight_truth(1.0, 40.0, 0.0)
             .into_iter()
             .take(200)
             .collect();
+        assert_eq!(
+            ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0),
+            None,
+            "a fifth of the run covered"
+        );
+        // Lost half a second before the end: covered enough, but no true end pose.
+        let truth: Vec<_> = straight_truth(1.0, 40.0, 0.0)
+            .into_iter()
+            .take(951)
+            .collect();
         let m = ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0)
-            .expect("partly covered");
-        assert_eq!(m.samples, 200);
+            .expect("mostly covered");
+        assert!((m.coverage - 0.975).abs() < 1e-3, "{m:?}");
         assert_eq!(m.final_position_error_mm, None);
         assert_eq!(m.odometry_drift_mm, None);
+    }
+
+    #[test]
+    fn a_slow_tracker_gives_no_velocity_error_rather_than_zero() {
+        let odom = straight_odometry(0.0);
+        // 3 Hz: every instant is within 250 ms of a pose, but half a second
+        // never holds enough of them for a speed.
+        let truth: Vec<_> = straight_truth(2.0, 40.0, 0.0)
+            .into_iter()
+            .step_by(33)
+            .collect();
+        let m =
+            ground_truth_metrics(&odom, &truth, Waypoint::new(400.0, 0.0), 40.0).expect("covered");
+        assert!(m.coverage > 0.99, "{m:?}");
+        assert_eq!(m.avg_linear_velocity_error_mm_s, None, "{m:?}");
+        assert!((m.avg_cross_track_error_mm.expect("xte") - 2.0).abs() < 1e-4);
     }
 
     #[test]

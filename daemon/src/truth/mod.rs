@@ -16,7 +16,7 @@ pub mod metrics;
 use std::collections::{BTreeMap, VecDeque};
 
 use hilare_protocol::{Pose, Waypoint};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 pub use metrics::{GroundTruthMetrics, OdomSample, TimedPose};
 
@@ -52,6 +52,14 @@ pub enum PoseError {
 /// seconds since its own boot is refused rather than misread.
 const EARLIEST_T_S: f64 = 946_684_800.0;
 
+/// Furthest a capture time may be ahead of its receive time: more is a
+/// tracker whose clock is not the daemon's.
+pub const MAX_AHEAD_NS: u64 = 1_000_000_000;
+
+/// Longest a pose may take to arrive beyond the configured latency: more is
+/// a clock behind the daemon's, or a pose too stale to say where the robot is.
+pub const MAX_LATE_NS: u64 = 2_000_000_000;
+
 impl PoseMessage {
     /// Parses one message and places it on the daemon's clock.
     pub fn parse(text: &str, received_ns: u64, latency_ms: u32) -> Result<TimedPose, PoseError> {
@@ -67,16 +75,29 @@ impl PoseMessage {
                 "x_mm, y_mm and theta_rad must be finite numbers".into(),
             ));
         }
+        let latency_ns = latency_ms as u64 * 1_000_000;
         let t_ns = match self.t_s {
-            None => received_ns.saturating_sub(latency_ms as u64 * 1_000_000),
+            None => received_ns.saturating_sub(latency_ns),
             Some(t) => {
-                let ahead_s = t - received_ns as f64 * 1e-9;
-                if !t.is_finite() || t < EARLIEST_T_S || ahead_s > 60.0 {
+                if !t.is_finite() || t < EARLIEST_T_S || t > 1e11 {
                     return Err(PoseError::OutOfRange(format!(
-                        "t_s = {t} is not a capture time in seconds since the Unix epoch near the daemon's clock"
+                        "t_s = {t} is not a capture time in seconds since the Unix epoch"
                     )));
                 }
-                (t * 1e9) as u64
+                let t_ns = (t * 1e9) as u64;
+                if t_ns > received_ns.saturating_add(MAX_AHEAD_NS) {
+                    return Err(PoseError::OutOfRange(format!(
+                        "t_s = {t} is {:.3} s ahead of the daemon's clock: the tracker's clock is not synchronised with it",
+                        (t_ns - received_ns) as f64 * 1e-9
+                    )));
+                }
+                if received_ns > t_ns.saturating_add(latency_ns + MAX_LATE_NS) {
+                    return Err(PoseError::OutOfRange(format!(
+                        "t_s = {t} is {:.3} s before it arrived, more than latency_ms + 2 s: the tracker's clock is behind the daemon's, or the pose is stale",
+                        (received_ns - t_ns) as f64 * 1e-9
+                    )));
+                }
+                t_ns
             }
         };
         Ok(TimedPose {
@@ -100,11 +121,41 @@ pub const SETTLE_NS: u64 = 1_000_000_000;
 /// True poses kept from before a run, for the speed at its start.
 const LEAD_NS: u64 = 1_000_000_000;
 
+/// Most true poses kept from before a run (a second at the rate limit).
+const MAX_LEAD: usize = MAX_RATE_PER_S as usize;
+
 /// A run without telemetry for this long has ended, whether or not the recorder was told.
 const STALE_NS: u64 = 10_000_000_000;
 
-/// Runs whose results are kept.
-const KEPT_RUNS: usize = 1024;
+/// A pose captured this long before the newest one is refused: trackers
+/// deliver in order, and one far out of order would cost an insert deep in a run.
+pub const MAX_REORDER_NS: u64 = 2_000_000_000;
+
+/// Most true poses a robot takes a second (by receive time); more are dropped and counted.
+pub const MAX_RATE_PER_S: u64 = 1_000;
+
+/// True poses held until odometry reaches their capture time, for correction.
+const MAX_PENDING: usize = 1_024;
+
+/// What a robot's ground-truth input has seen, for the API.
+#[derive(Clone, Debug, Default, Serialize, utoipa::ToSchema, PartialEq)]
+pub struct TruthInputStats {
+    /// True poses taken.
+    pub received: u64,
+    /// Poses refused (malformed, out of range, from a sender not allowed, out of order).
+    pub refused: u64,
+    /// Why the last one was refused.
+    pub last_refusal: Option<String>,
+    /// Poses dropped because more than 1000 came in a second.
+    pub rate_limited: u64,
+    /// Receive time less capture time of the last pose taken, ms (the configured
+    /// latency for poses without `t_s`).
+    pub last_delay_ms: Option<f64>,
+    /// Corrections sent to the robot.
+    pub corrections: u64,
+    /// Why correction stopped during the current or last run, if it did.
+    pub correction_stopped: Option<String>,
+}
 
 #[derive(Debug)]
 struct RunTruth {
@@ -128,7 +179,7 @@ impl RunTruth {
         let v_r = (self.v_r_mm_s as f64 * n) as f32;
         let mut m =
             metrics::ground_truth_metrics(&self.odom, &self.truth, self.final_waypoint, v_r)?;
-        m.avg_linear_velocity_error_mm_s /= n;
+        m.avg_linear_velocity_error_mm_s = m.avg_linear_velocity_error_mm_s.map(|v| v / n);
         Some(m)
     }
 }
@@ -138,9 +189,14 @@ impl RunTruth {
 pub struct TruthRecorder {
     recent: VecDeque<TimedPose>,
     open: BTreeMap<u32, RunTruth>,
-    done: BTreeMap<u32, Option<GroundTruthMetrics>>,
+    /// Runs measured for good, not yet taken by [`TruthRecorder::take_settled`].
+    settled: Vec<(u32, Option<GroundTruthMetrics>)>,
     latest: Option<TimedPose>,
-    received: u64,
+    stats: TruthInputStats,
+    /// Start of the current second of the rate limit, and poses taken in it.
+    rate_window: (u64, u64),
+    /// Poses captured after the newest odometry, held for the corrector.
+    pending: VecDeque<TimedPose>,
     corrector: Option<correct::Corrector>,
     /// Robot seconds per wall second (1 but for tests' `--time-scale`); 0 means 1.
     time_scale: f64,
@@ -150,7 +206,11 @@ fn insert_sorted(v: &mut Vec<TimedPose>, p: TimedPose) {
     if v.len() >= MAX_RUN_SAMPLES {
         return;
     }
-    let i = v.partition_point(|q| q.t_ns <= p.t_ns);
+    // Poses come nearly in order (see MAX_REORDER_NS): the place is near the end.
+    let mut i = v.len();
+    while i > 0 && v[i - 1].t_ns > p.t_ns {
+        i -= 1;
+    }
     v.insert(i, p);
 }
 
@@ -166,21 +226,22 @@ impl TruthRecorder {
         self
     }
 
-    /// A recorder that also works out corrections, at most one every `period_ns`.
-    pub fn with_correction(period_ns: u64) -> Self {
+    /// A recorder that also works out corrections.
+    pub fn with_correction(config: correct::CorrectorConfig) -> Self {
         Self {
-            corrector: Some(correct::Corrector::new(period_ns)),
+            corrector: Some(correct::Corrector::new(config)),
             ..Self::default()
         }
     }
 
-    /// The running run's odometry at `t_ns`, interpolated between its samples.
-    fn odometry_at(&self, t_ns: u64) -> Option<Pose> {
+    /// The running run's odometry at `t_ns`, interpolated between its samples,
+    /// with the receive time of the earlier sample.
+    fn odometry_at(&self, t_ns: u64) -> Option<(Pose, u64)> {
         let run = self.open.values().find(|r| r.ended_ns.is_none())?;
         let k = run.odom.partition_point(|o| o.t_ns <= t_ns);
         let (a, b) = (run.odom.get(k.checked_sub(1)?)?, run.odom.get(k)?);
         // Only while running, and not across a gap in telemetry.
-        if a.segment.is_none() || b.t_ns - a.t_ns > metrics::MAX_GAP_NS {
+        if a.segment.is_none() || b.t_ns.saturating_sub(a.t_ns) > metrics::MAX_GAP_NS {
             return None;
         }
         let poses = [
@@ -193,12 +254,21 @@ impl TruthRecorder {
                 pose: b.pose,
             },
         ];
-        metrics::pose_at(&poses, t_ns)
+        metrics::pose_at(&poses, t_ns).map(|p| (p, a.t_ns))
     }
 
-    /// The pose to set on the robot now, if a correction is due: `uplink_ns`
+    /// Compares a true pose with odometry at its capture time, for the corrector.
+    fn observe(&mut self, p: TimedPose) {
+        if let Some((odom, from_ns)) = self.odometry_at(p.t_ns) {
+            if let Some(c) = self.corrector.as_mut() {
+                c.observe(p.pose, odom, from_ns);
+            }
+        }
+    }
+
+    /// What to do now about the robot's odometry, if anything: `uplink_ns`
     /// is how long a request takes to reach the robot.
-    pub fn correction(&mut self, now_ns: u64, uplink_ns: u64) -> Option<Pose> {
+    pub fn correction(&mut self, now_ns: u64, uplink_ns: u64) -> Option<correct::Decision> {
         let run = self.open.values().find(|r| r.ended_ns.is_none())?;
         let [.., a, b] = run.odom.as_slice() else {
             return None;
@@ -215,12 +285,29 @@ impl TruthRecorder {
             ) / dt as f32,
             age_ns: now_ns.saturating_sub(b.t_ns) + uplink_ns,
         };
-        self.corrector.as_mut()?.poll(now_ns, latest)
+        let d = self.corrector.as_mut()?.poll(now_ns, latest)?;
+        match &d {
+            correct::Decision::Set(_) => self.stats.corrections += 1,
+            correct::Decision::Stop(why) => self.stats.correction_stopped = Some(why.clone()),
+        }
+        Some(d)
     }
 
-    /// True poses received so far.
+    /// The correction sent last reached the robot (`ok`), or not, at `now_ns`.
+    pub fn correction_applied(&mut self, ok: bool, now_ns: u64) {
+        if let Some(c) = self.corrector.as_mut() {
+            c.applied(ok, now_ns);
+        }
+    }
+
+    /// What the input has seen.
+    pub fn stats(&self) -> &TruthInputStats {
+        &self.stats
+    }
+
+    /// True poses taken so far.
     pub fn received(&self) -> u64 {
-        self.received
+        self.stats.received
     }
 
     /// The newest true pose by capture time.
@@ -228,14 +315,57 @@ impl TruthRecorder {
         self.latest
     }
 
-    /// A true pose from the tracker.
-    pub fn pose(&mut self, p: TimedPose) {
-        self.received += 1;
+    /// A pose was refused before it got here (malformed, out of range, sender not allowed).
+    pub fn refused(&mut self, why: String) {
+        self.stats.refused += 1;
+        self.stats.last_refusal = Some(why);
+    }
+
+    /// Whether a pose received at `now_ns` is within the rate limit; counts it if not.
+    pub fn admit(&mut self, now_ns: u64) -> bool {
+        let (start, n) = &mut self.rate_window;
+        if now_ns.saturating_sub(*start) >= 1_000_000_000 || now_ns < *start {
+            (*start, *n) = (now_ns, 0);
+        }
+        if *n >= MAX_RATE_PER_S {
+            self.stats.rate_limited += 1;
+            return false;
+        }
+        *n += 1;
+        true
+    }
+
+    /// A true pose from the tracker, received at `now_ns`; refused (and
+    /// counted) when far out of order.
+    pub fn pose(&mut self, p: TimedPose, now_ns: u64) -> Result<(), String> {
+        if let Some(l) = self.latest {
+            if p.t_ns.saturating_add(MAX_REORDER_NS) < l.t_ns {
+                let why = format!(
+                    "captured {:.3} s before the newest pose: out of order",
+                    (l.t_ns - p.t_ns) as f64 * 1e-9
+                );
+                self.refused(why.clone());
+                return Err(why);
+            }
+        }
+        self.stats.received += 1;
+        self.stats.last_delay_ms = Some((now_ns as f64 - p.t_ns as f64) * 1e-6);
         if self.corrector.is_some() {
-            if let Some(odom) = self.odometry_at(p.t_ns) {
-                if let Some(c) = self.corrector.as_mut() {
-                    c.observe(p.pose, odom);
+            let covered = self
+                .open
+                .values()
+                .find(|r| r.ended_ns.is_none())
+                .and_then(|r| r.odom.last())
+                .is_some_and(|o| o.t_ns > p.t_ns);
+            if covered {
+                self.observe(p);
+            } else {
+                // Odometry has not reached the capture time yet (a tracker
+                // without latency): compare once it has.
+                if self.pending.len() >= MAX_PENDING {
+                    self.pending.pop_front();
                 }
+                self.pending.push_back(p);
             }
         }
         if self.latest.is_none_or(|l| p.t_ns >= l.t_ns) {
@@ -248,6 +378,7 @@ impl TruthRecorder {
             .recent
             .front()
             .is_some_and(|q| q.t_ns + LEAD_NS < newest)
+            || self.recent.len() > MAX_LEAD
         {
             self.recent.pop_front();
         }
@@ -263,6 +394,7 @@ impl TruthRecorder {
             }
         }
         self.settle(p.t_ns);
+        Ok(())
     }
 
     /// A run starts: its true poses are kept from now (and the second before).
@@ -270,6 +402,8 @@ impl TruthRecorder {
         if let Some(c) = self.corrector.as_mut() {
             c.reset();
         }
+        self.stats.correction_stopped = None;
+        self.pending.clear();
         // One run at a time: any still open ended with its last telemetry.
         for run in self.open.values_mut() {
             if run.ended_ns.is_none() {
@@ -289,10 +423,20 @@ impl TruthRecorder {
     }
 
     /// A telemetry sample of run `run_id`.
-    pub fn odometry(&mut self, run_id: u32, sample: OdomSample) {
-        if let Some(run) = self.open.get_mut(&run_id) {
-            if run.odom.len() < MAX_RUN_SAMPLES {
-                run.odom.push(sample);
+    pub fn odometry(&mut self, run_id: u32, mut sample: OdomSample) {
+        let Some(run) = self.open.get_mut(&run_id) else {
+            return;
+        };
+        // A wall clock stepped back must not unsort the samples.
+        if let Some(last) = run.odom.last() {
+            sample.t_ns = sample.t_ns.max(last.t_ns);
+        }
+        if run.odom.len() < MAX_RUN_SAMPLES {
+            run.odom.push(sample);
+        }
+        while self.pending.front().is_some_and(|p| p.t_ns < sample.t_ns) {
+            if let Some(p) = self.pending.pop_front() {
+                self.observe(p);
             }
         }
     }
@@ -302,6 +446,7 @@ impl TruthRecorder {
         if let Some(run) = self.open.get_mut(&run_id) {
             run.ended_ns.get_or_insert(now_ns);
         }
+        self.pending.clear();
     }
 
     /// Measures and forgets the data of runs that ended more than [`SETTLE_NS`] before `now_ns`.
@@ -314,20 +459,25 @@ impl TruthRecorder {
             .collect();
         for id in settled {
             if let Some(run) = self.open.remove(&id) {
-                self.done.insert(id, run.metrics(self.time_scale));
+                self.settled.push((id, run.metrics(self.time_scale)));
             }
-        }
-        while self.done.len() > KEPT_RUNS {
-            self.done.pop_first();
         }
     }
 
-    /// Run `run_id`'s metrics against truth, as far as they go: `None` without true poses.
+    /// Runs measured for good since the last call, each once: the caller keeps them.
+    pub fn take_settled(&mut self) -> Vec<(u32, Option<GroundTruthMetrics>)> {
+        std::mem::take(&mut self.settled)
+    }
+
+    /// Whether run `run_id` is still being measured (under way, or settling).
+    pub fn is_open(&self, run_id: u32) -> bool {
+        self.open.contains_key(&run_id)
+    }
+
+    /// Run `run_id`'s metrics against truth as far as they go, while it is
+    /// open: `None` without enough true poses, or once settled.
     pub fn metrics(&self, run_id: u32) -> Option<GroundTruthMetrics> {
-        match self.open.get(&run_id) {
-            Some(run) => run.metrics(self.time_scale),
-            None => self.done.get(&run_id).copied().flatten(),
-        }
+        self.open.get(&run_id)?.metrics(self.time_scale)
     }
 }
 
@@ -395,9 +545,11 @@ mod tests {
     }
 
     #[test]
-    fn a_run_takes_the_poses_that_arrive_late_then_settles() {
+    fn a_run_takes_the_poses_that_arrive_late_then_settles_once() {
         let mut r = TruthRecorder::new();
-        r.pose(truth(T0 - 10 * MS, 0.0, 1.0));
+        let late = |p: TimedPose| p.t_ns + 50 * MS;
+        let p = truth(T0 - 10 * MS, 0.0, 1.0);
+        r.pose(p, late(p)).expect("taken");
         r.start_run(1, Waypoint::new(100.0, 0.0), 40.0);
         assert_eq!(r.metrics(1), None, "no odometry yet");
         for i in 0..=100u64 {
@@ -405,26 +557,178 @@ mod tests {
         }
         // The tracker is 50 ms late: its last poses come after the run ended.
         for i in 0..=95u64 {
-            r.pose(truth(T0 + i * 10 * MS, i as f32 * 0.4, 1.0));
+            let p = truth(T0 + i * 10 * MS, i as f32 * 0.4, 1.0);
+            r.pose(p, late(p)).expect("taken");
         }
         let end = T0 + 1_000 * MS;
         r.end_run(1, end);
         for i in 96..=100u64 {
-            r.pose(truth(T0 + i * 10 * MS, i as f32 * 0.4, 1.0));
+            let p = truth(T0 + i * 10 * MS, i as f32 * 0.4, 1.0);
+            r.pose(p, late(p)).expect("taken");
         }
         // A pose long after the end is not the run's.
-        r.pose(truth(end + 900 * MS, 0.0, 50.0));
+        let p = truth(end + 900 * MS, 0.0, 50.0);
+        r.pose(p, late(p)).expect("taken");
         r.settle(end + 500 * MS);
         let open = r.metrics(1).expect("measured while settling");
+        assert!(r.take_settled().is_empty());
         r.settle(end + SETTLE_NS);
-        let m = r.metrics(1).expect("measured");
-        assert_eq!(open, m);
+        let settled = r.take_settled();
+        assert_eq!(settled, vec![(1, Some(open))], "settled as measured, once");
+        assert!(r.take_settled().is_empty());
+        assert!(!r.is_open(1));
+        let m = open;
         assert_eq!(m.samples, 101);
-        assert!((m.avg_cross_track_error_mm - 1.0).abs() < 1e-4, "{m:?}");
+        assert!(
+            (m.avg_cross_track_error_mm.expect("xte") - 1.0).abs() < 1e-4,
+            "{m:?}"
+        );
         assert!((m.odometry_drift_mm.expect("end") - 1.0).abs() < 1e-4);
         assert!((m.final_position_error_mm.expect("end") - 60.0).abs() < 0.01);
         assert_eq!(r.received(), 103);
+        let delay = r.stats().last_delay_ms.expect("measured");
+        assert!((delay - 50.0).abs() < 0.01, "{delay}");
         assert_eq!(r.latest().map(|p| p.pose.y_mm), Some(50.0));
         assert_eq!(r.metrics(2), None);
+    }
+
+    #[test]
+    fn a_tracker_clock_off_the_daemon_s_is_refused() {
+        let at = |ahead_s: f64, latency_ms: u32| {
+            let t_s = T0 as f64 * 1e-9 + ahead_s;
+            PoseMessage::parse(
+                &format!(r#"{{"t_s": {t_s}, "x_mm": 1, "y_mm": 2, "theta_rad": 0}}"#),
+                T0,
+                latency_ms,
+            )
+        };
+        assert!(at(0.5, 0).is_ok(), "half a second ahead: jitter");
+        let e = at(1.5, 0).expect_err("ahead");
+        assert!(e.to_string().contains("ahead of the daemon's clock"), "{e}");
+        assert!(at(-1.9, 0).is_ok());
+        let e = at(-2.5, 0).expect_err("behind");
+        assert!(e.to_string().contains("before it arrived"), "{e}");
+        assert!(at(-2.5, 1_000).is_ok(), "within the configured latency");
+    }
+
+    #[test]
+    fn buffers_stay_bounded_whatever_the_tracker_sends() {
+        let mut r = TruthRecorder::new();
+        // The same stamp, for ever: the lead buffer must not grow with it.
+        for i in 0..5_000u64 {
+            r.pose(truth(T0, i as f32, 0.0), T0).expect("taken");
+        }
+        assert!(r.recent.len() <= MAX_LEAD, "{}", r.recent.len());
+        r.start_run(1, Waypoint::new(100.0, 0.0), 40.0);
+        assert!(r.open[&1].truth.len() <= MAX_LEAD);
+        // Far out of order: refused, counted, said why.
+        let e = r
+            .pose(truth(T0 - 3_000 * MS, 0.0, 0.0), T0)
+            .expect_err("out of order");
+        assert!(e.contains("out of order"), "{e}");
+        assert_eq!(r.stats().refused, 1);
+        assert_eq!(r.stats().last_refusal.as_deref(), Some(e.as_str()));
+        // More than the rate limit in a second: the excess dropped and counted.
+        let taken = (0..1_500u64).filter(|i| r.admit(T0 + i * MS / 2)).count();
+        assert_eq!(taken as u64, MAX_RATE_PER_S);
+        assert_eq!(r.stats().rate_limited, 500);
+        assert!(r.admit(T0 + 1_000 * MS), "the next second");
+    }
+
+    /// The robot runs along y = 0 at 40 mm/s while slip moves it sideways
+    /// 2 mm/s off where odometry has it; its controller steers odometry back
+    /// to the line (τ = 0.5 s), moving the robot with it. A tracker sees it
+    /// every 10 ms, `latency_ms` late, stamped (or not) with its capture time;
+    /// telemetry comes at 50 Hz; corrections land 5 ms after they are sent
+    /// and are acknowledged 10 ms after. Returns the largest error of
+    /// odometry (true − odometric y) after the first 5 s, and the corrections.
+    fn corrected_run(latency_ms: u64, period_ms: u64, stamped: bool) -> (f64, u64) {
+        let mut r = TruthRecorder::with_correction(correct::CorrectorConfig {
+            period_ns: period_ms * MS,
+            ..correct::CorrectorConfig::default()
+        });
+        r.start_run(1, Waypoint::new(10_000.0, 0.0), 40.0);
+        let (mut x, mut x_true, mut y_odom, mut err) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let mut landing: Option<(u64, Pose)> = None;
+        let mut ack: Option<u64> = None;
+        let mut in_flight: VecDeque<(u64, TimedPose)> = VecDeque::new();
+        let mut worst = 0.0f64;
+        for ms in 0..30_000u64 {
+            let now = T0 + ms * MS;
+            x += 0.04;
+            x_true += 0.04;
+            y_odom -= y_odom / 500.0;
+            err += 0.002;
+            if let Some((_, p)) = landing.filter(|(at, _)| *at == now) {
+                // Setting odometry leaves the robot where it is.
+                err -= p.y_mm as f64 - y_odom;
+                y_odom = p.y_mm as f64;
+                x = p.x_mm as f64;
+                landing = None;
+            }
+            if ack == Some(now) {
+                r.correction_applied(true, now);
+                ack = None;
+            }
+            if ms % 20 == 0 {
+                r.odometry(
+                    1,
+                    OdomSample {
+                        t_ns: now,
+                        pose: Pose::new(x as f32, y_odom as f32, 0.0),
+                        segment: Some((Waypoint::new(0.0, 0.0), Waypoint::new(10_000.0, 0.0))),
+                    },
+                );
+            }
+            if ms % 10 == 0 {
+                let seen = TimedPose {
+                    t_ns: now,
+                    pose: Pose::new(x_true as f32, (y_odom + err) as f32, 0.0),
+                };
+                in_flight.push_back((now + latency_ms * MS, seen));
+            }
+            while in_flight.front().is_some_and(|(at, _)| *at <= now) {
+                let Some((_, mut p)) = in_flight.pop_front() else {
+                    break;
+                };
+                if !stamped {
+                    p.t_ns = now;
+                }
+                r.pose(p, now).expect("in order");
+                match r.correction(now, 5 * MS) {
+                    Some(correct::Decision::Set(p)) => {
+                        landing = Some((now + 5 * MS, p));
+                        ack = Some(now + 10 * MS);
+                    }
+                    Some(correct::Decision::Stop(why)) => panic!("{why}"),
+                    None => {}
+                }
+            }
+            if ms > 5_000 {
+                worst = worst
+                    .max(err.abs())
+                    .max(y_odom.abs())
+                    .max((x_true - x).abs());
+            }
+        }
+        (worst, r.stats().corrections)
+    }
+
+    #[test]
+    fn correction_with_a_latency_longer_than_its_period_stays_bounded() {
+        // The reviewer's diverging case: 200 ms of tracker latency, a 100 ms period.
+        let (worst, n) = corrected_run(200, 100, true);
+        assert!(n > 10, "it corrects: {n}");
+        assert!(worst < 3.0, "bounded: {worst:.1} mm off, {n} corrections");
+        let (worst, n) = corrected_run(30, 1_000, true);
+        assert!(worst < 4.0 && n > 10, "{worst:.1} mm, {n}");
+    }
+
+    #[test]
+    fn a_tracker_without_latency_or_stamps_still_corrects() {
+        // Placed at its receive time, each pose is newer than any odometry yet.
+        let (worst, n) = corrected_run(0, 1_000, false);
+        assert!(n > 10, "it corrects: {n}");
+        assert!(worst < 4.0, "{worst:.1} mm");
     }
 }

@@ -175,16 +175,23 @@ impl Robot {
                     v_r_mm_s,
                     plan_id,
                 }),
-                Effect::LogGroundTruth(pose) => self.log.log(LogItem::GroundTruth {
+                Effect::LogGroundTruth { pose, log_ns } => self.log.log(LogItem::GroundTruth {
                     robot: id.clone(),
+                    log_ns,
                     pose,
                 }),
                 Effect::CorrectPose(pose) => {
                     let me = self.clone();
                     tokio::spawn(async move {
-                        if let Err(e) = me.request(HostMsg::SetPose(pose)).await {
+                        // The corrector takes no measure until it hears how this went.
+                        let r = me.request(HostMsg::SetPose(pose)).await;
+                        if let Err(e) = &r {
                             tracing::warn!(robot = %me.config.id, "ground-truth correction not applied: {e}");
                         }
+                        me.apply(Input::CorrectionApplied {
+                            ok: r.is_ok(),
+                            now_ns: now_ns(),
+                        });
                     });
                 }
                 Effect::LogPlan { plan_id, waypoints } => self.log.log(LogItem::Plan {
@@ -310,6 +317,11 @@ impl Robot {
             pose,
             now_ns: now_ns(),
         });
+    }
+
+    /// A pose from this robot's tracker was refused: counted, and why shown in its view.
+    pub fn ground_truth_refused(self: &Arc<Self>, why: String) {
+        self.apply(Input::GroundTruthRefused(why));
     }
 
     /// What the API shows.

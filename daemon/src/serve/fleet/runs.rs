@@ -4,11 +4,12 @@
 
 use std::sync::Arc;
 
-use hilare_protocol::{Pose, Telemetry, Waypoint};
+use hilare_protocol::{Telemetry, Waypoint};
 
 use super::view::RunView;
 use crate::run::{Run, RunEnd, RunTracker};
-use crate::truth::{OdomSample, TimedPose, TruthRecorder};
+use crate::truth::correct::Decision;
+use crate::truth::{OdomSample, TimedPose, TruthInputStats, TruthRecorder};
 
 /// What a run tracks, and how the API names it.
 #[derive(Clone, Debug, PartialEq)]
@@ -51,16 +52,48 @@ impl Runs {
         }
     }
 
-    /// A true pose of the robot, received at `now_ns`; returns the pose to set on
-    /// the robot when a correction is due (`uplink_ns`: how long a request takes to arrive).
+    /// Whether a true pose received at `now_ns` is within the rate limit (counted if not).
+    pub(super) fn admit_ground_truth(&mut self, now_ns: u64) -> bool {
+        self.truth.admit(now_ns)
+    }
+
+    /// A true pose of the robot, received at `now_ns`; returns what to do about
+    /// the robot's odometry when a correction is due (`uplink_ns`: how long a
+    /// request takes to arrive), or why the pose was refused.
     pub(super) fn ground_truth(
         &mut self,
         p: TimedPose,
         now_ns: u64,
         uplink_ns: u64,
-    ) -> Option<Pose> {
-        self.truth.pose(p);
-        self.truth.correction(now_ns, uplink_ns)
+    ) -> Result<Option<Decision>, String> {
+        self.truth.pose(p, now_ns)?;
+        let d = self.truth.correction(now_ns, uplink_ns);
+        self.keep_settled();
+        Ok(d)
+    }
+
+    /// A pose refused before it was parsed into one.
+    pub(super) fn ground_truth_refused(&mut self, why: String) {
+        self.truth.refused(why);
+    }
+
+    /// The correction sent last was acknowledged by the robot (`ok`), or not, at `now_ns`.
+    pub(super) fn correction_applied(&mut self, ok: bool, now_ns: u64) {
+        self.truth.correction_applied(ok, now_ns);
+    }
+
+    /// What the ground-truth input has seen.
+    pub(super) fn truth_stats(&self) -> &TruthInputStats {
+        self.truth.stats()
+    }
+
+    /// Writes each run's settled truth metrics into its record, once.
+    fn keep_settled(&mut self) {
+        for (id, m) in self.truth.take_settled() {
+            if let Some(v) = self.ended.iter_mut().rev().find(|v| v.run_id == id) {
+                v.ground_truth = m;
+            }
+        }
     }
 
     /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
@@ -104,7 +137,10 @@ impl Runs {
             };
             self.truth.odometry(run.plan().run_id, sample);
         }
-        step.ended.map(|run| self.keep(run))
+        let ended = step.ended.map(|run| self.keep(run));
+        self.truth.settle(log_ns);
+        self.keep_settled();
+        ended
     }
 
     /// The link went during the run under way (false: there is none).
@@ -126,9 +162,12 @@ impl Runs {
     pub(super) fn all(&self) -> Vec<RunView> {
         let mut v = self.ended.clone();
         v.extend(self.tracker.active().map(view));
-        // True poses still arrive for a while after a run ends (a tracker's latency).
+        // True poses still arrive for a while after a run ends (a tracker's
+        // latency): until it settles, a run is measured as far as they go.
         for run in &mut v {
-            run.ground_truth = self.truth.metrics(run.run_id);
+            if self.truth.is_open(run.run_id) {
+                run.ground_truth = self.truth.metrics(run.run_id);
+            }
         }
         v
     }

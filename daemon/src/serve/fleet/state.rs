@@ -24,6 +24,7 @@ use crate::robot::session::LinkLossPolicy;
 use crate::run::RunEnd;
 use crate::serve::config::{RobotConfig, RobotKind};
 use crate::serve::mcap_log::Level;
+use crate::truth::correct::Decision;
 
 /// Something that happened to a robot.
 #[derive(Debug)]
@@ -60,6 +61,15 @@ pub enum Input {
         /// The pose, at its capture time on the daemon's clock.
         pose: crate::truth::TimedPose,
         /// Receive time, ns since the Unix epoch.
+        now_ns: u64,
+    },
+    /// A pose from the robot's tracker was refused (malformed, out of range, sender not allowed).
+    GroundTruthRefused(String),
+    /// The robot acknowledged the last correction (`ok`), or it failed, at `now_ns`.
+    CorrectionApplied {
+        /// Whether the robot took it.
+        ok: bool,
+        /// When the answer came.
         now_ns: u64,
     },
     /// Something the session wants said.
@@ -144,7 +154,12 @@ pub enum Effect {
         plan_id: Option<u32>,
     },
     /// Log a true pose (`/ROBOT/ground_truth`).
-    LogGroundTruth(crate::truth::TimedPose),
+    LogGroundTruth {
+        /// The pose, at its capture time.
+        pose: crate::truth::TimedPose,
+        /// When it was received (the log time).
+        log_ns: u64,
+    },
     /// Set the robot's odometry to this pose: a correction from ground truth.
     CorrectPose(Pose),
     /// Log a plan the robot holds.
@@ -229,8 +244,18 @@ impl RobotState {
             telemetry: None,
             plan: None,
             runs: Runs::new(
-                match config.ground_truth.and_then(|g| g.correct_period_ms) {
-                    Some(ms) => crate::truth::TruthRecorder::with_correction(ms as u64 * 1_000_000),
+                match config.ground_truth.and_then(|g| g.correct) {
+                    // The period is the robot's time, as the tracker's latency is.
+                    Some(c) => crate::truth::TruthRecorder::with_correction(
+                        crate::truth::correct::CorrectorConfig {
+                            period_ns: if config.time_scale > 1.0 {
+                                (c.period_ns as f64 / config.time_scale) as u64
+                            } else {
+                                c.period_ns
+                            },
+                            ..c
+                        },
+                    ),
                     None => crate::truth::TruthRecorder::new(),
                 }
                 .with_time_scale(config.time_scale),
@@ -296,11 +321,30 @@ impl RobotState {
                 log_file,
             } => self.on_telemetry(telemetry, log_ns, &log_file, &mut fx),
             Input::GroundTruth { pose, now_ns } => {
-                fx.push(Effect::LogGroundTruth(pose));
-                if let Some(c) = self.runs.ground_truth(pose, now_ns, CORRECTION_UPLINK_NS) {
-                    fx.push(Effect::CorrectPose(c));
+                // A flood is cut here, before it reaches the log.
+                if !self.runs.admit_ground_truth(now_ns) {
+                    return fx;
+                }
+                match self.runs.ground_truth(pose, now_ns, CORRECTION_UPLINK_NS) {
+                    Err(_) => {}
+                    Ok(d) => {
+                        fx.push(Effect::LogGroundTruth {
+                            pose,
+                            log_ns: now_ns,
+                        });
+                        match d {
+                            Some(Decision::Set(p)) => fx.push(Effect::CorrectPose(p)),
+                            Some(Decision::Stop(why)) => {
+                                fx.push(warn(why.clone()));
+                                fx.push(Effect::Event(Level::Warning, why));
+                            }
+                            None => {}
+                        }
+                    }
                 }
             }
+            Input::GroundTruthRefused(why) => self.runs.ground_truth_refused(why),
+            Input::CorrectionApplied { ok, now_ns } => self.runs.correction_applied(ok, now_ns),
             Input::RobotEvent(e) => {
                 let msg = match e {
                     Event::WaypointReached { index } => format!("waypoint {index} reached"),
@@ -540,6 +584,10 @@ impl RobotState {
             telemetry: self.telemetry.as_ref().map(Into::into),
             plan: self.plan(),
             log_error,
+            ground_truth: self
+                .config
+                .ground_truth
+                .map(|_| self.runs.truth_stats().clone()),
         }
     }
 
@@ -1243,7 +1291,10 @@ mod tests {
             });
             assert_eq!(
                 fx,
-                vec![Effect::LogGroundTruth(truth)],
+                vec![Effect::LogGroundTruth {
+                    pose: truth,
+                    log_ns: truth.t_ns + 30 * MS
+                }],
                 "no correction configured"
             );
         }
@@ -1252,7 +1303,10 @@ mod tests {
         assert_eq!(runs.len(), 1);
         assert!((runs[0].avg_cross_track_error_mm - 3.0).abs() < 1e-3);
         let g = runs[0].ground_truth.expect("measured against truth");
-        assert!((g.avg_cross_track_error_mm - 5.0).abs() < 1e-3, "{g:?}");
+        assert!(
+            (g.avg_cross_track_error_mm.expect("xte") - 5.0).abs() < 1e-3,
+            "{g:?}"
+        );
         assert_eq!(g.samples, 51);
     }
 }

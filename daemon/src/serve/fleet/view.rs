@@ -234,6 +234,8 @@ pub struct RobotView {
     pub plan: Option<PlanView>,
     /// Why the daemon's MCAP log is not being written, while it is not (this robot's telemetry is then lost).
     pub log_error: Option<String>,
+    /// What its ground-truth input has seen (`null` without one configured).
+    pub ground_truth: Option<crate::truth::TruthInputStats>,
 }
 
 /// Something sent on a robot's SSE stream.

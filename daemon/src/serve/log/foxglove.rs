@@ -166,7 +166,9 @@ pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::
                 publish_ns: *log_ns,
             });
         }
-        LogItem::GroundTruth { robot, pose: truth } => {
+        LogItem::GroundTruth {
+            robot, pose: truth, ..
+        } => {
             let p = &truth.pose;
             let m = PoseInFrame {
                 timestamp: timestamp(truth.t_ns),

@@ -553,7 +553,9 @@ pub fn encode(item: &LogItem, stamp_ns: u64, out: &mut Vec<Encoded>) -> anyhow::
                 publish_ns: *log_ns,
             });
         }
-        LogItem::GroundTruth { robot, pose: truth } => {
+        LogItem::GroundTruth {
+            robot, pose: truth, ..
+        } => {
             let p = &truth.pose;
             let m = PoseStamped {
                 header: Header {
@@ -691,6 +693,7 @@ mod tests {
         );
         let item = LogItem::GroundTruth {
             robot: "r".into(),
+            log_ns: 7_290_000_000,
             pose: crate::truth::TimedPose {
                 t_ns: 7_250_000_000,
                 pose: RobotPose::new(120.0, -40.0, 1.25),
