@@ -279,8 +279,9 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
     // finds the true path on the odometric one. The leg turns a corner, so
     // a pose placed 280 ms late (56 mm of path at time scale 5) would count
     // against the wrong segment, and the drift at the end would show it.
-    // The UDP tracker reports the robot 3 mm left of odometry, without
-    // stamps or a configured latency, and the daemon corrects odometry.
+    // The UDP tracker reports the robot 3 mm left of where odometry has it
+    // (without stamps or a configured latency) until the daemon has
+    // corrected odometry, and where odometry has it after that.
     put_plan(
         &c,
         &base,
@@ -299,27 +300,36 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
             .expect("clock")
             .as_secs_f64()
     };
+    let mut last: [Value; 2] = Default::default();
     while !(done[0] && done[1] && delayed.is_empty()) {
         assert!(
             t0.elapsed() < Duration::from_secs(60),
-            "the runs did not end"
+            "the runs did not end: {last:?}"
         );
         for (i, id) in ["ws", "udp"].into_iter().enumerate() {
             let v = get_json(&c, format!("{base}/api/v1/robots/{id}")).await;
             let t_s = now_s();
             let p = &v["pose"];
             let (x, y, th) = (f(&p["x_mm"]), f(&p["y_mm"]), f(&p["theta_rad"]));
-            if i == 0 {
+            if i == 0 && !done[0] {
                 let line = json!({"t_s": t_s, "x_mm": x, "y_mm": y, "theta_rad": th}).to_string();
                 delayed.push_back((Instant::now() + Duration::from_millis(300), line));
-            } else {
+            } else if i == 1 {
                 udp_y_max = udp_y_max.max(y);
-                let line = json!({"x_mm": x, "y_mm": y + 3.0, "theta_rad": th}).to_string();
+                // Odometry starts 3 mm off the robot's true pose; once a
+                // correction has set it to the tracker's, the two agree.
+                let off_mm = if f(&v["ground_truth"]["corrections"]) < 1.0 {
+                    3.0
+                } else {
+                    0.0
+                };
+                let line = json!({"x_mm": x, "y_mm": y + off_mm, "theta_rad": th}).to_string();
                 udp.send_to(line.as_bytes(), ("127.0.0.1", udp_port))
                     .await
                     .expect("send");
             }
             done[i] = v["plan"]["state"] == "completed";
+            last[i] = v;
         }
         let mut batch = Vec::new();
         while delayed.front().is_some_and(|(at, _)| *at <= Instant::now()) {
