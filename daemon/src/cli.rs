@@ -531,7 +531,18 @@ mod tests {
     #[test]
     fn every_subcommands_help_shows_each_options_default() {
         use clap::CommandFactory;
-        const NONE_MEANS_NONE: &[&str] = &["config", "token_file", "trace", "drop_set_speed_at_ms"];
+        // Absent means none: no file, no such fault, no tags written, no frames saved; and
+        // track's camera and calibration, required unless frames or --write-tags stand in.
+        const NONE_MEANS_NONE: &[&str] = &[
+            "config",
+            "token_file",
+            "trace",
+            "drop_set_speed_at_ms",
+            "write_tags",
+            "save",
+            "calibration",
+            "device",
+        ];
         fn walk(cmd: &mut clap::Command, path: String, missing: &mut Vec<String>) {
             let help = cmd.render_long_help().to_string();
             for arg in cmd.get_arguments() {
