@@ -113,7 +113,7 @@ fn numbers_after(line: &str, key: &str) -> Vec<f64> {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn stock_robot_runs_the_rectangle_end_to_end() {
+async fn stock_robot_runs_a_path_with_a_turn_end_to_end() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
     let emu = emulate_at(
@@ -171,7 +171,7 @@ async fn stock_robot_runs_the_rectangle_end_to_end() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn stock_robot_runs_the_rectangle_through_byte_loss_and_stalls() {
+async fn stock_robot_runs_a_path_with_a_turn_through_byte_loss_and_stalls() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
     let (emu, out) = emulate_piped_at(
