@@ -540,6 +540,7 @@ pub struct PlanInfo {
 
 /// Where the robot is in running its plan.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum RunState {
     /// No plan stored.

@@ -58,7 +58,7 @@ pub struct TelemetryView {
     /// Waypoint being tracked.
     pub waypoint_index: u16,
     /// Robot's run state.
-    pub state: RunStateView,
+    pub state: RunState,
 }
 
 impl From<&Telemetry> for TelemetryView {
@@ -71,41 +71,7 @@ impl From<&Telemetry> for TelemetryView {
             v_mm_s: t.v_mm_s as f64,
             omega_rad_s: t.omega_rad_s as f64,
             waypoint_index: t.waypoint_index,
-            state: t.state.into(),
-        }
-    }
-}
-
-/// The robot's run state, as the API names it.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum RunStateView {
-    /// No plan stored.
-    NoPlan,
-    /// A plan is stored and not running.
-    Ready,
-    /// Driving the plan.
-    Running,
-    /// Holding still in the middle of a run.
-    Paused,
-    /// Reached the final waypoint.
-    Completed,
-    /// Stopped on request before the end.
-    Stopped,
-    /// Stopped by a fault.
-    Faulted,
-}
-
-impl From<RunState> for RunStateView {
-    fn from(s: RunState) -> Self {
-        match s {
-            RunState::NoPlan => Self::NoPlan,
-            RunState::Ready => Self::Ready,
-            RunState::Running => Self::Running,
-            RunState::Paused => Self::Paused,
-            RunState::Completed => Self::Completed,
-            RunState::Stopped => Self::Stopped,
-            RunState::Faulted => Self::Faulted,
+            state: t.state,
         }
     }
 }
@@ -242,19 +208,6 @@ pub enum StreamEvent {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-
-    #[test]
-    fn run_states_are_named_as_the_protocol_names_them() {
-        use RunState::*;
-        for s in [NoPlan, Ready, Running, Paused, Completed, Stopped, Faulted] {
-            assert_eq!(
-                serde_json::to_value(RunStateView::from(s)).expect("serializes"),
-                serde_json::to_value(s).expect("serializes"),
-            );
-        }
-    }
-
     #[test]
     fn the_api_document_lists_every_state_a_run_or_robot_can_be_in() {
         use utoipa::OpenApi;
@@ -279,7 +232,7 @@ mod tests {
             ]
         );
         assert_eq!(
-            names("RunStateView"),
+            names("RunState"),
             [
                 "no_plan",
                 "ready",
@@ -296,9 +249,6 @@ mod tests {
             "{end_state}"
         );
         let state = schemas["TelemetryView"]["properties"]["state"].to_string();
-        assert!(
-            state.contains("#/components/schemas/RunStateView"),
-            "{state}"
-        );
+        assert!(state.contains("#/components/schemas/RunState"), "{state}");
     }
 }
