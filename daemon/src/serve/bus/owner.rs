@@ -146,6 +146,17 @@ async fn put_json(s: &zenoh::Session, key: String, v: &impl serde::Serialize) {
     }
 }
 
+/// Answers `query` under `key` with `v` as JSON and status 200 (nothing if `v` cannot be encoded).
+async fn reply_json(query: &Query, key: zenoh::key_expr::KeyExpr<'_>, v: &impl serde::Serialize) {
+    if let Ok(bytes) = serde_json::to_vec(v) {
+        let _ = query
+            .reply(key, bytes)
+            .encoding(Encoding::APPLICATION_JSON)
+            .attachment("200")
+            .await;
+    }
+}
+
 /// Answers one query on `hilare/ROBOT/**` by this daemon's own API.
 async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
     let ke = query.key_expr().clone();
@@ -157,14 +168,7 @@ async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
                 continue;
             };
             if ke.intersects(&k) {
-                let Ok(bytes) = serde_json::to_vec(&bus.view_json(robot)) else {
-                    continue;
-                };
-                let _ = query
-                    .reply(k, bytes)
-                    .encoding(Encoding::APPLICATION_JSON)
-                    .attachment("200")
-                    .await;
+                reply_json(&query, k, &bus.view_json(robot)).await;
             }
         }
         return;
@@ -176,27 +180,12 @@ async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
         return;
     };
     if sub == "state" {
-        if let Ok(bytes) = serde_json::to_vec(&bus.view_json(robot)) {
-            let _ = query
-                .reply(ke.clone(), bytes)
-                .encoding(Encoding::APPLICATION_JSON)
-                .attachment("200")
-                .await;
-        }
+        reply_json(&query, ke.clone(), &bus.view_json(robot)).await;
         return;
     }
     if sub == "telemetry" {
         match robot.view().telemetry {
-            Some(t) => {
-                let ev = StreamEvent::Telemetry(t);
-                if let Ok(bytes) = serde_json::to_vec(&ev) {
-                    let _ = query
-                        .reply(ke.clone(), bytes)
-                        .encoding(Encoding::APPLICATION_JSON)
-                        .attachment("200")
-                        .await;
-                }
-            }
+            Some(t) => reply_json(&query, ke.clone(), &StreamEvent::Telemetry(t)).await,
             None => reply_problem(&query, StatusCode::NOT_FOUND, "no telemetry yet").await,
         }
         return;
@@ -215,13 +204,7 @@ async fn answer(bus: &Bus, state: &Arc<AppState>, query: Query) {
             .into_iter()
             .map(|p| serde_json::json!({"id": p.id, "event": p.event}))
             .collect();
-        if let Ok(bytes) = serde_json::to_vec(&missed) {
-            let _ = query
-                .reply(ke.clone(), bytes)
-                .encoding(Encoding::APPLICATION_JSON)
-                .attachment("200")
-                .await;
-        }
+        reply_json(&query, ke.clone(), &missed).await;
         return;
     }
     let Some((method, path)) = keys::key_to_http(sub) else {
