@@ -15,9 +15,8 @@ from PIL import Image
 from pupil_apriltags import Detector
 
 
-def main(folder: str) -> int:
+def main(folder: str, detector: Detector) -> int:
     truth = json.load(open(f"{folder}/truth.json"))
-    detector = Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
     failures = 0
     checked = 0
     for frame in truth:
@@ -47,8 +46,11 @@ def main(folder: str) -> int:
 
 
 if __name__ == "__main__":
-    code = main(sys.argv[1])
-    # pupil-apriltags' detector can crash the interpreter as it is torn down at exit
-    # (a segmentation fault after every check has run): leave without the teardown.
+    # pupil-apriltags' Detector.__del__ frees its tag families before the detector that still
+    # points at them, which crashes now and then (a segmentation fault after every check had
+    # run, in CI): the detector is held here, never freed, and the process leaves without the
+    # interpreter's teardown.
+    DETECTOR = Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    code = main(sys.argv[1], DETECTOR)
     sys.stdout.flush()
     os._exit(code)
