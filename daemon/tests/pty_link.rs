@@ -1,5 +1,10 @@
 //! The daemon's serial link against the emulated robot over a real pty pair,
 //! through emulated radio impairments.
+//!
+//! Both ends run [`time_scale`] times faster than real time, on clocks of the
+//! same rate: the link's timers, the emulated radio's baud-rate pacing and its
+//! stalls are all in link time, so every figure checked here (wire time,
+//! elapsed time, a 2 s stall) reads the same as in real time.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -22,10 +27,24 @@ struct Rig {
     emulator: Emulator,
 }
 
+/// How many times faster than real time the links here run:
+/// `HILARE_TEST_TIME_SCALE` as for the workspace's end-to-end tests, default 5.
+fn time_scale() -> f64 {
+    std::env::var("HILARE_TEST_TIME_SCALE")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .unwrap_or(5.0)
+}
+
 fn rig(cfg: EmulatorConfig) -> Rig {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("robot");
     let pty = Pty::open(Some(&path)).expect("pty");
+    let cfg = EmulatorConfig {
+        time_scale: time_scale(),
+        ..cfg
+    };
     let emulator = Emulator::spawn(cfg, pty);
     Rig {
         _dir: dir,
@@ -35,8 +54,9 @@ fn rig(cfg: EmulatorConfig) -> Rig {
 }
 
 async fn connected(path: &std::path::Path) -> SerialLink {
+    let device = path.to_str().expect("utf-8");
     let mut link =
-        SerialLink::open(path.to_str().expect("utf-8"), LinkOptions::default()).expect("open pty");
+        SerialLink::open_at(device, LinkOptions::default(), time_scale()).expect("open pty");
     link.connect(Duration::from_secs(5))
         .await
         .expect("handshake");

@@ -76,7 +76,8 @@ impl Default for LinkOptions {
 pub struct SerialLink {
     port: SerialStream,
     link: HostLink,
-    /// The link's clock: real time, as a real robot's.
+    /// The link's clock: real time, as a real robot's, unless a test runs
+    /// an emulated robot faster ([`SerialLink::open_at`]).
     clock: LinkClock,
     rx: Vec<u8>,
     baud: u32,
@@ -101,7 +102,8 @@ pub struct UploadReport {
     pub bytes_sent: u64,
     /// Requests sent again.
     pub retransmissions: u64,
-    /// Wall time from the first request to the commit's acknowledgement.
+    /// Time from the first request to the commit's acknowledgement, on the
+    /// link's clock (the wall clock, unless a test runs the link faster).
     pub elapsed_s: f64,
     /// Time the bytes sent take on the wire: bytes × 10 / baud.
     pub wire_time_s: f64,
@@ -184,11 +186,17 @@ impl UploadReport {
 impl SerialLink {
     /// Opens `device` and starts the handshake.
     pub fn open(device: &str, opts: LinkOptions) -> Result<Self, LinkError> {
+        Self::open_at(device, opts, 1.0)
+    }
+
+    /// [`SerialLink::open`] with the link's timers on a clock running `time_scale`
+    /// times real time: for tests, against an emulated robot at the same scale.
+    pub fn open_at(device: &str, opts: LinkOptions, time_scale: f64) -> Result<Self, LinkError> {
         let port = open_port(device, opts.baud)?;
         Ok(Self {
             port,
             link: HostLink::new(opts.host_config(), fresh_nonce(), Millis::ZERO),
-            clock: LinkClock::start(1.0),
+            clock: LinkClock::start(time_scale),
             rx: vec![0; 1024],
             baud: opts.baud.max(1),
             events: Vec::new(),
@@ -218,7 +226,7 @@ impl SerialLink {
             self.port.write_all(&frame[..n]).await?;
         }
         let wake_in_ms = self.link.poll_timeout(now).saturating_since(now);
-        let wake = (Instant::now() + Duration::from_millis(wake_in_ms as u64)).min(deadline);
+        let wake = (Instant::now() + self.clock.wall(wake_in_ms as u64)).min(deadline);
         tokio::select! {
             r = self.port.read(&mut self.rx) => match r {
                 Ok(0) => return Err(LinkError::DeviceClosed),
@@ -263,8 +271,8 @@ impl SerialLink {
         mut progress: impl FnMut(usize, usize),
     ) -> Result<UploadReport, LinkError> {
         let before = self.link.stats();
-        let started = Instant::now();
-        let deadline = started + timeout;
+        let started_ms = self.clock.ms();
+        let deadline = Instant::now() + timeout;
         let mut up = Uploader::new(waypoints, plan_id, start);
         let mut seen = self.events.len();
         let mut last_progress = usize::MAX;
@@ -294,7 +302,7 @@ impl SerialLink {
             waypoints.len(),
             before,
             self.link.stats(),
-            started.elapsed().as_secs_f64(),
+            self.clock.ms().saturating_sub(started_ms) as f64 / 1000.0,
             self.baud,
         ))
     }
