@@ -202,8 +202,12 @@ impl Robot {
                 }),
                 Effect::WatchLinkLoss { seen, loss } => {
                     let me = self.clone();
+                    // The robot's timeout runs on its clock: at a test's time
+                    // scale, its grace passes that much sooner.
+                    let grace = crate::robot::clock::LinkClock::start(self.config.time_scale)
+                        .wall(LINK_LOSS_GRACE.as_millis() as u64);
                     tokio::spawn(async move {
-                        tokio::time::sleep(LINK_LOSS_GRACE).await;
+                        tokio::time::sleep(grace).await;
                         me.apply(Input::LinkLossGraceOver { seen, loss });
                     });
                 }
