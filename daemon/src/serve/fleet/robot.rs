@@ -131,7 +131,7 @@ impl Robot {
         let r = robot.clone();
         tokio::spawn(async move { r.consume(session).await });
         if robot.config.protocol == RobotProtocol::Hilare {
-            tokio::spawn(watch_hello(Arc::downgrade(&robot)));
+            tokio::spawn(watch_hello(Arc::downgrade(&robot), robot.config.time_scale));
         }
         Ok(robot)
     }
@@ -381,24 +381,27 @@ impl Robot {
     }
 }
 
-/// How long a hello may go unanswered before the daemon says so.
+/// How long a hello may go unanswered before the daemon says so, on the link's clock.
 pub const HELLO_PATIENCE: Duration = Duration::from_secs(5);
 
 /// Says once per spell when a robot's link stays `connecting` for [`HELLO_PATIENCE`].
-async fn watch_hello(robot: std::sync::Weak<Robot>) {
-    let mut since: Option<tokio::time::Instant> = None;
+///
+/// The hellos go out on the link's clock, so the patience runs on it too:
+/// at a test's time scale the daemon says so that much sooner.
+async fn watch_hello(robot: std::sync::Weak<Robot>, time_scale: f64) {
+    let clock = crate::robot::clock::LinkClock::start(time_scale);
+    let mut since_ms: Option<u64> = None;
     let mut told = false;
     loop {
-        tokio::time::sleep(Duration::from_secs(1)).await;
+        tokio::time::sleep(clock.wall(1_000)).await;
         let Some(r) = robot.upgrade() else { return };
         let connecting = r.lock().link_state() == LinkStateView::Connecting;
         if !connecting {
-            (since, told) = (None, false);
+            (since_ms, told) = (None, false);
             continue;
         }
-        let waited = since
-            .get_or_insert_with(tokio::time::Instant::now)
-            .elapsed();
+        let now_ms = clock.ms();
+        let waited = Duration::from_millis(now_ms - *since_ms.get_or_insert(now_ms));
         if !told && waited >= HELLO_PATIENCE {
             told = true;
             r.apply(Input::HelloUnanswered(waited));
