@@ -7,16 +7,23 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 
-// Real time: the stock driver's control loop runs in the daemon, across the pty,
-// and a time scale multiplies the wall clock's jitter into robot time (at 5x
-// the rectangle's cross-track error went from 3.7 to 6.0 mm). So the runs here
-// are short paths, checking the link, the run and the odometry end to end;
-// the rectangle's figures for the stock robot are pinned in virtual time, on
+// The run whose accuracy is pinned against `hilare simulate` is in real time:
+// the stock driver's control loop runs in the daemon, across the pty, and a
+// time scale multiplies the wall clock's jitter into robot time (at 5x the
+// rectangle's cross-track error went from 3.7 to 6.0 mm). The tests of the
+// link (byte loss and stalls, a lost byte then the daemon's exit, a robot
+// named on the command line) pin no accuracy figure, only bounds a jittered
+// loop keeps by far, so they run at the tests' time scale ([`time_scale`]):
+// the driver's timers and the emulator's impairments are all in robot time.
+// The rectangle's figures for the stock robot are pinned in virtual time, on
 // the same driver and emulated robot (`bench::tests`, docs/benchmarks.md).
-use hilare_tests::{emulate_at, emulate_piped_at, emulator_final_line, get_json, serve_at, stop};
+use hilare_tests::{
+    emulate_at, emulate_piped, emulator_final_line, get_json, serve_at, stop, time_scale,
+};
 
-/// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds it.
-async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
+/// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds
+/// it, its link at `scale` times real time.
+async fn serve_stock(scale: f64, dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
     let cfg = dir.join("h.toml");
     std::fs::write(
         &cfg,
@@ -27,7 +34,7 @@ async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) 
     )
     .expect("config");
     serve_at(
-        1.0,
+        scale,
         &[
             "--config".into(),
             cfg.display().to_string(),
@@ -50,7 +57,7 @@ async fn wait_up(c: &reqwest::Client, base: &str) -> Value {
             t0.elapsed() < Duration::from_secs(15),
             "stock robot never came up: {v}"
         );
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
 
@@ -94,7 +101,7 @@ async fn wait_run_end(c: &reqwest::Client, base: &str) -> Value {
             t0.elapsed() < Duration::from_secs(120),
             "the run did not end: {runs}"
         );
-        tokio::time::sleep(Duration::from_millis(250)).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
@@ -112,8 +119,10 @@ fn numbers_after(line: &str, key: &str) -> Vec<f64> {
         .collect()
 }
 
+// Named to sort first: the test harness starts tests in name order, and this
+// one, in real time, is the longest; the others share the second thread.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn stock_robot_runs_a_path_with_a_turn_end_to_end() {
+async fn a_stock_robot_drives_a_path_with_a_turn_end_to_end() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
     let emu = emulate_at(
@@ -122,7 +131,7 @@ async fn stock_robot_runs_a_path_with_a_turn_end_to_end() {
         &["--protocol", "asercom", "--start", "200,200,0"],
     )
     .await;
-    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(1.0, dir.path(), &dev).await;
     let c = reqwest::Client::new();
     let robot = wait_up(&c, &base).await;
     assert_eq!(
@@ -174,8 +183,7 @@ async fn stock_robot_runs_a_path_with_a_turn_end_to_end() {
 async fn stock_robot_runs_a_path_with_a_turn_through_byte_loss_and_stalls() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
-    let (emu, out) = emulate_piped_at(
-        1.0,
+    let (emu, out) = emulate_piped(
         &dev,
         &[
             "--protocol",
@@ -195,7 +203,7 @@ async fn stock_robot_runs_a_path_with_a_turn_through_byte_loss_and_stalls() {
         ],
     )
     .await;
-    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_plan(&c, &base, short_path()).await;
@@ -235,14 +243,19 @@ async fn link_ms(c: &reqwest::Client, base: &str) -> u64 {
     v["telemetry"]["time_ms"].as_u64().unwrap_or_default()
 }
 
+/// When, in robot time since the emulator started, a set-speed byte is lost.
+const LOST_AT_MS: u64 = 10_000;
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
     // On the first straight the speeds are 0x013E steps/s: without its
     // 0xBC, a packet holds no CR or LF and the firmware would stay deaf.
-    let (emu, out) = emulate_piped_at(
-        1.0,
+    // The straight takes 10 s: lost 10 s into the emulator's life, the byte
+    // is lost on it if the plan started in those 10 s (2 s of wall clock at
+    // the default scale, for two processes to start and a link to come up).
+    let (emu, out) = emulate_piped(
         &dev,
         &[
             "--protocol",
@@ -250,20 +263,24 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
             "--start",
             "200,200,0",
             "--drop-set-speed-at-ms",
-            "4000",
+            &LOST_AT_MS.to_string(),
         ],
     )
     .await;
-    let (daemon, base) = serve_stock(dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_plan(&c, &base, rectangle()).await;
-    // Past the lost byte (4 s into the emulator's life, which began before
+    // Past the lost byte (10 s into the emulator's life, which began before
     // the daemon's link clock) and the resync it costs, the robot driving its
-    // plan: 2 s of driving, and at least 5 s on that clock.
+    // plan: 2 s of driving, and at least 11 s on that clock.
     let started_ms = link_ms(&c, &base).await;
+    assert!(
+        started_ms < LOST_AT_MS,
+        "the run started {started_ms} ms into the link, after the byte was lost"
+    );
     let limit = Duration::from_secs(60);
-    let past = (started_ms + 2_000).max(5_000);
+    let past = (started_ms + 2_000).max(LOST_AT_MS + 1_000);
     hilare_tests::robot_until(&c, &base, "stock", "past the lost byte", limit, |v| {
         v["telemetry"]["time_ms"].as_u64() > Some(past)
     })
@@ -283,12 +300,8 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
 async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("epuck");
-    let _emu = emulate_at(
-        1.0,
-        &dev,
-        &["--protocol", "asercom", "--start", "200,200,0"],
-    )
-    .await;
+    let _emu =
+        hilare_tests::emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
     let c = reqwest::Client::new();
     let logs = dir.path().join("logs").display().to_string();
     let robot_until = |base: String, pred: fn(&Value) -> bool| {
@@ -301,7 +314,7 @@ async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     // hilare's protocol to a stock robot: the unanswered hello is explained.
     let flag = format!("stock={}", dev.display());
     let (daemon, base) = serve_at(
-        1.0,
+        time_scale(),
         &[
             "--robot".into(),
             flag.clone(),
@@ -322,7 +335,7 @@ async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     stop(daemon, Signal::SIGINT).await;
     // As told: the stock protocol from the command line.
     let (daemon, base) = serve_at(
-        1.0,
+        time_scale(),
         &[
             "--robot".into(),
             format!("{flag}:asercom"),
