@@ -270,6 +270,20 @@ pub async fn robot_until(
     limit: std::time::Duration,
     pred: impl Fn(&serde_json::Value) -> bool,
 ) -> serde_json::Value {
+    robot_until_every(c, base, id, what, limit, Duration::from_millis(100), pred).await
+}
+
+/// [`robot_until`], polling every `every`: a test whose robots run faster than
+/// real time loses less to the wait between polls.
+pub async fn robot_until_every(
+    c: &reqwest::Client,
+    base: &str,
+    id: &str,
+    what: &str,
+    limit: std::time::Duration,
+    every: std::time::Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
     let t0 = std::time::Instant::now();
     loop {
         if let Ok(r) = c.get(format!("{base}/api/v1/robots/{id}")).send().await {
@@ -280,6 +294,6 @@ pub async fn robot_until(
             }
         }
         assert!(t0.elapsed() < limit, "timed out waiting for {what}");
-        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        tokio::time::sleep(every).await;
     }
 }

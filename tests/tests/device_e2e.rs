@@ -27,7 +27,8 @@ async fn robot_until(
     what: &str,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    hilare_tests::robot_until(c, base, "r", what, Duration::from_secs(60), pred).await
+    let (limit, every) = (Duration::from_secs(60), Duration::from_millis(20));
+    hilare_tests::robot_until_every(c, base, "r", what, limit, every, pred).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -186,57 +187,69 @@ async fn state_left_behind(c: &reqwest::Client, args: &[String], logs: &Path) ->
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_that_stops_stops_its_robot_unless_told_to_leave_it_running() {
+    // The two cases, each its own robot and daemons, side by side.
+    tokio::join!(
+        left_behind_by_a_shutdown("stop", "stopped"),
+        left_behind_by_a_shutdown("continue", "running"),
+    );
+}
+
+async fn left_behind_by_a_shutdown(on_shutdown: &str, expected: &str) {
     let c = reqwest::Client::new();
-    for (on_shutdown, expected) in [("stop", "stopped"), ("continue", "running")] {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let dev = dir.path().join("epuck");
-        // Link loss would stop the robot too; here only the shutdown may.
-        let extra = format!("on_shutdown = {on_shutdown:?}\non_link_loss = \"continue\"\n");
-        let args = robot_config(dir.path(), &dev, &extra);
-        let logs = dir.path().join("logs");
-        let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
-        let (daemon, base) = serve_with(&args, &logs).await;
-        start_driving(&c, &base).await;
-        assert!(stop(daemon, Signal::SIGINT).await.success());
-        let left = state_left_behind(&c, &args, &logs).await;
-        assert_eq!(left, expected, "on_shutdown = {on_shutdown}");
-    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    // Link loss would stop the robot too; here only the shutdown may.
+    let extra = format!("on_shutdown = {on_shutdown:?}\non_link_loss = \"continue\"\n");
+    let args = robot_config(dir.path(), &dev, &extra);
+    let logs = dir.path().join("logs");
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(&args, &logs).await;
+    start_driving(&c, &base).await;
+    assert!(stop(daemon, Signal::SIGINT).await.success());
+    let left = state_left_behind(&c, &args, &logs).await;
+    assert_eq!(left, expected, "on_shutdown = {on_shutdown}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_robot_whose_daemon_vanishes_stops_by_itself_unless_told_to_continue() {
+    // The two cases, each its own robot and daemons, side by side.
+    tokio::join!(
+        left_behind_by_a_vanished_daemon("stop", "faulted"),
+        left_behind_by_a_vanished_daemon("continue", "running"),
+    );
+}
+
+async fn left_behind_by_a_vanished_daemon(on_link_loss: &str, expected: &str) {
     let c = reqwest::Client::new();
-    for (on_link_loss, expected) in [("stop", "faulted"), ("continue", "running")] {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let dev = dir.path().join("epuck");
-        let args = robot_config(
-            dir.path(),
-            &dev,
-            &format!("on_link_loss = {on_link_loss:?}\n"),
-        );
-        let logs = dir.path().join("logs");
-        let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
-        let (daemon, base) = serve_with(&args, &logs).await;
-        start_driving(&c, &base).await;
-        let killed_at = robot_ms(&c, &base).await;
-        // Killed outright: nothing is sent, the robot only notices the silence,
-        // after the 1.5 s the hello told it; twice that, and more, on its clock.
-        stop(daemon, Signal::SIGKILL).await;
-        hilare_tests::robot_time_passes(4_000).await;
-        let (daemon, base) = serve_with(&args, &logs).await;
-        let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
-        stop(daemon, Signal::SIGKILL).await;
-        let back_at = v["telemetry"]["time_ms"].as_u64().expect("robot time");
-        assert!(
-            back_at > killed_at + 3_000,
-            "the robot heard a daemon again {} ms after the kill, before its link-loss timeout had surely passed: {v}",
-            back_at.saturating_sub(killed_at)
-        );
-        assert_eq!(
-            v["telemetry"]["state"], expected,
-            "on_link_loss = {on_link_loss}"
-        );
-    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let args = robot_config(
+        dir.path(),
+        &dev,
+        &format!("on_link_loss = {on_link_loss:?}\n"),
+    );
+    let logs = dir.path().join("logs");
+    let _emu = emulate(&dev, &["--start", "200,200,0"]).await;
+    let (daemon, base) = serve_with(&args, &logs).await;
+    start_driving(&c, &base).await;
+    let killed_at = robot_ms(&c, &base).await;
+    // Killed outright: nothing is sent, the robot only notices the silence,
+    // after the 1.5 s the hello told it; twice that, and more, on its clock.
+    stop(daemon, Signal::SIGKILL).await;
+    hilare_tests::robot_time_passes(4_000).await;
+    let (daemon, base) = serve_with(&args, &logs).await;
+    let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+    stop(daemon, Signal::SIGKILL).await;
+    let back_at = v["telemetry"]["time_ms"].as_u64().expect("robot time");
+    assert!(
+        back_at > killed_at + 3_000,
+        "the robot heard a daemon again {} ms after the kill, before its link-loss timeout had surely passed: {v}",
+        back_at.saturating_sub(killed_at)
+    );
+    assert_eq!(
+        v["telemetry"]["state"], expected,
+        "on_link_loss = {on_link_loss}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -258,7 +271,7 @@ async fn a_run_cut_off_by_a_lost_device_is_recorded_as_ended_by_link_loss() {
             t0.elapsed() < Duration::from_secs(20),
             "the run never ended: {runs}"
         );
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
     };
     assert_eq!(runs[0]["end_state"], "link_lost", "{runs}");
     assert_eq!(runs[0]["reached_final_waypoint"], false, "{runs}");
@@ -366,7 +379,7 @@ async fn a_run_cut_off_by_a_robot_restart_ends_once_as_robot_restarted() {
             t0.elapsed() < Duration::from_secs(30),
             "the run never ended: {runs}"
         );
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
     };
     assert_eq!(runs.as_array().map(Vec::len), Some(1), "ended once: {runs}");
     assert_eq!(runs[0]["end_state"], "robot_restarted", "{runs}");
