@@ -21,7 +21,7 @@ pub struct PostureError {
 
 impl PostureError {
     /// Euclidean distance to the waypoint, the left side of Eq 8.
-    pub fn distance_mm(&self) -> f32 {
+    pub(crate) fn distance_mm(&self) -> f32 {
         libm::hypotf(self.x_e_mm, self.y_e_mm)
     }
 }
@@ -67,7 +67,8 @@ pub fn posture_error(pose: &Pose, target: &Waypoint) -> PostureError {
 /// When the waypoint lies behind the robot (`cos θ_e < 0`), `sin θ_e` is
 /// replaced by ±1: the law as printed gives ω = 0 for a waypoint dead behind
 /// and the robot, with v clamped at v_min = 0, would stand still for ever.
-pub fn kanayama(err: &PostureError, params: &ControllerParams) -> (f32, f32) {
+#[cfg(test)]
+pub(crate) fn kanayama(err: &PostureError, params: &ControllerParams) -> (f32, f32) {
     kanayama_with_v_r(err, params, params.v_r_mm_s)
 }
 
@@ -166,7 +167,7 @@ pub fn motor_linear_limit_mm_s(geometry: &Geometry, params: &ControllerParams) -
 /// [`MotorLimit::Scale`] divides both by `(|v| + |W_T·ω/2|)/a` when that
 /// exceeds 1, which is what Eq 24 does for ω and what Eq 23 means for v.
 /// [`MotorLimit::PaperPrinted`] evaluates Eq 23 as printed (`− v_max`).
-pub fn motor_limit(
+pub(crate) fn motor_limit(
     v_im: f32,
     omega_im: f32,
     a_mm_s: f32,
@@ -190,7 +191,7 @@ pub fn motor_limit(
 }
 
 /// Eq 4: wheel angular velocities `(ω_1, ω_2)` = (right, left) for `(v, ω)`.
-pub fn wheel_speeds(v_mm_s: f32, omega_rad_s: f32, geometry: &Geometry) -> (f32, f32) {
+pub(crate) fn wheel_speeds(v_mm_s: f32, omega_rad_s: f32, geometry: &Geometry) -> (f32, f32) {
     let d = geometry.wheel_diameter_mm;
     let w = geometry.axle_mm;
     (
@@ -200,7 +201,8 @@ pub fn wheel_speeds(v_mm_s: f32, omega_rad_s: f32, geometry: &Geometry) -> (f32,
 }
 
 /// Eq 3: robot velocities `(v, ω)` from wheel speeds (right, left).
-pub fn body_velocity(omega_right: f32, omega_left: f32, geometry: &Geometry) -> (f32, f32) {
+#[cfg(test)]
+pub(crate) fn body_velocity(omega_right: f32, omega_left: f32, geometry: &Geometry) -> (f32, f32) {
     let d = geometry.wheel_diameter_mm;
     let w = geometry.axle_mm;
     (

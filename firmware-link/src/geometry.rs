@@ -42,7 +42,7 @@ impl Geometry {
     }
 
     /// Change of heading when one wheel steps and the other does not.
-    pub const fn heading_per_step_rad(&self) -> f32 {
+    pub(crate) const fn heading_per_step_rad(&self) -> f32 {
         self.step_mm() / self.axle_mm
     }
 }

@@ -13,15 +13,15 @@ pub mod control;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
-pub mod geometry;
+pub(crate) mod geometry;
 pub mod hal;
 pub mod metrics;
-pub mod odometry;
-pub mod plan;
-pub mod robot;
-pub mod robot_core;
-pub mod stepgen;
-pub mod tracker;
+pub(crate) mod odometry;
+pub(crate) mod plan;
+pub(crate) mod robot;
+pub(crate) mod robot_core;
+pub(crate) mod stepgen;
+pub(crate) mod tracker;
 
 #[cfg(feature = "sim")]
 pub mod sim;
@@ -29,11 +29,15 @@ pub mod sim;
 pub use geometry::Geometry;
 pub use hal::{ByteLink, Steppers};
 pub use hilare_protocol as protocol;
+pub use odometry::Odometry;
 pub use robot::Robot;
 pub use robot_core::{Drive, RobotCore};
+pub use stepgen::WheelSteps;
+pub use tracker::{Decision, Tracker};
 
 /// Period of the step timer, `Δt` of Eq 25, in milliseconds.
-pub const TICK_MS: u32 = 1;
+#[cfg(feature = "sim")]
+pub(crate) const TICK_MS: u32 = 1;
 
 /// Period of the step timer in seconds.
-pub const TICK_S: f32 = 0.001;
+pub(crate) const TICK_S: f32 = 0.001;

@@ -28,7 +28,8 @@ pub struct Odometry {
 
 impl Odometry {
     /// Odometry at `pose` with counters at zero.
-    pub fn new(geometry: &Geometry, pose: Pose) -> Self {
+    #[cfg(test)]
+    pub(crate) fn new(geometry: &Geometry, pose: Pose) -> Self {
         let mut o = Self::at_origin(geometry);
         o.set_pose(pose);
         o
@@ -69,7 +70,7 @@ impl Odometry {
     }
 
     /// Heading in (−π, π].
-    pub fn theta_rad(&self) -> f32 {
+    pub(crate) fn theta_rad(&self) -> f32 {
         wrap_angle(self.unwrapped_theta_rad())
     }
 
@@ -82,7 +83,7 @@ impl Odometry {
     }
 
     /// The current pose estimate.
-    pub fn pose(&self) -> Pose {
+    pub(crate) fn pose(&self) -> Pose {
         Pose::new(self.x_mm, self.y_mm, self.theta_rad())
     }
 
@@ -92,7 +93,7 @@ impl Odometry {
     }
 
     /// Eq 31 for one tick in which the wheels took `steps`.
-    pub fn apply(&mut self, steps: WheelSteps) {
+    pub(crate) fn apply(&mut self, steps: WheelSteps) {
         if steps.is_idle() {
             return;
         }
@@ -112,7 +113,7 @@ impl Odometry {
     }
 
     /// Eq 30 averaged over a control cycle: measured `(v, ω)` since the last call.
-    pub fn take_cycle_velocity(&mut self, period_s: f32) -> (f32, f32) {
+    pub(crate) fn take_cycle_velocity(&mut self, period_s: f32) -> (f32, f32) {
         let v = self.cycle_ds_mm / period_s;
         let w = self.cycle_ddiff as f32 * self.heading_per_step_rad / period_s;
         self.cycle_ds_mm = 0.0;

@@ -15,7 +15,7 @@ const fn bit_of(i: usize) -> (usize, u32) {
 
 /// Outcome of a successful commit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Committed {
+pub(crate) enum Committed {
     /// The received plan replaced the stored one.
     New(PlanInfo),
     /// The same plan was already stored (a repeated commit).
@@ -24,7 +24,7 @@ pub enum Committed {
 
 impl Committed {
     /// The plan now stored.
-    pub fn info(&self) -> PlanInfo {
+    pub(crate) fn info(&self) -> PlanInfo {
         match *self {
             Self::New(i) | Self::AlreadyStored(i) => i,
         }
@@ -55,7 +55,7 @@ impl<const CAP: usize> PlanStore<CAP> {
     const WORDS: usize = CAP.div_ceil(WORD_BITS);
 
     /// An empty store.
-    pub const fn new() -> Self {
+    pub(crate) const fn new() -> Self {
         const { assert!(CAP <= 128 * WORD_BITS && CAP <= u16::MAX as usize && CAP > 0) };
         Self {
             bufs: [[Waypoint::new(0.0, 0.0); CAP]; 2],
@@ -69,17 +69,17 @@ impl<const CAP: usize> PlanStore<CAP> {
     }
 
     /// Most waypoints a plan may have.
-    pub const fn capacity(&self) -> u16 {
+    pub(crate) const fn capacity(&self) -> u16 {
         CAP as u16
     }
 
     /// The stored plan's identity, if there is one.
-    pub fn info(&self) -> Option<PlanInfo> {
+    pub(crate) fn info(&self) -> Option<PlanInfo> {
         self.stored
     }
 
     /// The stored plan's waypoints (empty if none).
-    pub fn waypoints(&self) -> &[Waypoint] {
+    pub(crate) fn waypoints(&self) -> &[Waypoint] {
         match self.stored {
             Some(info) => &self.bufs[self.active][..info.count as usize],
             None => &[],
@@ -87,7 +87,7 @@ impl<const CAP: usize> PlanStore<CAP> {
     }
 
     /// Starts receiving `plan_id` of `count` waypoints, dropping any partial upload.
-    pub fn begin(&mut self, plan_id: u32, count: u16) -> Result<(), ErrorCode> {
+    pub(crate) fn begin(&mut self, plan_id: u32, count: u16) -> Result<(), ErrorCode> {
         if count == 0 || count as usize > CAP {
             return Err(ErrorCode::PlanSize {
                 capacity: CAP as u16,
@@ -105,7 +105,7 @@ impl<const CAP: usize> PlanStore<CAP> {
     }
 
     /// Stores one chunk into the spare buffer; repeats are harmless.
-    pub fn chunk(
+    pub(crate) fn chunk(
         &mut self,
         plan_id: u32,
         first_index: u16,
@@ -166,7 +166,12 @@ impl<const CAP: usize> PlanStore<CAP> {
     }
 
     /// Swaps the received plan in if it is whole and its CRC matches.
-    pub fn commit(&mut self, plan_id: u32, count: u16, crc32: u32) -> Result<Committed, ErrorCode> {
+    pub(crate) fn commit(
+        &mut self,
+        plan_id: u32,
+        count: u16,
+        crc32: u32,
+    ) -> Result<Committed, ErrorCode> {
         // Re-committing what is already stored is an idempotent success, so a
         // host whose first ack was lost can simply ask again.
         if let Some(info) = self.stored {

@@ -4,17 +4,14 @@
 use heapless::Deque;
 use hilare_protocol::link::robot::RobotLink;
 use hilare_protocol::{
-    ControllerParams, ErrorCode, Event, HostMsg, LinkLoss, Millis, PlanInfo, Pose, RobotMsg,
-    RunState, Telemetry, Waypoint, MAX_FRAME_LEN,
+    ErrorCode, Event, HostMsg, LinkLoss, Millis, PlanInfo, Pose, RobotMsg, RunState, Telemetry,
+    Waypoint, MAX_FRAME_LEN,
 };
 
 use crate::geometry::Geometry;
 use crate::hal::{ByteLink, Steppers, Wheel};
 use crate::robot_core::{Drive, RobotCore};
 use crate::stepgen::{StepGenerator, WheelSteps};
-use crate::tracker::Tracker;
-
-pub use crate::robot_core::DEFAULT_TELEMETRY_PERIOD_MS;
 
 /// Requests the host may keep in flight towards this robot.
 pub(crate) const HOST_WINDOW: usize = 16;
@@ -24,7 +21,7 @@ pub(crate) const ROBOT_WINDOW: usize = 8;
 
 /// What the last control cycle saw and decided.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct CycleInfo {
+pub(crate) struct CycleInfo {
     /// Robot clock at the cycle.
     pub time: Millis,
     /// Odometry pose the cycle used.
@@ -51,7 +48,7 @@ pub struct CycleInfo {
 
 impl CycleInfo {
     /// Before the first cycle: at the origin, nothing commanded.
-    pub const AT_REST: Self = Self {
+    pub(crate) const AT_REST: Self = Self {
         time: Millis::ZERO,
         pose: Pose::new(0.0, 0.0, 0.0),
         v_executed_mm_s: 0.0,
@@ -187,18 +184,9 @@ impl<const CAP: usize> Robot<CAP> {
         self.boot_id = boot_id;
     }
 
-    /// Plan, tracker, odometry and command handling.
-    pub fn core(&self) -> &RobotCore<CAP> {
-        &self.core
-    }
-
-    /// The drive geometry.
-    pub fn geometry(&self) -> &Geometry {
-        self.core.geometry()
-    }
-
+    #[cfg(feature = "sim")]
     /// Controller parameters in force.
-    pub fn params(&self) -> &ControllerParams {
+    pub(crate) fn params(&self) -> &hilare_protocol::ControllerParams {
         self.core.params()
     }
 
@@ -222,18 +210,15 @@ impl<const CAP: usize> Robot<CAP> {
         self.core.plan_info()
     }
 
-    /// The waypoint tracker.
-    pub fn tracker(&self) -> &Tracker {
-        self.core.tracker()
-    }
-
+    #[cfg(feature = "sim")]
     /// Number of control cycles run so far.
-    pub fn control_cycles(&self) -> u32 {
+    pub(crate) fn control_cycles(&self) -> u32 {
         self.cycles
     }
 
+    #[cfg(feature = "sim")]
     /// What the last control cycle saw and decided.
-    pub fn last_cycle(&self) -> &CycleInfo {
+    pub(crate) fn last_cycle(&self) -> &CycleInfo {
         &self.last_cycle
     }
 
@@ -248,11 +233,6 @@ impl<const CAP: usize> Robot<CAP> {
         }
         self.core.apply_steps(steps);
         steps
-    }
-
-    /// The link-loss policy of the latest session (stop after 1.5 s before any).
-    pub fn link_loss(&self) -> LinkLoss {
-        self.link_loss
     }
 
     /// The main loop: reads the link, runs the control cycle when due, sends telemetry.

@@ -24,7 +24,7 @@ use crate::stepgen::WheelSteps;
 use crate::tracker::{Decision, Tracker};
 
 /// Default telemetry period: 50 Hz.
-pub const DEFAULT_TELEMETRY_PERIOD_MS: u16 = 20;
+pub(crate) const DEFAULT_TELEMETRY_PERIOD_MS: u16 = 20;
 
 /// What the wheels are to do.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -77,7 +77,7 @@ impl<const CAP: usize> RobotCore<CAP> {
     }
 
     /// Controller parameters in force.
-    pub fn params(&self) -> &ControllerParams {
+    pub(crate) fn params(&self) -> &ControllerParams {
         &self.params
     }
 
@@ -101,7 +101,7 @@ impl<const CAP: usize> RobotCore<CAP> {
     }
 
     /// The stored plan's waypoints.
-    pub fn plan(&self) -> &[Waypoint] {
+    pub(crate) fn plan(&self) -> &[Waypoint] {
         self.plans.waypoints()
     }
 
@@ -111,7 +111,7 @@ impl<const CAP: usize> RobotCore<CAP> {
     }
 
     /// Most waypoints a plan may have.
-    pub fn plan_capacity(&self) -> u16 {
+    pub(crate) fn plan_capacity(&self) -> u16 {
         self.plans.capacity()
     }
 
@@ -136,7 +136,7 @@ impl<const CAP: usize> RobotCore<CAP> {
     }
 
     /// Eq 31 for steps the wheels took together (one timer tick).
-    pub fn apply_steps(&mut self, steps: WheelSteps) {
+    pub(crate) fn apply_steps(&mut self, steps: WheelSteps) {
         self.odom.apply(steps);
     }
 

@@ -11,16 +11,6 @@ use hilare_protocol::Stepping;
 use crate::geometry::Geometry;
 use crate::TICK_S;
 
-/// Eq 25, `Δt = c/f`: the timer count `c` that gives the 1 ms step tick on a
-/// timer clocked at `timer_hz`, or `None` if no whole count does.
-pub fn timer_count(timer_hz: u32) -> Option<u32> {
-    let per_tick = crate::TICK_MS;
-    if timer_hz == 0 || (timer_hz as u64 * per_tick as u64) % 1000 != 0 {
-        return None;
-    }
-    Some((timer_hz as u64 * per_tick as u64 / 1000) as u32)
-}
-
 /// Steps issued in one tick: −1, 0 or +1 per wheel, forward positive.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct WheelSteps {
@@ -32,7 +22,7 @@ pub struct WheelSteps {
 
 impl WheelSteps {
     /// Whether neither wheel stepped.
-    pub fn is_idle(&self) -> bool {
+    pub(crate) fn is_idle(&self) -> bool {
         self.left == 0 && self.right == 0
     }
 }
@@ -49,7 +39,7 @@ pub(crate) struct StepGenerator {
 
 impl StepGenerator {
     /// A generator with both wheels at rest.
-    pub const fn new() -> Self {
+    pub(crate) const fn new() -> Self {
         Self {
             rate: [0.0; 2],
             unmoved: [0.0; 2],
@@ -62,7 +52,7 @@ impl StepGenerator {
     /// A wheel cannot step more than once per tick (1000 steps/s), so faster
     /// demands are held at that rate; the motor limit of Eq 22 keeps the
     /// controller below it when `wheel_omega_max_rad_s` matches the motor.
-    pub fn set_wheel_speeds(
+    pub(crate) fn set_wheel_speeds(
         &mut self,
         omega_right_rad_s: f32,
         omega_left_rad_s: f32,
@@ -86,7 +76,7 @@ impl StepGenerator {
     }
 
     /// Stops both wheels and forgets the unmoved angles.
-    pub fn halt(&mut self) {
+    pub(crate) fn halt(&mut self) {
         self.rate = [0.0; 2];
         self.unmoved = [0.0; 2];
     }
@@ -94,14 +84,14 @@ impl StepGenerator {
     /// Eq 30 averaged over ticks: the body velocity `(v, ω)` the wheels are
     /// executing. Unlike steps counted over one 5 ms cycle (one or two steps
     /// at 40 mm/s, so ±12 mm/s of quantisation), it is free of step aliasing.
-    pub fn executed_velocity(&self, geometry: &Geometry) -> (f32, f32) {
+    pub(crate) fn executed_velocity(&self, geometry: &Geometry) -> (f32, f32) {
         let to_mm_s = geometry.step_mm() / TICK_S;
         let (r, l) = (self.rate[0] * to_mm_s, self.rate[1] * to_mm_s);
         (0.5 * (r + l), (r - l) / geometry.axle_mm)
     }
 
     /// One timer tick: Eq 27 (accumulate), Eq 28 (trigger), Eq 29 (subtract).
-    pub fn tick(&mut self) -> WheelSteps {
+    pub(crate) fn tick(&mut self) -> WheelSteps {
         let mut out = [0i8; 2];
         for (i, o) in out.iter_mut().enumerate() {
             let theta = self.unmoved[i] + self.rate[i];
@@ -134,15 +124,6 @@ mod tests {
             r += s.right as i32;
         }
         (l, r)
-    }
-
-    #[test]
-    fn eq25_timer_count_for_a_1ms_tick() {
-        // An STM32F407 timer at 84 MHz, or a prescaled 1 MHz one.
-        assert_eq!(timer_count(84_000_000), Some(84_000));
-        assert_eq!(timer_count(1_000_000), Some(1000));
-        assert_eq!(timer_count(1_500), None);
-        assert_eq!(timer_count(0), None);
     }
 
     #[test]

@@ -58,7 +58,7 @@ pub struct Tracker {
 
 impl Tracker {
     /// A tracker with no plan.
-    pub const fn new() -> Self {
+    pub(crate) const fn new() -> Self {
         Self {
             state: RunState::NoPlan,
             index: 0,
@@ -69,7 +69,7 @@ impl Tracker {
     }
 
     /// Run state.
-    pub fn state(&self) -> RunState {
+    pub(crate) fn state(&self) -> RunState {
         self.state
     }
 
@@ -79,12 +79,13 @@ impl Tracker {
     }
 
     /// Whether the precise final approach is under way.
-    pub fn approaching(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn approaching(&self) -> bool {
         self.approaching
     }
 
     /// The segment being tracked: previous waypoint (or start) and the reference.
-    pub fn segment(&self, plan: &[Waypoint]) -> (Waypoint, Waypoint) {
+    pub(crate) fn segment(&self, plan: &[Waypoint]) -> (Waypoint, Waypoint) {
         let target = plan.get(self.index as usize).copied().unwrap_or(self.prev);
         (self.prev, target)
     }
@@ -98,7 +99,7 @@ impl Tracker {
     }
 
     /// Starts the plan from its first waypoint, with `pose` as the previous one.
-    pub fn start(&mut self, pose: &Pose) {
+    pub(crate) fn start(&mut self, pose: &Pose) {
         *self = Self {
             state: RunState::Running,
             index: 0,
@@ -109,7 +110,7 @@ impl Tracker {
     }
 
     /// Stops the run; returns false if nothing was running or paused.
-    pub fn stop(&mut self) -> bool {
+    pub(crate) fn stop(&mut self) -> bool {
         match self.state {
             RunState::Running | RunState::Paused => {
                 self.state = RunState::Stopped;
@@ -122,7 +123,7 @@ impl Tracker {
     /// Ends a running or paused run on a fault the caller detected (the
     /// tracker's own are in [`Tracker::control`]); returns false if nothing
     /// was running or paused. The plan stays; `start` runs it again.
-    pub fn fault(&mut self) -> bool {
+    pub(crate) fn fault(&mut self) -> bool {
         match self.state {
             RunState::Running | RunState::Paused => {
                 self.state = RunState::Faulted;
@@ -133,7 +134,7 @@ impl Tracker {
     }
 
     /// Pauses a running plan; returns false if it was not running.
-    pub fn pause(&mut self) -> bool {
+    pub(crate) fn pause(&mut self) -> bool {
         let ok = self.state == RunState::Running;
         if ok {
             self.state = RunState::Paused;
@@ -142,7 +143,7 @@ impl Tracker {
     }
 
     /// Resumes a paused plan; returns false if it was not paused.
-    pub fn resume(&mut self) -> bool {
+    pub(crate) fn resume(&mut self) -> bool {
         let ok = self.state == RunState::Paused;
         if ok {
             self.state = RunState::Running;
@@ -151,7 +152,7 @@ impl Tracker {
     }
 
     /// One control cycle: Eq 8 to choose the reference, then Eq 5–24.
-    pub fn control(
+    pub(crate) fn control(
         &mut self,
         pose: &Pose,
         plan: &[Waypoint],

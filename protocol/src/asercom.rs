@@ -42,7 +42,7 @@ pub const MAX_STEPS_PER_S: i16 = 1100;
 
 /// Most argument bytes any binary command reads (`-'w'`, the RGB-panel
 /// extension: 24 + 3 + 8); a resynchronisation sends more zeros than this.
-pub const LONGEST_BINARY_ARGS: usize = 35;
+pub(crate) const LONGEST_BINARY_ARGS: usize = 35;
 
 /// What the firmware sends once at start-up over Bluetooth.
 pub const BANNER: &[u8] =
@@ -64,7 +64,7 @@ pub const POSITION_ANSWER: &[u8] = b"p\r\n";
 pub const NOT_FOUND_ANSWER: &[u8] = b"z,Command not found\r\n";
 
 /// Bytes of one control packet: set both speeds, read both counters, end.
-pub const CONTROL_PACKET_LEN: usize = 7;
+pub(crate) const CONTROL_PACKET_LEN: usize = 7;
 
 /// Bytes of the robot's answer to a control packet: two `i16` counters.
 pub const CONTROL_ANSWER_LEN: usize = 4;
@@ -107,35 +107,6 @@ pub fn parse_text_steps(line: &[u8]) -> Option<(i32, i32)> {
     Some((l.parse().ok()?, r.parse().ok()?))
 }
 
-/// Turns a wrapping 16-bit step counter into a continuous one.
-///
-/// Correct as long as the counter moves less than 32767 steps between two
-/// readings (29 s at the motors' 1100 steps/s).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct StepUnwrapper {
-    last: Option<i16>,
-    total: i64,
-}
-
-impl StepUnwrapper {
-    /// An unwrapper that takes its first reading as zero.
-    pub const fn new() -> Self {
-        Self {
-            last: None,
-            total: 0,
-        }
-    }
-
-    /// Feeds one reading; returns the continuous count since the first one.
-    pub fn update(&mut self, raw: i16) -> i64 {
-        if let Some(last) = self.last {
-            self.total += raw.wrapping_sub(last) as i64;
-        }
-        self.last = Some(raw);
-        self.total
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,12 +144,7 @@ mod tests {
     }
 
     #[test]
-    fn counters_unwrap_across_the_i16_boundary() {
-        let mut u = StepUnwrapper::new();
-        assert_eq!(u.update(32_000), 0);
-        assert_eq!(u.update(-32_000), 1536, "forward past +32767");
-        assert_eq!(u.update(32_000), 0, "and back");
-        assert_eq!(u.update(31_000), -1000);
+    fn binary_counters_parse_little_endian() {
         assert_eq!(parse_steps(&[0xF4, 0x01, 0x00, 0x80]), (500, i16::MIN));
     }
 }

@@ -49,7 +49,7 @@ pub enum DecodeError {
 
 impl DecodeError {
     /// The kind of error, as reported back to the peer in `BadFrame`.
-    pub fn kind(&self) -> FrameErrorKind {
+    pub(crate) fn kind(&self) -> FrameErrorKind {
         match *self {
             Self::TooLong => FrameErrorKind::TooLong,
             Self::Cobs => FrameErrorKind::Cobs,
@@ -150,7 +150,7 @@ impl FrameDecoder {
     }
 
     /// Forgets any partial frame, e.g. after the link was re-opened.
-    pub fn reset(&mut self) {
+    pub(crate) fn reset(&mut self) {
         self.len = 0;
         self.overflowed = false;
     }

@@ -13,14 +13,14 @@
 extern crate std;
 
 pub mod asercom;
-pub mod crc;
-pub mod frame;
+pub(crate) mod crc;
+pub(crate) mod frame;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod link;
-pub mod messages;
-pub mod time;
+pub(crate) mod messages;
+pub(crate) mod time;
 
 pub use crate::crc::{crc32, plan_crc32, PlanCrc};
 pub use frame::{encode_frame, DecodeError, EncodeError, FrameDecoder};

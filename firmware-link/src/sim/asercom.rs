@@ -85,11 +85,13 @@ pub struct StockRobot {
 impl StockRobot {
     /// A stock robot just switched on at `config.start`: wheels still,
     /// counters at zero, the banner on its way out.
-    pub fn new(config: &SimConfig) -> Self {
+    #[cfg(test)]
+    pub(crate) fn new(config: &SimConfig) -> Self {
         Self::with_impairments(config, Impairments::default())
     }
 
-    /// Like [`StockRobot::new`], behind an impaired link.
+    /// A stock robot just switched on at `config.start` (wheels still,
+    /// counters at zero, the banner on its way out), behind an impaired link.
     pub fn with_impairments(config: &SimConfig, imp: Impairments) -> Self {
         Self {
             world: World::new(config),
@@ -121,7 +123,8 @@ impl StockRobot {
     }
 
     /// The counters as binary `-'Q'` reports them: their low 16 bits.
-    pub fn steps(&self) -> (i16, i16) {
+    #[cfg(test)]
+    pub(crate) fn steps(&self) -> (i16, i16) {
         (self.counts[0] as i16, self.counts[1] as i16)
     }
 
@@ -133,11 +136,6 @@ impl StockRobot {
     /// Whether the firmware is in the middle of a text line (deaf to binary packets).
     pub fn in_text_line(&self) -> bool {
         matches!(self.mode, Mode::Line(_) | Mode::SkipLineEnds)
-    }
-
-    /// Virtual time, ms.
-    pub fn now_ms(&self) -> u64 {
-        self.now_ms
     }
 
     /// Bytes from the host, through the impaired link.

@@ -30,7 +30,7 @@ use crate::TICK_MS;
 pub const SIM_CAPACITY: usize = 4096;
 
 /// Firmware identity the emulated robot reports in its hello.
-pub const SIM_FIRMWARE_ID: &str = concat!("hilare-sim ", env!("CARGO_PKG_VERSION"));
+pub(crate) const SIM_FIRMWARE_ID: &str = concat!("hilare-sim ", env!("CARGO_PKG_VERSION"));
 
 /// How the emulated robot is built and placed.
 #[derive(Clone, Debug, PartialEq)]
@@ -137,7 +137,7 @@ impl Steppers for World {
 
 /// The two directions of the emulated serial line, as byte queues.
 #[derive(Default, Debug)]
-pub struct LinkBuffers {
+pub(crate) struct LinkBuffers {
     /// Bytes from the host, waiting for the robot to read them.
     pub to_robot: VecDeque<u8>,
     /// Bytes the robot sent, waiting for the host.

@@ -38,7 +38,7 @@ pub struct HostLinkConfig {
 
 impl HostLinkConfig {
     /// The link-loss policy this host announces in its hello.
-    pub fn link_loss(&self) -> LinkLoss {
+    pub(crate) fn link_loss(&self) -> LinkLoss {
         LinkLoss {
             timeout_ms: self.robot_link_loss_timeout_ms,
             stop: self.robot_stops_on_link_loss,
@@ -200,7 +200,6 @@ pub struct HostLink {
     control_pushed: u32,
     control_popped: u32,
     stats: LinkStats,
-    telemetry_shed: u64,
 }
 
 impl HostLink {
@@ -225,7 +224,6 @@ impl HostLink {
             control_pushed: 0,
             control_popped: 0,
             stats: LinkStats::default(),
-            telemetry_shed: 0,
         }
     }
 
@@ -252,24 +250,9 @@ impl HostLink {
         }
     }
 
-    /// Telemetry samples (and robot bad-frame reports) dropped because the caller read too late.
-    pub fn telemetry_shed(&self) -> u64 {
-        self.telemetry_shed
-    }
-
-    /// Current retransmission timeout.
-    pub fn rto_ms(&self) -> u32 {
-        self.tx.rtt().rto_ms()
-    }
-
     /// Requests in flight or waiting.
     pub fn in_flight(&self) -> u16 {
         self.tx.in_flight()
-    }
-
-    /// Smoothed round-trip time, once measured.
-    pub fn srtt_ms(&self) -> Option<f32> {
-        self.tx.rtt().srtt_ms()
     }
 
     /// Starts over (the device was closed and opened again).
@@ -314,7 +297,6 @@ impl HostLink {
     fn push_telemetry(&mut self, t: Telemetry) {
         if self.telemetry.is_full() {
             self.telemetry.pop_front();
-            self.telemetry_shed += 1;
         }
         let _ = self.telemetry.push_back((self.control_pushed, t));
     }
@@ -371,11 +353,6 @@ impl HostLink {
     /// Whether request `seq` has been acknowledged by the link.
     pub(crate) fn is_acked(&self, seq: u16) -> bool {
         self.tx.is_acked(seq)
-    }
-
-    /// Whether every request sent has been acknowledged.
-    pub fn is_idle(&self) -> bool {
-        self.tx.is_idle()
     }
 
     /// Feeds bytes read from the device at `now`.
@@ -471,8 +448,6 @@ impl HostLink {
                 // rather than crowd out results.
                 if self.control_room() {
                     self.push_control(LinkEvent::PeerBadFrame(k));
-                } else {
-                    self.telemetry_shed += 1;
                 }
                 return;
             }

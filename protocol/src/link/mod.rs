@@ -54,7 +54,7 @@ pub struct LinkStats {
 
 impl LinkStats {
     /// All counters at zero.
-    pub const ZERO: Self = Self {
+    pub(crate) const ZERO: Self = Self {
         frames_sent: 0,
         bytes_sent: 0,
         retransmissions: 0,

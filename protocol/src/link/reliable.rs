@@ -52,7 +52,7 @@ impl<T, const W: usize> Receiver<T, W> {
     }
 
     /// Forgets everything and expects sequence number 0 again (a new session).
-    pub fn reset(&mut self) {
+    pub(crate) fn reset(&mut self) {
         self.read = 0;
         self.next = 0;
         for s in &mut self.slots {
@@ -92,17 +92,19 @@ impl<T, const W: usize> Receiver<T, W> {
     }
 
     /// Sequence number of the packet [`Receiver::pop`] returns next.
-    pub fn next_to_pop(&self) -> u16 {
+    pub(crate) fn next_to_pop(&self) -> u16 {
         self.read
     }
 
     /// Whether a received packet waits to be popped.
-    pub fn has_ready(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn has_ready(&self) -> bool {
         self.read != self.next
     }
 
     /// Received packets waiting to be popped.
-    pub fn ready(&self) -> u16 {
+    #[cfg(test)]
+    pub(crate) fn ready(&self) -> u16 {
         self.next.wrapping_sub(self.read)
     }
 
@@ -143,7 +145,7 @@ struct Slot<T> {
 
 /// What an ack did on the sender.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct AckOutcome {
+pub(crate) struct AckOutcome {
     /// Packets newly acknowledged in order.
     pub newly_acked: u16,
     /// Packets marked lost for fast retransmission.
@@ -151,7 +153,7 @@ pub struct AckOutcome {
 }
 
 /// The sending half: keeps up to `window` packets in flight.
-pub struct Sender<T: Clone, const W: usize> {
+pub(crate) struct Sender<T: Clone, const W: usize> {
     base: u16,
     next_seq: u16,
     slots: [Option<Slot<T>>; W],
@@ -163,7 +165,7 @@ pub struct Sender<T: Clone, const W: usize> {
 
 impl<T: Clone, const W: usize> Sender<T, W> {
     /// A sender starting at sequence number 0 with window `W`.
-    pub const fn new(rto: RtoConfig, max_transmissions: u8) -> Self {
+    pub(crate) const fn new(rto: RtoConfig, max_transmissions: u8) -> Self {
         const { assert!(W.is_power_of_two() && W <= MAX_WINDOW) };
         Self {
             base: 0,
@@ -181,7 +183,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Drops everything in flight and starts again at sequence number 0.
-    pub fn reset(&mut self) {
+    pub(crate) fn reset(&mut self) {
         self.base = 0;
         self.next_seq = 0;
         for s in &mut self.slots {
@@ -190,37 +192,38 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Limits the packets in flight to `window` (at least 1, at most `W`).
-    pub fn set_window(&mut self, window: u16) {
+    pub(crate) fn set_window(&mut self, window: u16) {
         self.window = window.clamp(1, W as u16);
     }
 
     /// Packets in flight or waiting to be sent.
-    pub fn in_flight(&self) -> u16 {
+    pub(crate) fn in_flight(&self) -> u16 {
         self.next_seq.wrapping_sub(self.base)
     }
 
     /// Packets it may keep in flight.
-    pub fn window(&self) -> u16 {
+    pub(crate) fn window(&self) -> u16 {
         self.window
     }
 
     /// Whether another packet may be queued now.
-    pub fn can_queue(&self) -> bool {
+    pub(crate) fn can_queue(&self) -> bool {
         self.in_flight() < self.window
     }
 
     /// Whether some queued packet waits for its first or next transmission.
-    pub fn has_unsent(&self) -> bool {
+    pub(crate) fn has_unsent(&self) -> bool {
         self.slots.iter().flatten().any(|s| s.sent_at.is_none())
     }
 
     /// Whether everything queued has been acknowledged.
-    pub fn is_idle(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn is_idle(&self) -> bool {
         self.in_flight() == 0
     }
 
     /// Queues a packet; gives it back if the window is full.
-    pub fn queue(&mut self, msg: T) -> Result<u16, T> {
+    pub(crate) fn queue(&mut self, msg: T) -> Result<u16, T> {
         if !self.can_queue() {
             return Err(msg);
         }
@@ -238,7 +241,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Whether `seq` has been acknowledged (in order or selectively).
-    pub fn is_acked(&self, seq: u16) -> bool {
+    pub(crate) fn is_acked(&self, seq: u16) -> bool {
         if seq_diff(seq, self.base) < 0 {
             return true;
         }
@@ -251,7 +254,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Applies an acknowledgement from the peer.
-    pub fn on_ack(&mut self, ack: Ack, now: Millis) -> AckOutcome {
+    pub(crate) fn on_ack(&mut self, ack: Ack, now: Millis) -> AckOutcome {
         let mut out = AckOutcome::default();
         // An ack beyond what was ever sent is bogus (e.g. from an old session).
         if seq_diff(ack.next, self.next_seq) > 0 {
@@ -335,7 +338,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// The next packet to put on the wire: new or lost ones first, then timed-out ones.
-    pub fn poll_transmit(&mut self, now: Millis) -> Option<(u16, T)> {
+    pub(crate) fn poll_transmit(&mut self, now: Millis) -> Option<(u16, T)> {
         let rto = self.rtt.rto_ms();
         let mut timed_out = None;
         let mut seq = self.base;
@@ -371,7 +374,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// When the earliest retransmission timeout expires, if anything is in flight.
-    pub fn next_timeout(&self) -> Option<Millis> {
+    pub(crate) fn next_timeout(&self) -> Option<Millis> {
         let rto = self.rtt.rto_ms();
         self.slots
             .iter()
@@ -384,7 +387,7 @@ impl<T: Clone, const W: usize> Sender<T, W> {
 
     /// Whether some packet has been sent `max_transmissions` times unacknowledged
     /// and has timed out again: the peer is not getting through.
-    pub fn exhausted(&self, now: Millis) -> bool {
+    pub(crate) fn exhausted(&self, now: Millis) -> bool {
         let rto = self.rtt.rto_ms();
         self.slots.iter().flatten().any(|s| {
             !s.sacked
@@ -395,13 +398,14 @@ impl<T: Clone, const W: usize> Sender<T, W> {
 
     /// Whether `seq` has been acknowledged cumulatively: the peer delivered
     /// it and everything before it, so no later session reset can lose it.
-    pub fn is_delivered(&self, seq: u16) -> bool {
+    #[cfg(test)]
+    pub(crate) fn is_delivered(&self, seq: u16) -> bool {
         seq_diff(seq, self.base) < 0
     }
 
     /// Hands every packet not yet acknowledged cumulatively to `keep`, oldest
     /// first, then starts again at sequence number 0 as [`Sender::reset`] does.
-    pub fn reset_handing_back(&mut self, mut keep: impl FnMut(T)) {
+    pub(crate) fn reset_handing_back(&mut self, mut keep: impl FnMut(T)) {
         let mut seq = self.base;
         while seq != self.next_seq {
             if let Some(slot) = self.slots[seq as usize % W].take() {
@@ -413,12 +417,13 @@ impl<T: Clone, const W: usize> Sender<T, W> {
     }
 
     /// Reliable packets sent more than once.
-    pub fn retransmissions(&self) -> u64 {
+    pub(crate) fn retransmissions(&self) -> u64 {
         self.retransmissions
     }
 
     /// The round-trip estimator.
-    pub fn rtt(&self) -> &RttEstimator {
+    #[cfg(test)]
+    pub(crate) fn rtt(&self) -> &RttEstimator {
         &self.rtt
     }
 }

@@ -124,7 +124,7 @@ impl<const RW: usize, const TW: usize> RobotLink<RW, TW> {
     }
 
     /// Whether a reliable message would be accepted now.
-    pub fn can_send(&self) -> bool {
+    pub(crate) fn can_send(&self) -> bool {
         self.session && self.tx.can_queue()
     }
 

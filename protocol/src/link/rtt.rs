@@ -28,7 +28,7 @@ impl Default for RtoConfig {
 
 /// Smoothed RTT, its variation, and the current timeout.
 #[derive(Clone, Copy, Debug)]
-pub struct RttEstimator {
+pub(crate) struct RttEstimator {
     cfg: RtoConfig,
     srtt_ms: f32,
     rttvar_ms: f32,
@@ -38,7 +38,7 @@ pub struct RttEstimator {
 
 impl RttEstimator {
     /// An estimator with no samples yet.
-    pub const fn new(cfg: RtoConfig) -> Self {
+    pub(crate) const fn new(cfg: RtoConfig) -> Self {
         // `Ord::clamp` is not const; this is the same clamp.
         let rto_ms = if cfg.initial_ms < cfg.min_ms {
             cfg.min_ms
@@ -57,7 +57,7 @@ impl RttEstimator {
     }
 
     /// Adds one RTT measurement (RFC 6298 section 2.2–2.3).
-    pub fn sample(&mut self, rtt_ms: u32) {
+    pub(crate) fn sample(&mut self, rtt_ms: u32) {
         let r = rtt_ms as f32;
         if self.sampled {
             self.rttvar_ms = 0.75 * self.rttvar_ms + 0.25 * libm_abs(self.srtt_ms - r);
@@ -79,18 +79,13 @@ impl RttEstimator {
     }
 
     /// Doubles the timeout after a retransmission timeout (section 5.5).
-    pub fn backoff(&mut self) {
+    pub(crate) fn backoff(&mut self) {
         self.rto_ms = self.rto_ms.saturating_mul(2).min(self.cfg.max_ms);
     }
 
     /// Current retransmission timeout.
-    pub fn rto_ms(&self) -> u32 {
+    pub(crate) fn rto_ms(&self) -> u32 {
         self.rto_ms
-    }
-
-    /// Smoothed round-trip time, if any sample arrived.
-    pub fn srtt_ms(&self) -> Option<f32> {
-        self.sampled.then_some(self.srtt_ms)
     }
 }
 

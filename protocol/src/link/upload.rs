@@ -117,11 +117,6 @@ impl<W: AsRef<[Waypoint]>> Uploader<W> {
         up
     }
 
-    /// The plan's identity (id, count, CRC).
-    pub fn info(&self) -> PlanInfo {
-        self.info
-    }
-
     /// Waypoints the robot has acknowledged so far.
     pub fn waypoints_acked(&self) -> usize {
         self.waypoints_acked
