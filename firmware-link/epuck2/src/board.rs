@@ -7,7 +7,7 @@ use hilare_firmware_link::{Geometry, Robot};
 use crate::coils::{CoilPort, Motors};
 
 /// Firmware name and version, announced in the hello.
-pub const FIRMWARE_ID: &str = concat!("hilare-epuck2 ", env!("CARGO_PKG_VERSION"));
+pub(crate) const FIRMWARE_ID: &str = concat!("hilare-epuck2 ", env!("CARGO_PKG_VERSION"));
 
 /// Waypoints a plan may have: the protocol's largest plan.
 ///
@@ -73,17 +73,18 @@ impl Board {
     }
 
     /// The robot core.
-    pub fn robot(&self) -> &Robot<PLAN_CAPACITY> {
+    pub(crate) fn robot(&self) -> &Robot<PLAN_CAPACITY> {
         &self.robot
     }
 
     /// The motors' phase and power state.
-    pub fn motors(&self) -> &Motors {
+    #[cfg(test)]
+    pub(crate) fn motors(&self) -> &Motors {
         &self.motors
     }
 
     /// The board's clock: milliseconds since boot, wrapping.
-    pub fn now(&self) -> Millis {
+    pub(crate) fn now(&self) -> Millis {
         self.now
     }
 }

@@ -15,7 +15,7 @@ use hilare_firmware_link::hal::{Steppers, Wheel};
 use crate::pins::{MotorPins, LEFT_MOTOR, RIGHT_MOTOR};
 
 /// The stock firmware's half-step table, columns `IN1`..`IN4` (motors.c `step_table`).
-pub const HALF_STEP_TABLE: [[bool; 4]; 8] = {
+pub(crate) const HALF_STEP_TABLE: [[bool; 4]; 8] = {
     const O: bool = false;
     const I: bool = true;
     [
@@ -31,7 +31,7 @@ pub const HALF_STEP_TABLE: [[bool; 4]; 8] = {
 };
 
 /// Table entries per motor step (motors.c counts microsteps and halves them).
-pub const ENTRIES_PER_STEP: u8 = 2;
+pub(crate) const ENTRIES_PER_STEP: u8 = 2;
 
 /// Milliseconds a motor's coils stay powered after its last step.
 ///
@@ -40,7 +40,7 @@ pub const ENTRIES_PER_STEP: u8 = 2;
 /// halted; the gearbox holds the wheel. At 1 ms ticks, 2 ms is the nearest
 /// hold that still covers a step's settling, and a wheel turning at 500
 /// steps/s or faster is never released between steps.
-pub const HOLD_MS: u8 = 2;
+pub(crate) const HOLD_MS: u8 = 2;
 
 /// Where GPIOE `BSRR` words go: the register on the robot, a log in tests.
 pub trait CoilPort {
@@ -50,7 +50,7 @@ pub trait CoilPort {
 
 /// One stepper's phase and power state.
 #[derive(Clone, Copy, Debug)]
-pub struct Motor {
+pub(crate) struct Motor {
     pins: MotorPins,
     /// Whether the robot's forward direction walks the table upwards.
     forward_up: bool,
@@ -61,7 +61,7 @@ pub struct Motor {
 
 impl Motor {
     /// A motor at table entry 0 with its coils off.
-    pub const fn new(pins: MotorPins, forward_up: bool) -> Self {
+    pub(crate) const fn new(pins: MotorPins, forward_up: bool) -> Self {
         Self {
             pins,
             forward_up,
@@ -72,17 +72,19 @@ impl Motor {
     }
 
     /// Table entry the coils are at (or were at, if released).
-    pub fn index(&self) -> u8 {
+    #[cfg(test)]
+    pub(crate) fn index(&self) -> u8 {
         self.index
     }
 
     /// Whether the coils are powered.
-    pub fn powered(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn powered(&self) -> bool {
         self.powered
     }
 
     /// The `BSRR` word that puts this motor's inputs at table entry `index`.
-    pub fn bsrr_for(&self, index: u8) -> u32 {
+    pub(crate) fn bsrr_for(&self, index: u8) -> u32 {
         let pattern = HALF_STEP_TABLE[(index & 7) as usize];
         let mut word = 0u32;
         for (pin, on) in self.pins.inputs.iter().zip(pattern) {
@@ -92,7 +94,7 @@ impl Motor {
     }
 
     /// The `BSRR` word that switches this motor's inputs off.
-    pub fn bsrr_off(&self) -> u32 {
+    pub(crate) fn bsrr_off(&self) -> u32 {
         self.pins
             .inputs
             .iter()
@@ -100,7 +102,7 @@ impl Motor {
     }
 
     /// Moves one step; returns the `BSRR` word to write.
-    pub fn step(&mut self, forward: bool) -> u32 {
+    pub(crate) fn step(&mut self, forward: bool) -> u32 {
         let up = forward == self.forward_up;
         self.index = if up {
             self.index.wrapping_add(ENTRIES_PER_STEP)
@@ -114,7 +116,7 @@ impl Motor {
 
     /// Ends a tick in which this motor did not step; returns the word that
     /// releases the coils once they have been idle for [`HOLD_MS`].
-    pub fn idle_tick(&mut self) -> Option<u32> {
+    pub(crate) fn idle_tick(&mut self) -> Option<u32> {
         if !self.powered {
             return None;
         }
@@ -130,7 +132,7 @@ impl Motor {
 
 /// Both motors of the e-puck2.
 #[derive(Clone, Copy, Debug)]
-pub struct Motors {
+pub(crate) struct Motors {
     /// Left motor.
     pub left: Motor,
     /// Right motor.
@@ -143,7 +145,7 @@ impl Motors {
     ///
     /// Directions as in motors.c: the right motor goes forward down the
     /// table and the left one up it, because they are mounted mirrored.
-    pub const fn new() -> Self {
+    pub(crate) const fn new() -> Self {
         Self {
             left: Motor::new(LEFT_MOTOR, true),
             right: Motor::new(RIGHT_MOTOR, false),
@@ -152,12 +154,12 @@ impl Motors {
     }
 
     /// These motors driving `port`, as the robot core's [`Steppers`].
-    pub fn driver<'a, P: CoilPort>(&'a mut self, port: &'a mut P) -> CoilDriver<'a, P> {
+    pub(crate) fn driver<'a, P: CoilPort>(&'a mut self, port: &'a mut P) -> CoilDriver<'a, P> {
         CoilDriver { motors: self, port }
     }
 
     /// Ends a tick: releases the coils of a motor that has rested long enough.
-    pub fn end_tick<P: CoilPort>(&mut self, port: &mut P) {
+    pub(crate) fn end_tick<P: CoilPort>(&mut self, port: &mut P) {
         let [left_stepped, right_stepped] = core::mem::take(&mut self.stepped);
         if !left_stepped {
             if let Some(w) = self.left.idle_tick() {
@@ -179,7 +181,7 @@ impl Default for Motors {
 }
 
 /// [`Motors`] joined to a port for one tick.
-pub struct CoilDriver<'a, P> {
+pub(crate) struct CoilDriver<'a, P> {
     motors: &'a mut Motors,
     port: &'a mut P,
 }

@@ -16,4 +16,4 @@ pub mod pins;
 pub mod scenario;
 pub mod serial;
 
-pub use board::{Board, StatusLeds, FIRMWARE_ID, PLAN_CAPACITY};
+pub use board::{Board, StatusLeds, PLAN_CAPACITY};

@@ -14,18 +14,18 @@
 
 /// One stepper's four H-bridge inputs, as GPIOE pin numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct MotorPins {
+pub(crate) struct MotorPins {
     /// `IN1`..`IN4`, in the order of the phase table's columns.
     pub inputs: [u8; 4],
 }
 
 /// Left motor: `GPIOE_MOT_L_IN1` = PE9, `IN2` = PE8, `IN3` = PE11, `IN4` = PE10 (board.h).
-pub const LEFT_MOTOR: MotorPins = MotorPins {
+pub(crate) const LEFT_MOTOR: MotorPins = MotorPins {
     inputs: [9, 8, 11, 10],
 };
 
 /// Right motor: `GPIOE_MOT_R_IN1` = PE13, `IN2` = PE12, `IN3` = PE14, `IN4` = PE15 (board.h).
-pub const RIGHT_MOTOR: MotorPins = MotorPins {
+pub(crate) const RIGHT_MOTOR: MotorPins = MotorPins {
     inputs: [13, 12, 14, 15],
 };
 
@@ -33,7 +33,8 @@ pub const RIGHT_MOTOR: MotorPins = MotorPins {
 /// leaves them (board.h `VAL_GPIOx_ODR`), instead of floating: IR emitter
 /// pulses low, the four ring LEDs off (they light when low), the audio
 /// amplifier off, SPI chip selects released.
-pub const IDLE_OUTPUTS: [(char, u8, bool); 12] = [
+#[cfg(test)]
+pub(crate) const IDLE_OUTPUTS: [(char, u8, bool); 12] = [
     ('B', 12, false), // PULSE_0
     ('B', 14, false), // PULSE_1
     ('E', 2, false),  // PULSE_2
@@ -47,15 +48,6 @@ pub const IDLE_OUTPUTS: [(char, u8, bool); 12] = [
     ('B', 10, true),  // SPI1_CS_ENC_L
     ('D', 12, true),  // SPI1_CS_ENC_R
 ];
-
-/// The `BSRR` word that drives `pin` to `high`.
-pub const fn bsrr(pin: u8, high: bool) -> u32 {
-    if high {
-        1 << pin
-    } else {
-        1 << (pin + 16)
-    }
-}
 
 /// The radio link's baud rate (serial_comm.c).
 pub const UART_BAUD: u32 = 115_200;
@@ -83,7 +75,7 @@ pub const SYSTICK_RELOAD: u32 = SYSCLK_HZ / 1000 - 1;
 const _: () = assert!(SYSTICK_RELOAD < (1 << 24));
 
 /// All eight motor pins of GPIOE as a mask.
-pub const fn motor_pin_mask() -> u16 {
+pub(crate) const fn motor_pin_mask() -> u16 {
     let mut mask = 0u16;
     let mut i = 0;
     while i < 4 {
@@ -126,8 +118,6 @@ mod tests {
                 "PE{pin}"
             );
         }
-        assert_eq!(bsrr(14, true), 1 << 14);
-        assert_eq!(bsrr(14, false), 1 << 30);
     }
 
     #[test]

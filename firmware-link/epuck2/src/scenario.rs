@@ -16,7 +16,7 @@ use crate::coils::CoilPort;
 use crate::serial::{on_rx_byte, on_tx_empty, QueueLink, RX_QUEUE_LEN, TX_QUEUE_LEN};
 
 /// Bytes a 115200 baud 8N1 line carries per millisecond, rounded down.
-pub const BYTES_PER_MS: usize = 11;
+pub(crate) const BYTES_PER_MS: usize = 11;
 
 /// Timings of the ticks of one phase, in the stopwatch's units.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -101,7 +101,7 @@ impl Default for Queues {
 /// The daemon's link end joined to a board by the UART queues and an ideal
 /// 115200 baud wire: each millisecond, host frames go onto the wire and
 /// [`BYTES_PER_MS`] bytes cross each way around one board tick.
-pub struct Wire<'q> {
+pub(crate) struct Wire<'q> {
     /// The host end, as the daemon drives it.
     pub host: HostLink,
     uplink: heapless::Deque<u8, 1024>,
@@ -118,7 +118,7 @@ pub struct Wire<'q> {
 
 impl<'q> Wire<'q> {
     /// A wire over `queues` that loses every `drop_every`-th frame towards the robot (0: none).
-    pub fn new(queues: &'q mut Queues, drop_every: u32) -> Self {
+    pub(crate) fn new(queues: &'q mut Queues, drop_every: u32) -> Self {
         let (rx_in, rx_out) = queues.rx.split();
         let (tx_in, tx_out) = queues.tx.split();
         Self {
@@ -136,7 +136,7 @@ impl<'q> Wire<'q> {
 
     /// One millisecond with `board` driving `port`; `time` runs the board's
     /// tick and says how long it took. The host's events wait in `host`.
-    pub fn step<P: CoilPort>(
+    pub(crate) fn step<P: CoilPort>(
         &mut self,
         board: &mut Board,
         port: &mut P,

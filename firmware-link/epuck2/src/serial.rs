@@ -39,7 +39,8 @@ impl<'a> QueueLink<'a> {
     }
 
     /// Frames refused because the transmit queue had no room for all of them.
-    pub fn dropped_frames(&self) -> u32 {
+    #[cfg(test)]
+    pub(crate) fn dropped_frames(&self) -> u32 {
         self.dropped_frames
     }
 }
