@@ -5,6 +5,22 @@
 //! clock. Real firmware calls [`Robot::tick`] from a 1 ms timer and
 //! [`Robot::poll`] with the time from its main loop; the emulator (feature
 //! `sim`) does the same in virtual time.
+//!
+//! What it offers:
+//! - [`Robot`]: the whole robot behind hilare's link, over the two traits
+//!   of [`hal`] a board implements ([`Steppers`], [`ByteLink`]);
+//! - [`RobotCore`]: its plan, tracker, odometry and command handling alone,
+//!   for a driver that speaks another protocol to the robot (the daemon's
+//!   stock-firmware driver), with the [`Odometry`], [`Tracker`] and
+//!   [`Decision`] it exposes;
+//! - [`Geometry`], the drive's dimensions, and [`control`] and [`metrics`],
+//!   the paper's control laws and tracking figures;
+//! - feature `sim` (std): module `sim`, the emulated e-puck (hilare firmware or
+//!   stock), emulated radios and a host-robot harness;
+//! - [`protocol`]: the wire protocol crate this one is built on.
+//!
+//! Feature `fuzzing` compiles the fuzz target's entry point (`fuzz/`), which
+//! is not part of the API.
 #![cfg_attr(not(feature = "std"), no_std)]
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]

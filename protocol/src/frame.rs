@@ -12,7 +12,8 @@ use crate::{CRC_LEN, MAX_BODY_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, PROTOCOL_VERS
 /// Why a message could not be put into a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EncodeError {
-    /// The encoded message is longer than [`MAX_PAYLOAD_LEN`].
+    /// The encoded message is longer than a frame's payload (121 bytes of the
+    /// [`MAX_FRAME_LEN`](crate::MAX_FRAME_LEN)).
     TooLarge,
 }
 

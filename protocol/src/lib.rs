@@ -5,6 +5,25 @@
 //!
 //! A frame on the wire is `COBS(version ‖ postcard(packet) ‖ crc32_le) ‖ 0x00`
 //! and is at most [`MAX_FRAME_LEN`] bytes long, delimiter included.
+//!
+//! What it offers:
+//! - the messages, at the root: [`HostPacket`] carrying a [`HostMsg`] from
+//!   host to robot, [`RobotPacket`] carrying a [`RobotMsg`] (among them
+//!   [`Telemetry`] and [`Event`]s) back, and the types inside them
+//!   ([`Waypoint`], [`Pose`], [`ControllerParams`], [`LinkLoss`], ...) with
+//!   the limits both ends check ([`coordinate_ok`], [`geometry_length_ok`],
+//!   [`ControllerParams::validate`]);
+//! - framing: [`encode_frame`] and the byte-at-a-time [`FrameDecoder`], and
+//!   the plan checksum ([`plan_crc32`], [`PlanCrc`]);
+//! - [`link`]: the sans-IO state machines of both ends, fed bytes and a
+//!   [`Millis`] clock ([`link::host::HostLink`], [`link::robot::RobotLink`],
+//!   and [`link::upload::Uploader`] for an atomic plan upload);
+//! - [`asercom`]: the stock e-puck firmware's serial protocol, for robots
+//!   that run it instead of hilare's firmware.
+//!
+//! Feature `openapi` derives OpenAPI schemas for the types the daemon's
+//! HTTP API shows as they are; `fuzzing` compiles the fuzz targets' entry
+//! points (`fuzz/`), which are not part of the API.
 #![no_std]
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]

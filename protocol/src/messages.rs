@@ -284,7 +284,7 @@ impl Param {
     /// faster than an e-puck; narrow enough that no value leaves a robot
     /// "running" without moving (a zero speed, a motor limit of 1e-30) or
     /// ends a run far from its goal (a stop tolerance of 1e20).
-    pub(crate) const fn range(self) -> (f32, f32) {
+    pub const fn range(self) -> (f32, f32) {
         match self {
             Param::K1 | Param::K2 | Param::K3 => (0.0, 100.0),
             Param::VR | Param::VMax => (1.0, 1000.0),
@@ -472,7 +472,7 @@ pub struct LinkLoss {
 impl LinkLoss {
     /// Shortest timeout a robot applies: two of the host's idle heartbeats
     /// (500 ms apart), so one lost heartbeat never stops a healthy link.
-    pub(crate) const MIN_TIMEOUT_MS: u16 = 1_000;
+    pub const MIN_TIMEOUT_MS: u16 = 1_000;
 
     /// Stop after 1.5 s, three of the host's idle heartbeats.
     pub const DEFAULT: Self = Self {

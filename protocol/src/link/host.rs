@@ -175,9 +175,9 @@ pub(crate) const TELEMETRY_EVENTS: usize = 8;
 /// The host end of one robot link.
 ///
 /// Events come out in the order they happened. Only telemetry is ever shed
-/// (a newest-wins ring of [`TELEMETRY_EVENTS`]); every other event is kept:
-/// when [`CONTROL_EVENTS`] wait unread, the link stops acknowledging the
-/// robot's reliable packets, so the robot holds and retransmits them.
+/// (a newest-wins ring of 8); every other event is kept: when 64 wait
+/// unread, the link stops acknowledging the robot's reliable packets, so
+/// the robot holds and retransmits them.
 pub struct HostLink {
     cfg: HostLinkConfig,
     state: LinkState,

@@ -7,6 +7,7 @@
 //!   pacing at the baud rate.
 //! - [`robot`]: the robot's end.
 //! - [`upload`]: an atomic plan upload on top of the host end.
+//! - [`rtt`]: the round-trip estimate; public for its settings, [`rtt::RtoConfig`].
 
 pub mod host;
 pub mod reliable;
