@@ -12,7 +12,8 @@ use crate::{CRC_LEN, MAX_BODY_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, PROTOCOL_VERS
 /// Why a message could not be put into a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EncodeError {
-    /// The encoded message is longer than [`MAX_PAYLOAD_LEN`].
+    /// The encoded message is longer than a frame's payload (121 bytes of the
+    /// [`MAX_FRAME_LEN`](crate::MAX_FRAME_LEN)).
     TooLarge,
 }
 
@@ -49,7 +50,7 @@ pub enum DecodeError {
 
 impl DecodeError {
     /// The kind of error, as reported back to the peer in `BadFrame`.
-    pub fn kind(&self) -> FrameErrorKind {
+    pub(crate) fn kind(&self) -> FrameErrorKind {
         match *self {
             Self::TooLong => FrameErrorKind::TooLong,
             Self::Cobs => FrameErrorKind::Cobs,
@@ -150,7 +151,7 @@ impl FrameDecoder {
     }
 
     /// Forgets any partial frame, e.g. after the link was re-opened.
-    pub fn reset(&mut self) {
+    pub(crate) fn reset(&mut self) {
         self.len = 0;
         self.overflowed = false;
     }

@@ -259,7 +259,7 @@ impl Param {
     ];
 
     /// Its name in JSON and TOML.
-    pub const fn name(self) -> &'static str {
+    pub(crate) const fn name(self) -> &'static str {
         match self {
             Param::K1 => "k1",
             Param::K2 => "k2",
@@ -301,7 +301,7 @@ impl Param {
     }
 
     /// Its unit, for messages.
-    pub const fn unit(self) -> &'static str {
+    pub(crate) const fn unit(self) -> &'static str {
         match self {
             Param::K1 => "1/s",
             Param::K2 => "1/mm²",

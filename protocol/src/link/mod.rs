@@ -7,6 +7,7 @@
 //!   pacing at the baud rate.
 //! - [`robot`]: the robot's end.
 //! - [`upload`]: an atomic plan upload on top of the host end.
+//! - [`rtt`]: the round-trip estimate; public for its settings, [`rtt::RtoConfig`].
 
 pub mod host;
 pub mod reliable;
@@ -54,7 +55,7 @@ pub struct LinkStats {
 
 impl LinkStats {
     /// All counters at zero.
-    pub const ZERO: Self = Self {
+    pub(crate) const ZERO: Self = Self {
         frames_sent: 0,
         bytes_sent: 0,
         retransmissions: 0,
