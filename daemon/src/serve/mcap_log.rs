@@ -127,6 +127,13 @@ pub struct McapLogger {
 
 const QUEUE: usize = 16_384;
 
+/// How often the writer flushes, rotates, or retries a file that could not be written.
+const TICK: Duration = Duration::from_secs(1);
+
+/// The tests' tick: what they wait for comes twenty times sooner than in a daemon.
+#[cfg(test)]
+const TEST_TICK: Duration = Duration::from_millis(50);
+
 /// Most ground-truth items queued at once: a tracker's flood is dropped
 /// before it can crowd telemetry (any robot's) out of the queue.
 const TRUTH_QUEUE: usize = QUEUE / 4;
@@ -190,7 +197,16 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
     ) -> anyhow::Result<Self> {
-        Self::start_formats(dir, &[LogFormat::Foxglove], rotate_bytes, rotate_age, live)
+        let formats = &[LogFormat::Foxglove];
+        Self::start_inner(
+            dir,
+            formats,
+            rotate_bytes,
+            rotate_age,
+            live,
+            None,
+            TEST_TICK,
+        )
     }
 
     /// Starts logging into one new file per format in `dir` (the first one's name is
@@ -202,7 +218,7 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
     ) -> anyhow::Result<Self> {
-        Self::start_inner(dir, formats, rotate_bytes, rotate_age, live, None)
+        Self::start_inner(dir, formats, rotate_bytes, rotate_age, live, None, TICK)
     }
 
     fn start_inner(
@@ -212,6 +228,7 @@ impl McapLogger {
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
         fault: Option<Arc<AtomicBool>>,
+        tick: Duration,
     ) -> anyhow::Result<Self> {
         if formats.is_empty() {
             anyhow::bail!("no log format: give at least one of \"foxglove\" and \"ros2\"");
@@ -245,7 +262,7 @@ impl McapLogger {
             .spawn(move || -> anyhow::Result<()> {
                 let mut last_flush = Instant::now();
                 loop {
-                    let wait = Duration::from_secs(1).saturating_sub(last_flush.elapsed());
+                    let wait = tick.saturating_sub(last_flush.elapsed());
                     match rx.recv_timeout(wait) {
                         Ok(Msg::Item(item)) => {
                             if matches!(item, LogItem::GroundTruth { .. }) {
@@ -257,7 +274,7 @@ impl McapLogger {
                         Err(RecvTimeoutError::Timeout) => {}
                         Err(RecvTimeoutError::Disconnected) => break,
                     }
-                    if last_flush.elapsed() >= Duration::from_secs(1) {
+                    if last_flush.elapsed() >= tick {
                         last_flush = Instant::now();
                         sinks.tick(rotate_bytes, rotate_age);
                     }
@@ -418,7 +435,7 @@ impl Sinks {
         }
     }
 
-    /// Each second: flush, rotate, or retry a file that could not be written.
+    /// Each tick: flush, rotate, or retry a file that could not be written.
     fn tick(&mut self, rotate_bytes: u64, rotate_age: Duration) {
         for i in 0..self.files.len() {
             let f = &mut self.files[i];
@@ -954,6 +971,7 @@ mod tests {
             Duration::from_secs(3600),
             None,
             Some(full.clone()),
+            TEST_TICK,
         )
         .expect("starts");
         let errors = log.error_watch();
@@ -989,9 +1007,8 @@ mod tests {
         until("recovery", &|| errors.borrow().is_none());
         let second = log.current_file();
         assert_ne!(second, first, "a new file after the outage");
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_millis(300) {
-            log.log(sample(7));
+        for k in 0..5 {
+            log.log(sample(k));
             std::thread::sleep(Duration::from_millis(20));
         }
         log.finish().expect("finishes");
@@ -1009,13 +1026,17 @@ mod tests {
     }
 
     fn killed_log_of(dir: &Path, format: LogFormat) -> PathBuf {
-        let log =
-            McapLogger::start_formats(dir, &[format], u64::MAX, Duration::from_secs(3600), None)
-                .expect("starts");
+        let forever = Duration::from_secs(3600);
+        let log = McapLogger::start_inner(dir, &[format], u64::MAX, forever, None, None, TEST_TICK)
+            .expect("starts");
         let live = dir.join(log.current_file());
+        let len = || std::fs::metadata(&live).map(|m| m.len()).unwrap_or(0);
+        let (mut last, mut growths) = (len(), 0);
         let t0 = Instant::now();
-        // Past the first 1 s flush, so at least one chunk is on disk.
-        while t0.elapsed() < Duration::from_millis(1_500) {
+        // Until the file grew at two flushes: the first may have been the header alone
+        // (a tick before the first item), so at least one chunk is on disk.
+        while growths < 2 {
+            assert!(t0.elapsed() < Duration::from_secs(20), "the log is flushed");
             log.log(LogItem::Telemetry {
                 robot: "r".into(),
                 log_ns: now_ns(),
@@ -1023,7 +1044,10 @@ mod tests {
                 v_r_mm_s: 40.0,
                 plan_id: None,
             });
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(Duration::from_millis(5));
+            if len() > last {
+                (last, growths) = (len(), growths + 1);
+            }
         }
         let killed = dir.join("killed.mcap");
         let mut bytes = std::fs::read(&live).expect("read");
@@ -1135,7 +1159,9 @@ mod tests {
         });
         let first = log.current_file();
         let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_millis(2_300) {
+        // Every tick rotates a file of at least a byte.
+        while log.current_file() == first {
+            assert!(t0.elapsed() < Duration::from_secs(20), "no rotation");
             log.log(LogItem::Telemetry {
                 robot: "r".into(),
                 log_ns: now_ns(),
@@ -1145,7 +1171,6 @@ mod tests {
             });
             std::thread::sleep(Duration::from_millis(20));
         }
-        assert_ne!(log.current_file(), first, "rotated after the first second");
         log.finish().expect("finishes");
         let mut files: Vec<_> = std::fs::read_dir(dir.path())
             .expect("dir")
