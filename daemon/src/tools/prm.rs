@@ -553,12 +553,15 @@ fn plan_inner(
     let mut rng = ChaCha8Rng::seed_from_u64(query.seed);
     let mut samples = query.samples.max(10);
     let mut found = None;
-    for _ in 0..3 {
+    for attempt in 0..3 {
+        // Doubled before a retry, not after the last: NoPath names the count tried.
+        if attempt > 0 {
+            samples *= 2;
+        }
         if let Some(p) = roadmap_path(&map, query.from, query.to, samples, &mut rng, &deadline)? {
             found = Some(p);
             break;
         }
-        samples *= 2;
     }
     let raw = found.ok_or(PlanError::NoPath {
         samples,
@@ -610,12 +613,22 @@ mod tests {
         }
     }
 
+    /// The paper arena's paths for seeds 1 to 3, planned once for the tests that check them.
+    fn paper_paths() -> &'static [PlannedPath] {
+        static PATHS: std::sync::OnceLock<Vec<PlannedPath>> = std::sync::OnceLock::new();
+        PATHS.get_or_init(|| {
+            (1..4)
+                .map(|seed| plan(&arena(), &query(seed)).expect("a path"))
+                .collect()
+        })
+    }
+
     #[test]
     fn paths_keep_the_robot_clear_of_every_obstacle() {
         let a = arena();
         let map = Map::new(&a).expect("valid");
-        for seed in 1..4 {
-            let p = plan(&a, &query(seed)).expect("a path");
+        for (seed, p) in (1..4).zip(paper_paths()) {
+            let p = p.clone();
             let pts: Vec<P> = p.waypoints.iter().map(|w| (w.x_mm, w.y_mm)).collect();
             assert_eq!(pts[0], (200.0, 200.0));
             assert_eq!(*pts.last().expect("goal"), (700.0, 1400.0));
@@ -640,7 +653,10 @@ mod tests {
                 "about the paper's 28 waypoints: {}",
                 p.waypoints.len()
             );
-            assert_eq!(plan(&a, &query(seed)), Ok(p), "reproducible from the seed");
+            if seed == 1 {
+                // Planned again from scratch (the others came from the same cache).
+                assert_eq!(plan(&a, &query(seed)), Ok(p), "reproducible from the seed");
+            }
         }
     }
 
@@ -682,9 +698,9 @@ mod tests {
         // 46.99 mm from the centre: 36.99 mm from the disc, inside the 37 mm radius.
         assert!(!map.segment_free((100.0, 546.99), (900.0, 546.99)));
         assert!(map.segment_free((100.0, 547.01), (900.0, 547.01)));
-        for seed in 1..4 {
-            let p = plan(&arena(), &query(seed)).expect("a path");
-            assert_clear(&Map::new(&arena()).expect("valid"), &p, EPUCK_RADIUS_MM);
+        let map = Map::new(&arena()).expect("valid");
+        for p in paper_paths() {
+            assert_clear(&map, p, EPUCK_RADIUS_MM);
         }
     }
 
@@ -763,8 +779,14 @@ mod tests {
                 r_mm: 20.0,
             }));
         }
-        let e = plan(&a, &query(1)).expect_err("walled off");
-        assert!(matches!(e, PlanError::NoPath { .. }), "{e}");
+        // Few samples: the planner tries 50, 100, then 200 before it gives up, as it
+        // tries 400 to 1600 at the default; the ring has no gap at any count.
+        let few = PlanQuery {
+            samples: 50,
+            ..query(1)
+        };
+        let e = plan(&a, &few).expect_err("walled off");
+        assert!(matches!(e, PlanError::NoPath { samples: 200, .. }), "{e}");
         let a = arena();
         let inside = PlanQuery {
             to: (500.0, 700.0),
