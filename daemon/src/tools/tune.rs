@@ -404,19 +404,23 @@ pub fn front_svg(r: &TuneResult) -> String {
 mod tests {
     use super::*;
 
+    /// Two turns on a 250 mm path, 10 generations of 10: each evaluation is a whole
+    /// simulated run, so the test's time is the number of evaluations times the path's length.
     fn small(seed: u64) -> TuneConfig {
         TuneConfig {
             waypoints: vec![
                 Waypoint::new(0.0, 0.0),
-                Waypoint::new(200.0, 0.0),
-                Waypoint::new(200.0, 100.0),
-                Waypoint::new(400.0, 100.0),
+                Waypoint::new(100.0, 0.0),
+                Waypoint::new(100.0, 50.0),
+                Waypoint::new(200.0, 50.0),
             ],
             start: Pose::default(),
             base: ControllerParams::PAPER,
-            evaluations: 200,
-            archive: 20,
-            particles: 20,
+            evaluations: 100,
+            // Below the 5 points seed 3's front ends with when the archive has room for 8,
+            // so the bound is at work.
+            archive: 4,
+            particles: 10,
             seed,
         }
     }
@@ -424,8 +428,12 @@ mod tests {
     #[test]
     fn archive_is_non_dominated_bounded_and_reproducible() {
         let a = tune(&small(3)).expect("runs");
-        assert_eq!(a.evaluations, 200);
-        assert!(!a.front.is_empty() && a.front.len() <= 20);
+        assert_eq!(a.evaluations, 100);
+        assert!(
+            !a.front.is_empty() && a.front.len() <= 4,
+            "{}",
+            a.front.len()
+        );
         for p in &a.front {
             for q in &a.front {
                 assert!(!dominates(&q.f(), &p.f()), "{q:?} dominates {p:?}");
