@@ -142,6 +142,15 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
         .flat_map(|v| (0..=w).map(move |u| (u, v)))
         .map(|(u, v)| c.undistort(u as f64 - 0.5, v as f64 - 0.5))
         .collect();
+    // Each tag's heading and cell size, worked out once rather than at every sample.
+    let placed: Vec<_> = tags
+        .iter()
+        .map(|t| {
+            let (st, ct) = t.theta_rad.sin_cos();
+            let cell = t.size_mm / t.bitmap.black_cells as f64;
+            (t, st, ct, cell, cell * t.bitmap.cells as f64 / 2.0)
+        })
+        .collect();
     let shade = |n: [f64; 2]| -> f64 {
         let dir = [
             ax[0] * n[0] + ay[0] * n[1] + az[0],
@@ -151,7 +160,7 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
         let o = camera.position_mm;
         // The highest tag plane hit first: a raised tag hides the floor under it.
         let mut best: Option<(f64, f64)> = None;
-        for t in tags {
+        for &(t, st, ct, cell, half) in &placed {
             if dir[2].abs() < 1e-12 {
                 continue;
             }
@@ -160,12 +169,9 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
                 continue;
             }
             let (px, py) = (o[0] + s * dir[0] - t.x_mm, o[1] + s * dir[1] - t.y_mm);
-            let (st, ct) = t.theta_rad.sin_cos();
             // Right of the printed tag: its top direction turned a quarter clockwise.
             let a = px * st - py * ct;
             let b = px * ct + py * st;
-            let cell = t.size_mm / t.bitmap.black_cells as f64;
-            let half = cell * t.bitmap.cells as f64 / 2.0;
             if a.abs() >= half || b.abs() >= half {
                 continue;
             }
