@@ -496,7 +496,27 @@ mod tests {
         (600.0, 650.0, 1.6),
     ];
 
+    /// A frame is rendered once and shared by the tests that look at it: rendering
+    /// 640 × 480 is most of their time.
     fn frame(poses: &[(f64, f64, f64)], drop_tag: Option<u32>) -> GrayFrame {
+        type Rendered = Vec<((Vec<(f64, f64, f64)>, Option<u32>), GrayFrame)>;
+        static FRAMES: std::sync::Mutex<Rendered> = std::sync::Mutex::new(Vec::new());
+        let key = (poses.to_vec(), drop_tag);
+        let seen = |frames: &Rendered| {
+            frames
+                .iter()
+                .find(|(k, _)| *k == key)
+                .map(|(_, f)| f.clone())
+        };
+        if let Some(f) = seen(&FRAMES.lock().expect("frames")) {
+            return f;
+        }
+        let f = render_frame(poses, drop_tag);
+        FRAMES.lock().expect("frames").push((key, f.clone()));
+        f
+    }
+
+    fn render_frame(poses: &[(f64, f64, f64)], drop_tag: Option<u32>) -> GrayFrame {
         let camera = lab::camera(640, 480);
         let scene: Vec<_> = lab::scene(poses)
             .into_iter()
@@ -504,6 +524,7 @@ mod tests {
             .filter(|(i, _)| Some(*i as u32) != drop_tag)
             .map(|(_, t)| t)
             .collect();
+        // 3 × 3 samples a pixel: at 2 × 2 a heading misses the 0.01 rad bound below.
         render(
             &camera,
             &scene,
