@@ -69,6 +69,18 @@ async fn start_qemu(elf: &Path, extra: &[&std::ffi::OsStr]) -> (Child, PathBuf) 
     (qemu, pty)
 }
 
+/// The paper's gains at 2.5 times its speeds (v_r 40 → 100 mm/s, within the e-puck's
+/// 129 mm/s), for the tests that only need the robot under way: QEMU runs in real time,
+/// so a run gets its 200 steps in 40 % of the time; the plan sends them to the firmware.
+fn fast_params() -> Value {
+    json!({"v_r_mm_s": 100, "v_max_mm_s": 102.5, "omega_max_rad_s": 1.8675})
+}
+
+/// Prints how far into its test a phase came, so a slow test shows where its time goes.
+fn phase(t0: std::time::Instant, what: &str) {
+    eprintln!("[{:5.2} s] {what}", t0.elapsed().as_secs_f64());
+}
+
 async fn robot_until(
     c: &reqwest::Client,
     base: &str,
@@ -131,6 +143,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         );
         return;
     };
+    let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let unimp_log = dir.path().join("unimp.log");
     let (qemu, pty) = start_qemu(
@@ -161,6 +174,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         v["link_state"] == "up"
     })
     .await;
+    phase(t0, "link up");
     let firmware = v["firmware"].as_str().expect("firmware named in the hello");
     assert!(firmware.starts_with("hilare-epuck2 "), "{v}");
 
@@ -171,9 +185,11 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         .await
         .expect("sent");
     assert_eq!(r.status(), 200, "{:?}", r.text().await);
-    // A straight, a left turn and a second straight, about 6 s: the firmware
-    // tracking a path and turning, in real time. The rectangle's figures are
-    // the emulator's (simulate_cli, serve_e2e); this compares the image with it.
+    // A straight, a left turn and a second straight, about 7 s: the firmware
+    // tracking a path and turning, in real time, at the paper's speeds (at 2.5
+    // times them the image's cross-track error came 7 % from the emulator's,
+    // too near this test's 10 %). The rectangle's figures are the emulator's
+    // (simulate_cli, serve_e2e); this compares the image with it.
     let path = dir.path().join("path.json");
     let waypoints =
         json!([{"x_mm": 200, "y_mm": 200}, {"x_mm": 350, "y_mm": 200}, {"x_mm": 350, "y_mm": 280}]);
@@ -191,6 +207,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         v["plan"]["state"] == "completed"
     })
     .await;
+    phase(t0, "the run's end");
     let runs: Value = hilare_tests::get_json(&c, format!("{base}/api/v1/robots/q/runs")).await;
     let run = &runs[0];
     assert_eq!(run["reached_final_waypoint"], true, "{runs}");
@@ -212,6 +229,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         .expect("simulate runs");
     assert!(out.status.success(), "{out:?}");
     let sim: Value = serde_json::from_slice(&out.stdout).expect("json");
+    phase(t0, "simulated");
     for key in ["avg_cross_track_error_mm", "duration_s"] {
         let on_qemu = run[key].as_f64().expect("a figure");
         let emulated = sim[key].as_f64().expect("a figure");
@@ -231,6 +249,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     stop(daemon, Signal::SIGINT).await;
     // SIGTERM, not a kill: QEMU flushes its log as it exits.
     stop(qemu, Signal::SIGTERM).await;
+    phase(t0, "stopped");
     let log = std::fs::read_to_string(&unimp_log).expect("QEMU's unimp log");
     let (left, right, writes) = steps_from_bsrr_log(&log);
     eprintln!("GPIOE BSRR writes {writes}: left {left}, right {right}; telemetry {told:?}");
@@ -301,6 +320,7 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
         );
         return;
     };
+    let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let monitor = dir.path().join("monitor.sock");
     let mut monitor_arg = std::ffi::OsString::from("unix:");
@@ -321,8 +341,9 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
     let c = reqwest::Client::new();
     let long = Duration::from_secs(30);
     robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
-    let plan =
-        json!({"start": true, "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
+    phase(t0, "link up");
+    let plan = json!({"start": true, "params": fast_params(),
+        "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
     for reset in 0..2 {
         let r = c
             .put(format!("{base}/api/v1/robots/q/plan"))
@@ -336,11 +357,13 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
                 && v["telemetry"]["steps_left"].as_i64() > Some(200)
         })
         .await;
+        phase(t0, "running; reset");
         reset_chip(&monitor).await;
         let v = robot_until(&c, &base, "the restarted robot", long, |v| {
             v["link_state"] == "up" && v["plan"].is_null() && v["telemetry"]["state"] == "no_plan"
         })
         .await;
+        phase(t0, "link up again");
         assert_eq!(
             v["telemetry"]["steps_left"], 0,
             "a new boot counts from 0: {v}"
@@ -357,6 +380,7 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
     }
     stop(daemon, Signal::SIGINT).await;
     stop(qemu, Signal::SIGTERM).await;
+    phase(t0, "stopped");
 
     // Three boots, three ids, and the daemon said what the resets cost.
     let events = event_lines(&logs);
@@ -388,6 +412,7 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
         );
         return;
     };
+    let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), "none".as_ref()]).await;
     let args = [
@@ -400,8 +425,9 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     let long = Duration::from_secs(30);
     let (daemon, base) = serve_at(1.0, &args).await;
     robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
-    let plan =
-        json!({"start": true, "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
+    phase(t0, "link up");
+    let plan = json!({"start": true, "params": fast_params(),
+        "waypoints": [{"x_mm": 0, "y_mm": 0}, {"x_mm": 700, "y_mm": 0}]});
     let r = c
         .put(format!("{base}/api/v1/robots/q/plan"))
         .json(&plan)
@@ -415,9 +441,13 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     })
     .await;
     // Killed outright: nothing more is sent and the pty's host end closes; the
-    // firmware only notices the silence (1.5 s, the default `stop` policy).
+    // firmware only notices the silence (1.5 s, the default `stop` policy the
+    // daemon announces), which nothing here can watch: QEMU's clock is the host's,
+    // so its timeout and a margin for a loaded machine are waited out.
     stop(daemon, Signal::SIGKILL).await;
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    phase(t0, "running; daemon killed");
+    let silence_ms = hilare_protocol::LinkLoss::DEFAULT.effective_timeout_ms() as u64;
+    tokio::time::sleep(Duration::from_millis(silence_ms + 500)).await;
 
     // A new daemon opens the pty again and finds the robot stopped on its own,
     // its plan still held.
@@ -426,10 +456,12 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
         v["telemetry"]["state"].is_string() && v["plan"]["plan_id"] == plan_id
     })
     .await;
+    phase(t0, "a new daemon sees the robot");
     assert_eq!(v["telemetry"]["state"], "faulted", "{v}");
     let steps = v["telemetry"]["steps_left"].as_i64().expect("steps");
     assert!(steps > 200 && steps < 5000, "stopped part way: {v}");
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Moving, it would make 230 steps in this time.
+    tokio::time::sleep(Duration::from_millis(300)).await;
     let later = robot_until(&c, &base, "telemetry", long, |_| true).await;
     assert_eq!(later["telemetry"]["steps_left"], steps, "{later}");
 
@@ -444,6 +476,8 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
         v["telemetry"]["state"] == "running" && v["telemetry"]["steps_left"].as_i64() > Some(steps)
     })
     .await;
+    phase(t0, "running again");
     stop(daemon, Signal::SIGINT).await;
     stop(qemu, Signal::SIGTERM).await;
+    phase(t0, "stopped");
 }
