@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
-use hilare_tests::{get_json, serve};
+use hilare_tests::{get_json, serve_at, time_scale};
 use serde_json::{json, Value};
 
 /// A loopback port free at the time of asking.
@@ -15,6 +15,12 @@ fn free_port() -> u16 {
         .local_addr()
         .expect("addr")
         .port()
+}
+
+/// `hilare serve` at 4x the suite's time scale: nothing here is a figure of
+/// the robot's run (the bus's lease and timeouts are wall-clock, not scaled).
+async fn serve(args: &[String]) -> (tokio::process::Child, String) {
+    serve_at(4.0 * time_scale(), args).await
 }
 
 fn args(name: &str, log_dir: &std::path::Path, bus: &[&str]) -> Vec<String> {

@@ -34,7 +34,13 @@ async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
         "--log-dir",
     ])
     .arg(&log_dir)
-    .args(hilare_tests::time_scale_args())
+    // Twice the suite's scale: the run's figures are in robot time, and at 10x
+    // they still match the README's to 10 % (its clock, the time scale, is
+    // also what paces the 50 Hz telemetry the MCAP check counts).
+    .args([
+        "--time-scale".to_string(),
+        (2.0 * hilare_tests::time_scale()).to_string(),
+    ])
     .args(extra)
     .stdout(Stdio::piped())
     .stderr(Stdio::null())

@@ -19,6 +19,11 @@ struct Server {
 }
 
 async fn serve(config: &str, extra: &[&str]) -> Server {
+    serve_at(hilare_tests::time_scale(), config, extra).await
+}
+
+/// [`serve`] with its emulated robot at `scale` times real time.
+async fn serve_at(scale: f64, config: &str, extra: &[&str]) -> Server {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = dir.path().join("hilare.toml");
     std::fs::write(&cfg, config).expect("config");
@@ -27,7 +32,7 @@ async fn serve(config: &str, extra: &[&str]) -> Server {
         .arg(&cfg)
         .arg("--log-dir")
         .arg(dir.path().join("logs"))
-        .args(hilare_tests::time_scale_args())
+        .args(["--time-scale".to_string(), scale.to_string()])
         .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -459,35 +464,45 @@ async fn slow_and_idle_clients_are_cut_off_and_the_cap_holds() {
     .await;
     let a = server.addr.clone();
     wait_link_up(&a).await;
-    // Partial headers.
-    let mut s = TcpStream::connect(&a).await.expect("connect");
-    s.write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: x")
-        .await
-        .expect("write");
-    closed_within(&mut s, Duration::from_secs(15)).await;
-    // An idle socket, before and after a request.
-    let mut s = TcpStream::connect(&a).await.expect("connect");
-    closed_within(&mut s, Duration::from_secs(15)).await;
-    let mut s = TcpStream::connect(&a).await.expect("connect");
-    s.write_all(format!("GET /healthz HTTP/1.1\r\nHost: {a}\r\n\r\n").as_bytes())
-        .await
-        .expect("write");
-    closed_within(&mut s, Duration::from_secs(15)).await;
+    // Partial headers; an idle socket, before and after a request; a partial
+    // body. Each on its own connection, all at once: every one is cut off
+    // after its own timeout, whatever the others do.
+    let partial_headers = async {
+        let mut s = TcpStream::connect(&a).await.expect("connect");
+        s.write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: x")
+            .await
+            .expect("write");
+        closed_within(&mut s, Duration::from_secs(15)).await;
+    };
+    let idle = async {
+        let mut s = TcpStream::connect(&a).await.expect("connect");
+        closed_within(&mut s, Duration::from_secs(15)).await;
+    };
+    let idle_after_request = async {
+        let mut s = TcpStream::connect(&a).await.expect("connect");
+        s.write_all(format!("GET /healthz HTTP/1.1\r\nHost: {a}\r\n\r\n").as_bytes())
+            .await
+            .expect("write");
+        closed_within(&mut s, Duration::from_secs(15)).await;
+    };
     // A partial body gets a 408 problem, then the connection is closed.
-    let mut s = TcpStream::connect(&a).await.expect("connect");
-    s.write_all(
-        format!("PUT /api/v1/robots/sim-1/pose HTTP/1.1\r\nHost: {a}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"x_mm\"")
-            .as_bytes(),
-    )
-    .await
-    .expect("write");
-    let mut out = Vec::new();
-    tokio::time::timeout(Duration::from_secs(15), s.read_to_end(&mut out))
+    let partial_body = async {
+        let mut s = TcpStream::connect(&a).await.expect("connect");
+        s.write_all(
+            format!("PUT /api/v1/robots/sim-1/pose HTTP/1.1\r\nHost: {a}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"x_mm\"")
+                .as_bytes(),
+        )
         .await
-        .expect("closed in time")
-        .expect("read");
-    let d = parse(&out).problem(408);
-    assert!(d.contains("did not arrive"), "{d}");
+        .expect("write");
+        let mut out = Vec::new();
+        tokio::time::timeout(Duration::from_secs(15), s.read_to_end(&mut out))
+            .await
+            .expect("closed in time")
+            .expect("read");
+        let d = parse(&out).problem(408);
+        assert!(d.contains("did not arrive"), "{d}");
+    };
+    tokio::join!(partial_headers, idle, idle_after_request, partial_body);
 
     // More idle connections than the cap: those over it are told so at once,
     // and once the idle ones time out the API answers again.
@@ -509,7 +524,14 @@ async fn slow_and_idle_clients_are_cut_off_and_the_cap_holds() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_event_stream_nobody_reads_is_ended() {
-    let server = serve("[server]\nsend_timeout_s = 2\n", &["--no-foxglove"]).await;
+    // No figure depends on the robot's clock here: at 4x the test's scale its
+    // telemetry fills the socket buffers 4x sooner.
+    let server = serve_at(
+        4.0 * hilare_tests::time_scale(),
+        "[server]\nsend_timeout_s = 2\n",
+        &["--no-foxglove"],
+    )
+    .await;
     let a = server.addr.clone();
     wait_link_up(&a).await;
     // An event stream nobody reads is ended, and its slot freed.
@@ -527,7 +549,7 @@ async fn an_event_stream_nobody_reads_is_ended() {
     // Not reading at all: a write fails once the server has closed its end.
     let stalled = Instant::now();
     loop {
-        tokio::time::sleep(Duration::from_secs(1)).await;
+        tokio::time::sleep(Duration::from_millis(100)).await;
         let probe = raw(&a, "GET /api/v1/robots/sim-1 HTTP/1.1", b"").await;
         assert_eq!(probe.status, 200, "the daemon still answers others");
         if s.write_all(b"\r\n").await.is_err() {
