@@ -3,7 +3,7 @@
 //! track` reading them and sending UDP poses to the real `hilare serve`, whose MCAP log must
 //! hold the rendered poses as `/trk/ground_truth`; a frame missing a corner tag gives none.
 
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use hilare_daemon::serve::log::records;
 use hilare_daemon::tools::track::source::write_png;
@@ -12,6 +12,7 @@ use hilare_tests::{hilare_bin, robot_until, serve, stop};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tracked_frames_reach_the_daemon_as_its_ground_truth() {
+    let t0 = Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let udp_port = {
         let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("free port");
@@ -83,6 +84,7 @@ async fn tracked_frames_reach_the_daemon_as_its_ground_truth() {
     )
     .expect("write tracker config");
 
+    let rendered = t0.elapsed();
     let log_dir = dir.path().join("logs");
     let (server, base) = serve(&[
         "--config".into(),
@@ -101,6 +103,7 @@ async fn tracked_frames_reach_the_daemon_as_its_ground_truth() {
         |v| v["link_state"] == "up",
     )
     .await;
+    let linked = t0.elapsed();
     let before_s = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .expect("clock")
@@ -117,6 +120,9 @@ async fn tracked_frames_reach_the_daemon_as_its_ground_truth() {
         .output()
         .await
         .expect("hilare track runs");
+    let tracked = t0.elapsed();
+    // Where the test's time goes (a loaded machine stretches the CPU-bound parts).
+    eprintln!("frames rendered after {rendered:?}, link up after {linked:?}, hilare track done after {tracked:?}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "hilare track failed: {stderr}");
     assert!(stderr.contains("corner tag(s) [2] not found"), "{stderr}");
@@ -124,7 +130,18 @@ async fn tracked_frames_reach_the_daemon_as_its_ground_truth() {
         stderr.contains("9 frames, 8 with the arena's corner tags known, 8 poses sent"),
         "{stderr}"
     );
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // The poses were sent; stop once the daemon has taken them all (the
+    // log's count of them is checked below).
+    let n = poses.len() as u64;
+    robot_until(
+        &client,
+        &base,
+        "trk",
+        "the tracker's poses",
+        Duration::from_secs(10),
+        |v| v["ground_truth"]["received"].as_u64() >= Some(n),
+    )
+    .await;
     assert!(stop(server, nix::sys::signal::Signal::SIGINT)
         .await
         .success());
