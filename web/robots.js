@@ -31,10 +31,19 @@ class RobotModel {
     this.lastState = undefined;
     this.streaming = false;
     this.streamedAt = 0; // when the stream last brought plan or link news
+    this.gone = false; // no longer in the daemon's list: its daemon left the fleet's bus
   }
 
   live() {
-    return Boolean(this.view && this.view.link_state === "up");
+    return Boolean(!this.gone && this.view && this.view.link_state === "up");
+  }
+
+  /** The button's tooltip: the robot, the daemon that drives it, its link. */
+  describe() {
+    const v = this.view;
+    const where = v.host ? ` on ${v.host}` : "";
+    if (this.gone) return `${this.id}${where}: gone, its daemon left the fleet`;
+    return `${this.id}${where}: link ${v.link_state}`;
   }
 
   /** The run state the robot reports, from its latest telemetry. */
@@ -78,6 +87,14 @@ export class Fleet {
     const asked = performance.now();
     const views = await call("GET", "/api/v1/robots");
     const nav = $("robots");
+    const listed = new Set(views.map((v) => v.id));
+    // A robot of another daemon that has left the bus drops out of the list: shown gone, not forgotten.
+    for (const r of this.robots.values()) {
+      if (listed.has(r.id) || r.gone) continue;
+      r.gone = true;
+      r.button.firstChild.className = "badge gone";
+      r.button.title = r.describe();
+    }
     views.forEach((v, i) => {
       let r = this.robots.get(v.id);
       const fresh = !r;
@@ -96,6 +113,7 @@ export class Fleet {
         v.link_error = r.view.link_error;
       }
       r.view = v;
+      r.gone = false;
       // The selected robot's samples come from its stream, or from here while that is down.
       if ((!r.streaming || !this.streamUp) && v.telemetry) r.track(v.telemetry);
       this.syncPlan(r);
@@ -103,7 +121,7 @@ export class Fleet {
       r.button.firstChild.className = `badge ${v.link_state}`;
       r.button.classList.toggle("selected", v.id === this.selected);
       r.button.setAttribute("aria-pressed", String(v.id === this.selected));
-      r.button.title = `${v.id}: link ${v.link_state}`;
+      r.button.title = r.describe();
     });
     if (!this.selected && views.length) this.select(views[0].id);
     this.hooks.changed();
@@ -200,6 +218,11 @@ export function controlReasons(r, draftCount, streamUp = true) {
     return why;
   }
   const v = r.view;
+  if (r.gone) {
+    const gone = `robot ${v.id} is gone: its daemon${v.host ? ` ${v.host}` : ""} left the fleet`;
+    for (const k of Object.keys(why)) why[k] = gone;
+    return why;
+  }
   if (v.link_state !== "up") {
     const down = `robot ${v.id} is not connected (link ${v.link_state})`;
     for (const k of Object.keys(why)) why[k] = down;
@@ -235,8 +258,11 @@ export function showPanel(fleet, draftCount) {
   }
   $("robot-id").textContent = v.id;
   $("robot-id").style.color = r.color;
-  $("link").textContent = v.link_state + (v.link_error ? ` — ${v.link_error}` : "");
-  $("link").className = v.link_state === "up" ? "" : "bad";
+  $("host").textContent = v.host || "–";
+  $("link").textContent = r.gone
+    ? `gone — daemon ${v.host || "?"}, which drives it, left the fleet`
+    : v.link_state + (v.link_error ? ` — ${v.link_error}` : "");
+  $("link").className = r.live() ? "" : "bad";
   $("firmware").textContent = v.firmware ? `${v.firmware} (protocol ${v.protocol_version}, capacity ${v.plan_capacity})` : "–";
   const t = r.telemetry;
   $("pose").textContent = t ? `(${fmt(t.pose.x_mm)}, ${fmt(t.pose.y_mm)}) mm, ${fmt(t.pose.theta_rad, 3)} rad` : "–";
@@ -256,7 +282,8 @@ export function showPanel(fleet, draftCount) {
   progress.hidden = !p || p.state !== "uploading";
   // Conditions of the robot, not of an action: shown while they last, gone when they end.
   const notes = fleet.pollError ? [fleet.pollError] : [];
-  if (v.link_state !== "up") notes.push(`robot ${v.id}: link ${v.link_state}${v.link_error ? ` — ${v.link_error}` : ""}`);
+  if (r.gone) notes.push(`robot ${v.id} is gone: its daemon ${v.host || ""} left the fleet; it comes back when that daemon does`);
+  else if (v.link_state !== "up") notes.push(`robot ${v.id}: link ${v.link_state}${v.link_error ? ` — ${v.link_error}` : ""}`);
   if (!fleet.streamUp) notes.push(`lost the live stream of ${v.id}; reconnecting`);
   if (p && p.state === "failed") notes.push(`upload failed: ${p.error}`);
   else if (lastFailed) notes.push(`upload of plan ${lu.plan_id} failed: ${lu.error}; the robot kept plan ${p.plan_id}`);

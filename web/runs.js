@@ -19,6 +19,12 @@ function fileLink(label, href, filename, onError) {
   }, label);
 }
 
+/** A run's log: it stays on the daemon that drives the robot, which `host` names. */
+function logPath(r, name) {
+  const host = r.view && r.view.host;
+  return `/api/v1/logs/${encodeURIComponent(name)}${host ? `?host=${encodeURIComponent(host)}` : ""}`;
+}
+
 /** Figures of a run still going, or of one that ended; nothing before its first sample. */
 function figure(run, x, d) {
   return run.samples > 0 ? fmt(x, d) : "–";
@@ -56,7 +62,7 @@ export class Runs {
       el("td", { text: figure(run, run.avg_linear_velocity_error_mm_s, 2) }),
       el("td", { text: figure(run, run.duration_s, 1) }),
       el("td", { text: run.active ? "running" : run.end_state || "–" }),
-      el("td", {}, ...links, fileLink("MCAP", `/api/v1/logs/${encodeURIComponent(run.log_file)}`, run.log_file, this.hooks.error)));
+      el("td", {}, ...links, fileLink("MCAP", logPath(r, run.log_file), run.log_file, this.hooks.error)));
   }
 
   /** The run's figures, and the paper's for the same trajectory when the plan run is one of them. */

@@ -4,19 +4,15 @@
 // in docs/screenshots/ that the README shows, and HILARE_SCREENSHOTS=DIR writes them to DIR.
 import { test, before, after } from "node:test";
 import assert from "node:assert/strict";
-import { spawn } from "node:child_process";
-import { mkdtempSync, mkdirSync, existsSync, writeFileSync } from "node:fs";
+import { mkdtempSync, mkdirSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
-import { join, dirname } from "node:path";
-import { fileURLToPath } from "node:url";
-import { chromium } from "playwright-core";
+import { join } from "node:path";
+import { root, bin, serve as start, launch, open as openPage, screen, clickWorld, text } from "./harness.mjs";
 
-const root = join(dirname(fileURLToPath(import.meta.url)), "..", "..");
 const wanted = process.env.HILARE_SCREENSHOTS;
 const shots = wanted === "docs" ? join(root, "docs", "screenshots") : wanted || mkdtempSync(join(tmpdir(), "hilare-ui-shots-"));
 mkdirSync(shots, { recursive: true });
 console.log(`# screenshots in ${shots}`);
-const bin = process.env.HILARE_BIN || [join(root, "target", "release", "hilare"), join(root, "target", "debug", "hilare")].find(existsSync);
 
 const RECTANGLE = [[200, 200], [600, 200], [600, 500], [200, 500]];
 const servers = [];
@@ -24,41 +20,19 @@ let browser;
 
 /** Starts `hilare serve` with these extra arguments; resolves to its base URL. */
 async function serve(...extra) {
-  const logs = mkdtempSync(join(tmpdir(), "hilare-ui-"));
-  const proc = spawn(bin, ["serve", "--listen", "127.0.0.1:0", "--no-foxglove", "--log-dir", logs, ...extra], { stdio: ["ignore", "pipe", "inherit"] });
+  const { proc, base } = await start(...extra);
   servers.push(proc);
-  return new Promise((resolve, reject) => {
-    let out = "";
-    proc.stdout.on("data", (d) => {
-      out += d;
-      const m = out.match(/listening on (http:\/\/\S+)/);
-      if (m) resolve(m[1]);
-    });
-    proc.on("exit", (c) => reject(new Error(`hilare serve exited with ${c}`)));
-    setTimeout(() => reject(new Error("hilare serve did not start")), 30000);
-  });
+  return base;
 }
 
-/** A page of the UI at `base`, its robot's link up; console errors are collected. */
-async function open(base, viewport = { width: 1280, height: 800 }) {
-  const page = await browser.newPage({ viewport });
-  page.consoleErrors = [];
-  page.on("console", (m) => { if (m.type() === "error") page.consoleErrors.push(m.text()); });
-  page.on("pageerror", (e) => page.consoleErrors.push(String(e)));
-  await page.goto(base);
-  await page.waitForFunction(() => document.getElementById("link").textContent.startsWith("up"), null, { timeout: 20000 });
-  return page;
-}
+const open = (base, viewport) => openPage(browser, base, viewport);
 
 let base, page;
 
 before(async () => {
   assert.ok(bin, "build hilare first (cargo build), or set HILARE_BIN");
   base = await serve();
-  browser = await chromium.launch({
-    executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-    args: ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-quic", "--no-first-run", "--disable-component-update", "--disable-sync"],
-  });
+  browser = await launch();
   page = await open(base);
 });
 
@@ -66,20 +40,6 @@ after(async () => {
   if (browser) await browser.close();
   for (const s of servers) s.kill("SIGINT");
 });
-
-async function screen(p, x, y) {
-  const box = await p.locator("#arena").boundingBox();
-  const [sx, sy] = await p.evaluate(([x, y]) => window.hilare.toScreen(x, y), [x, y]);
-  return [box.x + sx, box.y + sy];
-}
-
-async function clickWorld(p, x, y) {
-  await p.mouse.click(...(await screen(p, x, y)));
-}
-
-async function text(p, id) {
-  return (await p.locator(`#${id}`).textContent()).trim();
-}
 
 const scene = (p) => p.evaluate(() => window.hilare.scene());
 
@@ -165,7 +125,7 @@ test("draw the rectangle, place the robot, upload, start, watch it drive, see th
 
   await page.waitForFunction(() => document.querySelectorAll("#runs tr:not(.active) a").length >= 3);
   const hrefs = await page.locator("#runs tr").first().locator("a").evaluateAll((as) => as.map((a) => a.getAttribute("href")));
-  assert.deepEqual(hrefs.map((h) => h.split("/").pop().replace(/hilare-.*\.mcap$/, "LOG")), ["path.svg", "velocity.svg", "LOG"]);
+  assert.deepEqual(hrefs.map((h) => h.split("?")[0].split("/").pop().replace(/hilare-.*\.mcap$/, "LOG")), ["path.svg", "velocity.svg", "LOG"]);
   for (const h of hrefs) {
     const resp = await page.request.get(base + h);
     assert.equal(resp.status(), 200, h);

@@ -463,7 +463,9 @@ async fn remote_sse(s: &AppState, bus: &Arc<Bus>, id: &str, after: Option<u64>) 
         None => Vec::new(),
     };
     // Live events the replay already carried (or older) are not sent again.
-    let mut last = missed.iter().filter_map(|e| e.id).max().or(after);
+    // Not `after` itself: an owner that restarted numbers its events from 1
+    // again, and a client that saw the old owner's would get nothing new.
+    let mut last = missed.iter().filter_map(|e| e.id).max();
     let live = BroadcastStream::new(rx)
         .filter_map(|r| r.ok())
         .filter(move |e| match (e.id, last) {
@@ -472,7 +474,14 @@ async fn remote_sse(s: &AppState, bus: &Arc<Bus>, id: &str, after: Option<u64>) 
                 last = Some(i);
                 true
             }
-            (None, _) => true,
+            // The owner left the bus (this daemon's own `link` event, no id):
+            // when it comes back it numbers its events afresh.
+            (None, _) => {
+                if e.name == "link" {
+                    last = None;
+                }
+                true
+            }
         })
         .map(Some);
     let stopping = WatchStream::from_changes(s.shutdown.clone()).map(|_| None);
