@@ -11,8 +11,7 @@ use std::fs::File;
 use std::io::{self, Read, Write};
 use std::os::fd::{AsFd, OwnedFd};
 use std::path::{Path, PathBuf};
-use std::sync::mpsc;
-use std::thread::JoinHandle;
+use std::sync::{mpsc, Mutex};
 use std::time::Duration;
 
 use hilare_firmware_link::sim::radio::{Radio, RadioConfig, RadioStats};
@@ -262,14 +261,19 @@ pub struct EmulatorStats {
 }
 
 /// A running emulator.
+///
+/// Every emulator of a process is stepped by one thread (`hilare-emulator`),
+/// not one each: an emulated robot's CPU is mostly waking up, and a daemon of
+/// ten robots then wakes once where it woke ten times.
 pub struct Emulator {
     control: mpsc::Sender<Control>,
-    thread: Option<JoinHandle<io::Result<EmulatorStats>>>,
+    // In a Mutex only so that an Emulator is Sync, as a thread's JoinHandle was.
+    done: Option<Mutex<mpsc::Receiver<io::Result<EmulatorStats>>>>,
     path: PathBuf,
 }
 
 impl Emulator {
-    /// Starts the emulator on `pty` in a thread of its own.
+    /// Starts the emulator on `pty`, stepped by the process's emulator thread.
     pub fn spawn(config: EmulatorConfig, pty: Pty) -> Self {
         Self::spawn_tracked(config, pty, None)
     }
@@ -277,14 +281,13 @@ impl Emulator {
     /// The same, with the robot's true pose sent to `tracker` as an emulated tracker sees it.
     pub fn spawn_tracked(config: EmulatorConfig, pty: Pty, tracker: Option<TrackerFeed>) -> Self {
         let (tx, rx) = mpsc::channel();
+        let (done_tx, done) = mpsc::channel();
         let path = pty.path().to_path_buf();
-        let thread = std::thread::Builder::new()
-            .name("hilare-emulator".into())
-            .spawn(move || run(config, pty, rx, tracker))
-            .ok();
+        let machine = Machine::new(config, pty, rx, tracker);
+        let done = stepper::join(machine, done_tx).then(|| Mutex::new(done));
         Self {
             control: tx,
-            thread,
+            done,
             path,
         }
     }
@@ -306,9 +309,11 @@ impl Emulator {
 
     fn finish(&mut self) -> io::Result<EmulatorStats> {
         let _ = self.control.send(Control::Stop);
-        match self.thread.take() {
-            Some(t) => t
-                .join()
+        match self.done.take() {
+            Some(d) => d
+                .into_inner()
+                .unwrap_or_else(|e| e.into_inner())
+                .recv()
                 .map_err(|_| io::Error::other("the emulator thread panicked"))?,
             None => Err(io::Error::other("the emulator thread could not be started")),
         }
@@ -317,7 +322,7 @@ impl Emulator {
 
 impl Drop for Emulator {
     fn drop(&mut self) {
-        if self.thread.is_some() {
+        if self.done.is_some() {
             let _ = self.finish();
         }
     }
@@ -346,72 +351,123 @@ pub struct TrackerFeed {
     pub sink: tokio::sync::mpsc::Sender<crate::truth::TimedPose>,
 }
 
-fn run(
+/// What an emulator needs next, after its turn.
+enum Next {
+    /// It has stopped: what it did.
+    Stopped(EmulatorStats),
+    /// Wake it when the host writes to its pty or after this many ms.
+    Wait(u8),
+    /// Wake it after [`TICK`] (bytes waiting for the pty, no pty, or a stock robot).
+    Tick,
+}
+
+/// One emulated robot between turns: the robot, its radios, its pty and its clocks.
+struct Machine {
     config: EmulatorConfig,
-    pty: Pty,
     control: mpsc::Receiver<Control>,
-    feed: Option<TrackerFeed>,
-) -> io::Result<EmulatorStats> {
-    let mut tracker = feed.map(|f| {
-        (
-            crate::truth::emulated::EmulatedTracker::new(f.config),
-            f.sink,
-        )
-    });
-    let radio = RadioConfig {
-        baud: config.baud,
-        latency_ms: config.latency_ms,
-        loss: config.loss,
-        corrupt: config.corrupt,
-    };
-    let mut uplink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(1));
-    let mut downlink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(2));
-    let mut boots = 1;
-    let mut robot = Emulated::new(&config, &sim_config(&config, boots));
-    let mut pty = Some(pty);
-    let clock = crate::robot::clock::LinkClock::start(config.time_scale);
-    // Virtual time 0 on the daemon's clock, to stamp the tracker's captures.
-    let started_unix_ns = crate::serve::mcap_log::now_ns();
-    let mut sim_ms: u64 = 0;
-    // Robot time given up rather than caught up on (see MAX_LEAP_MS).
-    let mut slipped_ms: u64 = 0;
-    let mut buf = [0u8; 4096];
-    let mut bytes = Vec::new();
-    let mut pending_out: Vec<u8> = Vec::new();
-    loop {
-        while let Ok(c) = control.try_recv() {
+    tracker: Option<(
+        crate::truth::emulated::EmulatedTracker,
+        tokio::sync::mpsc::Sender<crate::truth::TimedPose>,
+    )>,
+    uplink: Radio,
+    downlink: Radio,
+    boots: u32,
+    robot: Emulated,
+    pty: Option<Pty>,
+    clock: crate::robot::clock::LinkClock,
+    /// Virtual time 0 on the daemon's clock, to stamp the tracker's captures.
+    started_unix_ns: u64,
+    sim_ms: u64,
+    /// Robot time given up rather than caught up on (see MAX_LEAP_MS).
+    slipped_ms: u64,
+    bytes: Vec<u8>,
+    pending_out: Vec<u8>,
+}
+
+impl Machine {
+    fn new(
+        config: EmulatorConfig,
+        pty: Pty,
+        control: mpsc::Receiver<Control>,
+        feed: Option<TrackerFeed>,
+    ) -> Self {
+        let tracker = feed.map(|f| {
+            (
+                crate::truth::emulated::EmulatedTracker::new(f.config),
+                f.sink,
+            )
+        });
+        let radio = RadioConfig {
+            baud: config.baud,
+            latency_ms: config.latency_ms,
+            loss: config.loss,
+            corrupt: config.corrupt,
+        };
+        let uplink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(1));
+        let downlink = Radio::new(radio, config.seed.wrapping_mul(2).wrapping_add(2));
+        let robot = Emulated::new(&config, &sim_config(&config, 1));
+        let clock = crate::robot::clock::LinkClock::start(config.time_scale);
+        Self {
+            control,
+            tracker,
+            uplink,
+            downlink,
+            boots: 1,
+            robot,
+            pty: Some(pty),
+            clock,
+            started_unix_ns: crate::serve::mcap_log::now_ns(),
+            sim_ms: 0,
+            slipped_ms: 0,
+            bytes: Vec::new(),
+            pending_out: Vec::new(),
+            config,
+        }
+    }
+
+    /// The pty to wait on.
+    fn wait_fd(&self) -> Option<std::os::fd::BorrowedFd<'_>> {
+        self.pty.as_ref().map(|p| p.master.as_fd())
+    }
+
+    /// Runs the robot up to the wall clock and moves the bytes between it and the pty.
+    fn turn(&mut self) -> Next {
+        while let Ok(c) = self.control.try_recv() {
             match c {
                 Control::Stop => {
-                    return Ok(EmulatorStats {
-                        simulated_ms: sim_ms,
-                        uplink: uplink.stats(),
-                        downlink: downlink.stats(),
-                        boots,
-                        final_speeds: robot.motor_speeds(),
-                        true_pose: robot.true_pose(),
+                    return Next::Stopped(EmulatorStats {
+                        simulated_ms: self.sim_ms,
+                        uplink: self.uplink.stats(),
+                        downlink: self.downlink.stats(),
+                        boots: self.boots,
+                        final_speeds: self.robot.motor_speeds(),
+                        true_pose: self.robot.true_pose(),
                     })
                 }
                 Control::RestartRobot => {
-                    boots += 1;
-                    robot = Emulated::new(&config, &sim_config(&config, boots));
+                    self.boots += 1;
+                    self.robot = Emulated::new(&self.config, &sim_config(&self.config, self.boots));
                 }
                 Control::Stall { ms } => {
-                    let until = (sim_ms + ms as u64) * 1_000_000;
-                    uplink.stall_until(until);
-                    downlink.stall_until(until);
+                    let until = (self.sim_ms + ms as u64) * 1_000_000;
+                    self.uplink.stall_until(until);
+                    self.downlink.stall_until(until);
                 }
-                Control::ClosePty => pty = None,
-                Control::ReplacePty(p) => pty = Some(p),
+                Control::ClosePty => self.pty = None,
+                Control::ReplacePty(p) => self.pty = Some(p),
             }
         }
-        let clock_ms = clock.ms();
+        let clock_ms = self.clock.ms();
         // A starved emulator thread slips behind the wall clock rather than
         // leaping: a leap is host silence the host never made, in robot time,
         // and a long one stops the plan on a link loss that never happened
         // (at ten times real time, 150 ms of a loaded machine's wall clock).
-        slipped_ms = slipped_ms.max(clock_ms.saturating_sub(sim_ms + MAX_LEAP_MS));
-        let target_ms = clock_ms - slipped_ms;
-        if let Some(p) = pty.as_mut() {
+        self.slipped_ms = self
+            .slipped_ms
+            .max(clock_ms.saturating_sub(self.sim_ms + MAX_LEAP_MS));
+        let target_ms = clock_ms - self.slipped_ms;
+        if let Some(p) = self.pty.as_mut() {
+            let mut buf = [0u8; 4096];
             loop {
                 match p.master.read(&mut buf) {
                     Ok(0) => break,
@@ -420,7 +476,9 @@ fn run(
                     // would otherwise act on them in the past, which no robot
                     // does, and the host would see its robot move faster
                     // than it can.
-                    Ok(n) => uplink.send(target_ms.max(sim_ms) * 1_000_000, &buf[..n]),
+                    Ok(n) => self
+                        .uplink
+                        .send(target_ms.max(self.sim_ms) * 1_000_000, &buf[..n]),
                     Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
                     Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                     // EIO: no client has the slave open right now.
@@ -428,32 +486,33 @@ fn run(
                 }
             }
         }
-        while sim_ms < target_ms {
-            sim_ms += 1;
+        while self.sim_ms < target_ms {
+            self.sim_ms += 1;
+            let sim_ms = self.sim_ms;
             let now_ns = sim_ms * 1_000_000;
-            bytes.clear();
-            uplink.recv(now_ns, &mut bytes);
-            robot.host_send(&bytes);
-            robot.step_ms();
-            if let Some((t, sink)) = tracker.as_mut() {
-                t.observe(sim_ms, robot.true_pose());
+            self.bytes.clear();
+            self.uplink.recv(now_ns, &mut self.bytes);
+            self.robot.host_send(&self.bytes);
+            self.robot.step_ms();
+            if let Some((t, sink)) = self.tracker.as_mut() {
+                t.observe(sim_ms, self.robot.true_pose());
                 while let Some(s) = t.poll(sim_ms) {
                     // Robot time lags the wall clock by what the emulator slipped
                     // (a starved thread): add it back, so a capture is stamped
                     // when it happened on the daemon's clock, as odometry is.
-                    let wall = clock.wall(s.capture_ms + slipped_ms);
-                    let t_ns = started_unix_ns + wall.as_nanos() as u64;
+                    let wall = self.clock.wall(s.capture_ms + self.slipped_ms);
+                    let t_ns = self.started_unix_ns + wall.as_nanos() as u64;
                     let _ = sink.try_send(crate::truth::TimedPose { t_ns, pose: s.pose });
                 }
             }
-            downlink.send(now_ns, &robot.host_take());
-            downlink.recv(now_ns, &mut pending_out);
+            self.downlink.send(now_ns, &self.robot.host_take());
+            self.downlink.recv(now_ns, &mut self.pending_out);
         }
-        if let Some(p) = pty.as_mut() {
-            while !pending_out.is_empty() {
-                match p.master.write(&pending_out) {
+        if let Some(p) = self.pty.as_mut() {
+            while !self.pending_out.is_empty() {
+                match p.master.write(&self.pending_out) {
                     Ok(n) => {
-                        pending_out.drain(..n);
+                        self.pending_out.drain(..n);
                     }
                     Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                     Err(_) => break,
@@ -461,22 +520,124 @@ fn run(
             }
         }
         // Bytes nobody reads are lost, as over the air; keep a bounded backlog.
-        if pending_out.len() > 64 * 1024 || pty.is_none() {
-            pending_out.clear();
+        if self.pending_out.len() > 64 * 1024 || self.pty.is_none() {
+            self.pending_out.clear();
         }
-        let in_flight_until_ns = uplink.busy_until_ns().max(downlink.busy_until_ns())
-            + u64::from(config.latency_ms) * 1_000_000;
-        let idle = matches!(robot, Emulated::Hilare(_))
-            && pending_out.is_empty()
-            && in_flight_until_ns < sim_ms * 1_000_000;
-        match pty.as_ref() {
-            Some(p) if idle => wait_for_host(&p.master),
-            _ => std::thread::sleep(TICK),
+        if !matches!(self.robot, Emulated::Hilare(_))
+            || !self.pending_out.is_empty()
+            || self.pty.is_none()
+        {
+            return Next::Tick;
+        }
+        let in_flight_until_ns = self
+            .uplink
+            .busy_until_ns()
+            .max(self.downlink.busy_until_ns())
+            + u64::from(self.config.latency_ms) * 1_000_000;
+        let now_ns = self.sim_ms * 1_000_000;
+        if in_flight_until_ns < now_ns {
+            return Next::Wait(IDLE_WAIT_MS);
+        }
+        // Bytes on the air: back when they have all landed (the host's
+        // writes wake it at once), and at most as late as an idle robot's.
+        let wall_ms = (in_flight_until_ns - now_ns) as f64 / 1e6 / self.config.time_scale.max(1e-3);
+        Next::Wait((wall_ms.ceil() as u8).clamp(1, IDLE_WAIT_MS))
+    }
+}
+
+/// The process's emulator thread: it steps every emulator, then waits on all their ptys at once.
+mod stepper {
+    use std::io;
+    use std::sync::{mpsc, Mutex};
+
+    use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+
+    use super::{EmulatorStats, Machine, Next, IDLE_WAIT_MS, TICK};
+
+    type Joining = (Machine, mpsc::Sender<io::Result<EmulatorStats>>);
+
+    /// The running thread's inbox; `None` while no emulator runs.
+    static INBOX: Mutex<Option<mpsc::Sender<Joining>>> = Mutex::new(None);
+
+    /// Hands `machine` to the emulator thread (started if need be); false if none could start.
+    pub(super) fn join(machine: Machine, done: mpsc::Sender<io::Result<EmulatorStats>>) -> bool {
+        let mut inbox = INBOX.lock().unwrap_or_else(|e| e.into_inner());
+        let mut joining = (machine, done);
+        if let Some(tx) = inbox.as_ref() {
+            match tx.send(joining) {
+                Ok(()) => return true,
+                // The thread has gone (it panicked): start another.
+                Err(mpsc::SendError(j)) => joining = j,
+            }
+        }
+        let (tx, rx) = mpsc::channel();
+        let _ = tx.send(joining);
+        let started = std::thread::Builder::new()
+            .name("hilare-emulator".into())
+            .spawn(move || run(rx))
+            .is_ok();
+        *inbox = started.then_some(tx);
+        started
+    }
+
+    fn run(inbox: mpsc::Receiver<Joining>) {
+        let mut machines: Vec<Joining> = Vec::new();
+        loop {
+            machines.extend(inbox.try_iter());
+            if machines.is_empty() {
+                // Leave only with nothing on the way: `join` sends under this lock.
+                let mut slot = INBOX.lock().unwrap_or_else(|e| e.into_inner());
+                machines.extend(inbox.try_iter());
+                if machines.is_empty() {
+                    *slot = None;
+                    return;
+                }
+            }
+            let mut wait_ms = IDLE_WAIT_MS;
+            let mut tick = false;
+            let mut i = 0;
+            while i < machines.len() {
+                match machines[i].0.turn() {
+                    Next::Stopped(stats) => {
+                        // Its pty closed before `stop` returns, as when it had a thread.
+                        let (machine, done) = machines.swap_remove(i);
+                        drop(machine);
+                        let _ = done.send(Ok(stats));
+                    }
+                    Next::Wait(ms) => {
+                        wait_ms = wait_ms.min(ms);
+                        i += 1;
+                    }
+                    Next::Tick => {
+                        tick = true;
+                        i += 1;
+                    }
+                }
+            }
+            if tick {
+                std::thread::sleep(TICK);
+                continue;
+            }
+            let mut fds: Vec<PollFd<'_>> = machines
+                .iter()
+                .filter_map(|(m, _)| m.wait_fd())
+                .map(|fd| PollFd::new(fd, PollFlags::POLLIN))
+                .collect();
+            // Readable (or timed out): the next turn reads it at once.
+            let polled = poll(&mut fds, PollTimeout::from(wait_ms));
+            let hung = fds.iter().any(|f| {
+                f.revents()
+                    .is_some_and(|r| r.intersects(PollFlags::POLLHUP | PollFlags::POLLERR))
+            });
+            // Hung up or failed: no waiting on it, but no spinning either.
+            if hung || polled.is_err() {
+                std::thread::sleep(TICK);
+            }
         }
     }
 }
 
-/// The emulator's step while bytes are on the air (or the robot is a stock one).
+/// The emulator's step while bytes wait for the pty (or the robot is a stock one).
 const TICK: Duration = Duration::from_micros(500);
 
 /// Longest an idle emulator sleeps: what the robot sends of its own accord
@@ -484,19 +645,3 @@ const TICK: Duration = Duration::from_micros(500);
 /// CPU is waking up, not physics: 2,000 wake-ups a second each at [`TICK`],
 /// 200,000 for the fleet benchmark's 100 robots on two cores.
 const IDLE_WAIT_MS: u8 = 2;
-
-/// Waits until the host writes (at once, so a command is not held back) or
-/// [`IDLE_WAIT_MS`] passes.
-fn wait_for_host(master: &File) {
-    use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
-    let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
-    match poll(&mut fds, PollTimeout::from(IDLE_WAIT_MS)) {
-        // Readable (or timed out): the loop reads it at once.
-        Ok(_)
-            if fds[0]
-                .revents()
-                .is_none_or(|r| !r.intersects(PollFlags::POLLHUP | PollFlags::POLLERR)) => {}
-        // Hung up or failed: no waiting on it, but no spinning either.
-        _ => std::thread::sleep(TICK),
-    }
-}
