@@ -138,6 +138,9 @@ pub const MAX_REORDER_NS: u64 = 2_000_000_000;
 /// Most true poses a robot takes a second (by receive time); more are dropped and counted.
 pub const MAX_RATE_PER_S: u64 = 1_000;
 
+/// Receive time over which a correction measures the robot's velocity.
+const VELOCITY_SPAN_NS: u64 = 200_000_000;
+
 /// True poses held until odometry reaches their capture time, for correction.
 const MAX_PENDING: usize = 1_024;
 
@@ -274,10 +277,18 @@ impl TruthRecorder {
     /// is how long a request takes to reach the robot.
     pub fn correction(&mut self, now_ns: u64, uplink_ns: u64) -> Option<correct::Decision> {
         let run = self.open.values().find(|r| r.ended_ns.is_none())?;
-        let [.., a, b] = run.odom.as_slice() else {
-            return None;
-        };
+        let b = run.odom.last()?;
         b.segment?;
+        // Velocity over a span of receive times, not the last two samples:
+        // telemetry a radio held back arrives in a burst, microseconds apart,
+        // which would read as a robot moving at kilometres a second and throw
+        // its corrected odometry metres ahead.
+        let a = run
+            .odom
+            .iter()
+            .rev()
+            .find(|o| b.t_ns.saturating_sub(o.t_ns) >= VELOCITY_SPAN_NS)?;
+        a.segment?;
         let dt = (b.t_ns.saturating_sub(a.t_ns)).max(1) as f64 * 1e-9;
         let latest = correct::LatestOdometry {
             pose: b.pose,
@@ -646,9 +657,11 @@ mod tests {
     /// to the line (τ = 0.5 s), moving the robot with it. A tracker sees it
     /// every 10 ms, `latency_ms` late, stamped (or not) with its capture time;
     /// telemetry comes at 50 Hz; corrections land 5 ms after they are sent
-    /// and are acknowledged 10 ms after. Returns the largest error of
-    /// odometry (true − odometric y) after the first 5 s, and the corrections.
-    fn corrected_run(latency_ms: u64, period_ms: u64, stamped: bool) -> (f64, u64) {
+    /// and are acknowledged 10 ms after; with `burst_ms`, the radio holds
+    /// telemetry back and delivers it in a burst every `burst_ms`, a
+    /// microsecond apart. Returns the largest error of odometry (true −
+    /// odometric y) after the first 5 s, and the corrections.
+    fn corrected_run(latency_ms: u64, period_ms: u64, stamped: bool, burst_ms: u64) -> (f64, u64) {
         let mut r = TruthRecorder::with_correction(correct::CorrectorConfig {
             period_ns: period_ms * MS,
             ..correct::CorrectorConfig::default()
@@ -658,6 +671,7 @@ mod tests {
         let mut landing: Option<(u64, Pose)> = None;
         let mut ack: Option<u64> = None;
         let mut in_flight: VecDeque<(u64, TimedPose)> = VecDeque::new();
+        let mut held: Vec<Pose> = Vec::new();
         let mut worst = 0.0f64;
         for ms in 0..30_000u64 {
             let now = T0 + ms * MS;
@@ -677,14 +691,19 @@ mod tests {
                 ack = None;
             }
             if ms % 20 == 0 {
-                r.odometry(
-                    1,
-                    OdomSample {
-                        t_ns: now,
-                        pose: Pose::new(x as f32, y_odom as f32, 0.0),
-                        segment: Some((Waypoint::new(0.0, 0.0), Waypoint::new(10_000.0, 0.0))),
-                    },
-                );
+                held.push(Pose::new(x as f32, y_odom as f32, 0.0));
+            }
+            if burst_ms == 0 || ms % burst_ms == 0 {
+                for (i, pose) in held.drain(..).enumerate() {
+                    r.odometry(
+                        1,
+                        OdomSample {
+                            t_ns: now + i as u64 * 1_000,
+                            pose,
+                            segment: Some((Waypoint::new(0.0, 0.0), Waypoint::new(10_000.0, 0.0))),
+                        },
+                    );
+                }
             }
             if ms % 10 == 0 {
                 let seen = TimedPose {
@@ -723,17 +742,28 @@ mod tests {
     #[test]
     fn correction_with_a_latency_longer_than_its_period_stays_bounded() {
         // The reviewer's diverging case: 200 ms of tracker latency, a 100 ms period.
-        let (worst, n) = corrected_run(200, 100, true);
+        let (worst, n) = corrected_run(200, 100, true, 0);
         assert!(n > 10, "it corrects: {n}");
         assert!(worst < 3.0, "bounded: {worst:.1} mm off, {n} corrections");
-        let (worst, n) = corrected_run(30, 1_000, true);
+        let (worst, n) = corrected_run(30, 1_000, true, 0);
         assert!(worst < 4.0 && n > 10, "{worst:.1} mm, {n}");
+    }
+
+    #[test]
+    fn telemetry_arriving_in_bursts_does_not_throw_odometry_ahead() {
+        // A loaded host or a radio that holds frames back: 50 Hz telemetry
+        // delivered five samples at a time. Measured from the last two
+        // samples' receive times, the robot's speed read 800 m/s and one
+        // correction put odometry metres ahead (truth_e2e, on a busy machine).
+        let (worst, n) = corrected_run(30, 1_000, true, 100);
+        assert!(n > 10, "it corrects: {n}");
+        assert!(worst < 6.0, "bounded: {worst:.1} mm off, {n} corrections");
     }
 
     #[test]
     fn a_tracker_without_latency_or_stamps_still_corrects() {
         // Placed at its receive time, each pose is newer than any odometry yet.
-        let (worst, n) = corrected_run(0, 1_000, false);
+        let (worst, n) = corrected_run(0, 1_000, false, 0);
         assert!(n > 10, "it corrects: {n}");
         assert!(worst < 4.0, "{worst:.1} mm");
     }
