@@ -779,15 +779,20 @@ mod tests {
                 r_mm: 20.0,
             }));
         }
-        // Few samples: the planner tries 50, 100, then 200 before it gives up, as it
+        // Few samples: the planner tries 100, 200, then 400 before it gives up, as it
         // tries 400 to 1600 at the default; the ring has no gap at any count.
         let few = PlanQuery {
-            samples: 50,
+            samples: 100,
             ..query(1)
         };
         let e = plan(&a, &few).expect_err("walled off");
-        assert!(matches!(e, PlanError::NoPath { samples: 200, .. }), "{e}");
+        assert!(matches!(e, PlanError::NoPath { samples: 400, .. }), "{e}");
+        // So few samples do reach that goal without the ring: the ring is why.
         let a = arena();
+        assert!(
+            plan(&a, &few).is_ok(),
+            "the open arena's goal at 100 samples"
+        );
         let inside = PlanQuery {
             to: (500.0, 700.0),
             ..query(1)
