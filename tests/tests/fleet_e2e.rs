@@ -17,10 +17,12 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// `hilare serve` at 4x the suite's time scale: nothing here is a figure of
-/// the robot's run (the bus's lease and timeouts are wall-clock, not scaled).
+/// `hilare serve` at twice the suite's time scale, as serve_e2e: the bus's
+/// lease and timeouts are wall-clock, but the run must complete and stream
+/// its telemetry, and the robot's 1.5 s link-loss timeout shrinks with the
+/// scale (at 20x a 75 ms stall of the owner on a busy machine faulted it).
 async fn serve(args: &[String]) -> (tokio::process::Child, String) {
-    serve_at(4.0 * time_scale(), args).await
+    serve_at(2.0 * time_scale(), args).await
 }
 
 fn args(name: &str, log_dir: &std::path::Path, bus: &[&str]) -> Vec<String> {
