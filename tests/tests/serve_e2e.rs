@@ -397,6 +397,41 @@ async fn problem(r: reqwest::Response, status: u16) -> String {
     detail
 }
 
+/// PUTs JSON `body` to `path` on `addr` as a client that waits for an early
+/// answer would: the headers first, the body only if no answer came within
+/// 200 ms. Returns the status and the answer's body.
+async fn early_answer(addr: &str, path: &str, body: &str) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let head = format!(
+        "PUT {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes()).await.expect("headers");
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    let first = tokio::time::timeout(Duration::from_millis(200), s.read(&mut buf)).await;
+    match first {
+        Ok(n) => answer.extend_from_slice(&buf[..n.expect("read")]),
+        // No early answer: send the body (its error, if the server closes, is its answer).
+        Err(_) => {
+            let _ = s.write_all(body.as_bytes()).await;
+        }
+    }
+    let _ = tokio::time::timeout(Duration::from_secs(5), s.read_to_end(&mut answer)).await;
+    let text = String::from_utf8_lossy(&answer).into_owned();
+    let status = text
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("no HTTP answer: {text:?}"));
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    (status, body)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_clear_problems() {
     let server = serve(&[], &[]).await;
@@ -528,7 +563,26 @@ async fn bad_input_gets_clear_problems() {
         r#"{{"waypoints":[{}]}}"#,
         vec![r#"{"x_mm":1.000000000,"y_mm":2.000000000}"#; 40_000].join(",")
     );
-    problem(send(huge).await.expect("sent"), 413).await;
+    // Sent the way curl sends it: the headers, then the body only if the
+    // server has not answered yet. The server answers from Content-Length
+    // without reading the body and closes; a client still writing the body
+    // then meets a broken pipe before it reads the answer, as reqwest did.
+    let addr = plan
+        .trim_start_matches("http://")
+        .split('/')
+        .next()
+        .expect("host:port")
+        .to_string();
+    let (status, body) = early_answer(&addr, "/api/v1/robots/sim-1/plan", &huge).await;
+    assert_eq!(status, 413, "{body}");
+    let v: Value = serde_json::from_str(&body).expect("problem JSON");
+    assert_eq!(v["status"], 413);
+    assert!(
+        v["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("larger than")),
+        "{v}"
+    );
     let r = c
         .put(&plan)
         .body(rectangle().to_string())
