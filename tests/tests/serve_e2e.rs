@@ -399,8 +399,8 @@ async fn problem(r: reqwest::Response, status: u16) -> String {
 
 /// PUTs JSON `body` to `path` on `addr` as a client that waits for an early
 /// answer would: the headers first, the body only if no answer came within
-/// 200 ms. Returns the status and the answer's body.
-async fn early_answer(addr: &str, path: &str, body: &str) -> (u16, String) {
+/// 200 ms. Returns the answer.
+async fn early_answer(addr: &str, path: &str, body: &str) -> hilare_tests::Answer {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
     let head = format!(
@@ -419,17 +419,7 @@ async fn early_answer(addr: &str, path: &str, body: &str) -> (u16, String) {
         }
     }
     let _ = tokio::time::timeout(Duration::from_secs(5), s.read_to_end(&mut answer)).await;
-    let text = String::from_utf8_lossy(&answer).into_owned();
-    let status = text
-        .split(' ')
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or_else(|| panic!("no HTTP answer: {text:?}"));
-    let body = text
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_string())
-        .unwrap_or_default();
-    (status, body)
+    hilare_tests::parse_http_answer(&answer)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -573,16 +563,10 @@ async fn bad_input_gets_clear_problems() {
         .next()
         .expect("host:port")
         .to_string();
-    let (status, body) = early_answer(&addr, "/api/v1/robots/sim-1/plan", &huge).await;
-    assert_eq!(status, 413, "{body}");
-    let v: Value = serde_json::from_str(&body).expect("problem JSON");
-    assert_eq!(v["status"], 413);
-    assert!(
-        v["detail"]
-            .as_str()
-            .is_some_and(|d| d.contains("larger than")),
-        "{v}"
-    );
+    let detail = early_answer(&addr, "/api/v1/robots/sim-1/plan", &huge)
+        .await
+        .problem(413);
+    assert!(detail.contains("larger than"), "{detail}");
     let r = c
         .put(&plan)
         .body(rectangle().to_string())

@@ -5,10 +5,11 @@
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 use tokio::process::{Child, Command};
+
+use hilare_tests::{parse_http_answer, Answer};
 
 struct Server {
     child: Child,
@@ -86,38 +87,6 @@ impl Server {
     }
 }
 
-/// An answer read off the wire: status, lower-case headers, body.
-#[derive(Debug)]
-struct Answer {
-    status: u16,
-    headers: Vec<(String, String)>,
-    body: String,
-}
-
-impl Answer {
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(k, _)| k == name)
-            .map(|(_, v)| v.as_str())
-    }
-
-    /// Asserts a problem+json answer with `status`; returns its detail.
-    fn problem(&self, status: u16) -> String {
-        assert_eq!(self.status, status, "{self:?}");
-        assert_eq!(
-            self.header("content-type"),
-            Some("application/problem+json"),
-            "{self:?}"
-        );
-        let v: Value = serde_json::from_str(&self.body).expect("problem JSON");
-        assert_eq!(v["status"], status);
-        let detail = v["detail"].as_str().expect("detail").to_string();
-        assert!(detail.len() > 20, "{detail}");
-        detail
-    }
-}
-
 /// Sends `head` (with `Host: ADDR` unless it has one, and `Connection: close`)
 /// and `body` as they are, and reads the whole answer.
 async fn raw(addr: &str, head: &str, body: &[u8]) -> Answer {
@@ -137,27 +106,7 @@ async fn raw(addr: &str, head: &str, body: &[u8]) -> Answer {
         .await
         .expect("answered in time")
         .expect("read");
-    parse(&out)
-}
-
-fn parse(out: &[u8]) -> Answer {
-    let text = String::from_utf8_lossy(out);
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let mut lines = head.split("\r\n");
-    let status = lines
-        .next()
-        .and_then(|l| l.split(' ').nth(1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("no status line in {text:?}"));
-    let headers = lines
-        .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
-        .collect();
-    Answer {
-        status,
-        headers,
-        body: body.to_string(),
-    }
+    parse_http_answer(&out)
 }
 
 async fn wait_link_up(addr: &str) {
@@ -499,7 +448,7 @@ async fn slow_and_idle_clients_are_cut_off_and_the_cap_holds() {
             .await
             .expect("closed in time")
             .expect("read");
-        let d = parse(&out).problem(408);
+        let d = parse_http_answer(&out).problem(408);
         assert!(d.contains("did not arrive"), "{d}");
     };
     tokio::join!(partial_headers, idle, idle_after_request, partial_body);
