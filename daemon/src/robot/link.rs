@@ -119,8 +119,8 @@ pub fn open_port(device: &str, baud: u32) -> Result<SerialStream, LinkError> {
         })
 }
 
-/// What a failed read from a robot's device means.
-pub fn read_error(e: std::io::Error) -> LinkError {
+/// What a failed read from or write to a robot's device means.
+pub fn device_error(e: std::io::Error) -> LinkError {
     // EIO, ENODEV, ENXIO: a pty whose other side closed, or a USB/rfcomm device that vanished.
     if matches!(e.raw_os_error(), Some(5) | Some(19) | Some(6)) {
         LinkError::DeviceClosed
@@ -223,7 +223,11 @@ impl SerialLink {
         let mut frame = [0u8; MAX_FRAME_LEN];
         let now = self.now();
         while let Some(n) = self.link.poll_transmit(now, &mut frame) {
-            self.port.write_all(&frame[..n]).await?;
+            // A write to a pty whose other side closed fails with EIO, as a read does.
+            self.port
+                .write_all(&frame[..n])
+                .await
+                .map_err(device_error)?;
         }
         let wake_in_ms = self.link.poll_timeout(now).saturating_since(now);
         let wake = (Instant::now() + self.clock.wall(wake_in_ms as u64)).min(deadline);
@@ -234,7 +238,7 @@ impl SerialLink {
                     let now = self.now();
                     self.link.push_bytes(now, &self.rx[..n]);
                 }
-                Err(e) => return Err(read_error(e)),
+                Err(e) => return Err(device_error(e)),
             },
             _ = tokio::time::sleep_until(wake.into()) => {}
         }

@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
 
 use crate::robot::link::{
-    fresh_nonce, open_port, read_error, LinkError, LinkOptions, UploadReport,
+    fresh_nonce, open_port, device_error, LinkError, LinkOptions, UploadReport,
 };
 use crate::robot::reconnect::{wait_refusing, Backoff, Waited};
 
@@ -953,7 +953,7 @@ async fn drive(
             }
         }
         if let Some(e) = write_error {
-            break read_error(e);
+            break device_error(e);
         }
         while let Some(ev) = core.poll_event() {
             if matches!(ev, SessionEvent::Link(LinkEvent::Up(_))) {
@@ -981,7 +981,7 @@ async fn drive(
             r = port.read(&mut buf) => match r {
                 Ok(0) => break LinkError::DeviceClosed,
                 Ok(n) => core.push_bytes(now(), &buf[..n]),
-                Err(e) => break read_error(e),
+                Err(e) => break device_error(e),
             },
             _ = out.room() => out.flush(),
             _ = tokio::time::sleep_until(wake.into()) => {}
