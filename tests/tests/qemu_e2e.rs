@@ -7,6 +7,13 @@
 //! found through `HILARE_QEMU_ELF`; without it the test says so and passes,
 //! and `.ci/run` always sets it.
 //!
+//! The image runs [`scale`] times faster than real time, as the emulated
+//! robots of the other tests do (`hilare_epuck2::qemu`): QEMU's loader leaves
+//! the scale where the image reads it at boot, which makes its 1 ms tick, and
+//! with it everything the firmware times, that much faster, and the daemon's
+//! link runs at the same scale (`serve_at`). Every figure checked is in robot
+//! time, counted by the image's own tick.
+//!
 //! The link coming up at all checks one thing QEMU does differently from the
 //! chip: its USART never raises the transmit-empty interrupt, so every byte
 //! the firmware sends leaves because the 1 ms tick pends USART3 while bytes
@@ -22,7 +29,8 @@ use tokio::io::AsyncBufReadExt;
 use tokio::process::Child;
 
 use hilare_daemon::serve::log::records;
-use hilare_tests::{hilare_bin, serve_at, stop};
+use hilare_epuck2::qemu::{systick_reload, CLOCK_ADDR, MAX_TIME_SCALE, TIME_SCALE_ADDR};
+use hilare_tests::{hilare_bin, serve_at, stop, time_scale};
 
 /// The firmware's GPIOE inputs of each motor, IN1..IN4 (pins.rs, from board.h).
 const LEFT_INPUTS: [u32; 4] = [9, 8, 11, 10];
@@ -40,12 +48,24 @@ const HALF_STEP_TABLE: [[bool; 4]; 8] = [
     [true, false, false, false],
 ];
 
-/// Starts QEMU with the image, USART3 (the third `-serial`) on a new pty, and
-/// `extra` arguments; returns it and the pty.
+/// How many times faster than real time the image and the daemon's link to it
+/// run: the tests' [`time_scale`], in whole numbers, as the image takes it.
+fn scale() -> u32 {
+    (time_scale().round() as u32).clamp(1, MAX_TIME_SCALE)
+}
+
+/// Starts QEMU with the image at [`scale`], USART3 (the third `-serial`) on a
+/// new pty, and `extra` arguments; returns it and the pty.
 async fn start_qemu(elf: &Path, extra: &[&std::ffi::OsStr]) -> (Child, PathBuf) {
+    // Written again at every system reset, so a reset image keeps its scale.
+    let time_scale = format!(
+        "loader,addr={TIME_SCALE_ADDR:#x},data={},data-len=4",
+        scale()
+    );
     let mut qemu = tokio::process::Command::new("qemu-system-arm")
         .args(["-M", "netduinoplus2", "-nographic"])
         .args(["-serial", "null", "-serial", "null", "-serial", "pty"])
+        .args(["-device", &time_scale])
         .args(extra)
         .arg("-kernel")
         .arg(elf)
@@ -70,8 +90,8 @@ async fn start_qemu(elf: &Path, extra: &[&std::ffi::OsStr]) -> (Child, PathBuf) 
 }
 
 /// The paper's gains at 2.5 times its speeds (v_r 40 → 100 mm/s, within the e-puck's
-/// 129 mm/s), for the tests that only need the robot under way: QEMU runs in real time,
-/// so a run gets its 200 steps in 40 % of the time; the plan sends them to the firmware.
+/// 129 mm/s), for the tests that only need the robot under way: a run gets its 200
+/// steps in 40 % of the time; the plan sends them to the firmware.
 fn fast_params() -> Value {
     json!({"v_r_mm_s": 100, "v_max_mm_s": 102.5, "omega_max_rad_s": 1.8675})
 }
@@ -146,11 +166,12 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let unimp_log = dir.path().join("unimp.log");
+    let monitor = dir.path().join("monitor.sock");
     let (qemu, pty) = start_qemu(
         Path::new(&elf),
         &[
             "-monitor".as_ref(),
-            "none".as_ref(),
+            monitor_arg(&monitor).as_os_str(),
             // Every unmodelled-device access, GPIOE's BSRR writes among them.
             "-d".as_ref(),
             "unimp".as_ref(),
@@ -160,7 +181,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     )
     .await;
     let (daemon, base) = serve_at(
-        1.0,
+        f64::from(scale()),
         &[
             "--robot".into(),
             format!("q={}", pty.display()),
@@ -177,6 +198,13 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     phase(t0, "link up");
     let firmware = v["firmware"].as_str().expect("firmware named in the hello");
     assert!(firmware.starts_with("hilare-epuck2 "), "{v}");
+    // The scale reached the image: its tick is SysTick's reload (SYST_RVR).
+    assert_eq!(
+        word_at(&monitor, 0xE000_E014).await,
+        systick_reload(scale()),
+        "SysTick's reload at scale {}",
+        scale()
+    );
 
     let r = c
         .put(format!("{base}/api/v1/robots/q/pose"))
@@ -185,8 +213,8 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         .await
         .expect("sent");
     assert_eq!(r.status(), 200, "{:?}", r.text().await);
-    // A straight, a left turn and a second straight, about 7 s: the firmware
-    // tracking a path and turning, in real time, at the paper's speeds (at 2.5
+    // A straight, a left turn and a second straight, about 7 s of robot time:
+    // the firmware tracking a path and turning at the paper's speeds (at 2.5
     // times them the image's cross-track error came 7 % from the emulator's,
     // too near this test's 10 %). The rectangle's figures are the emulator's
     // (simulate_cli, serve_e2e); this compares the image with it.
@@ -201,16 +229,32 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         .send()
         .await
         .expect("sent");
+    let sent = std::time::Instant::now();
     assert_eq!(r.status(), 202, "{:?}", r.text().await);
-    // QEMU runs in real time.
-    let end = robot_until(&c, &base, "the run's end", Duration::from_secs(60), |v| {
-        v["plan"]["state"] == "completed"
-    })
+    // Polled often: at time scale 5 the run takes 1.4 s of wall clock.
+    let every = Duration::from_millis(20);
+    let end = hilare_tests::robot_until_every(
+        &c,
+        &base,
+        "q",
+        "the run's end",
+        Duration::from_secs(60),
+        every,
+        |v| v["plan"]["state"] == "completed",
+    )
     .await;
+    let wall_s = sent.elapsed().as_secs_f64();
     phase(t0, "the run's end");
     let runs: Value = hilare_tests::get_json(&c, format!("{base}/api/v1/robots/q/runs")).await;
     let run = &runs[0];
     assert_eq!(run["reached_final_waypoint"], true, "{runs}");
+    // How far short of its scale a loaded host kept the image (lost ticks).
+    eprintln!(
+        "robot time {} s in {wall_s:.2} s of wall clock at scale {}; {} samples",
+        run["duration_s"],
+        scale(),
+        run["samples"]
+    );
 
     // The emulator with the firmware's own geometry (Geometry::EPUCK_AS_BUILT):
     // in QEMU the firmware's odometry is the only pose, so the emulator's
@@ -260,20 +304,27 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
     assert_eq!((left, right), told, "{writes} BSRR writes");
 }
 
-/// Resets the emulated chip through QEMU's monitor: the same system reset QEMU
-/// carries out when the firmware writes `SYSRESETREQ` (as its panic and fault
-/// handlers do). RAM is kept, as on the chip; registers and the image's
-/// initialised data start again.
-async fn reset_chip(monitor: &Path) {
+/// Runs `command` on QEMU's monitor at `monitor`; returns what it printed.
+async fn monitor_says(monitor: &Path, command: &str) -> String {
     use tokio::io::AsyncWriteExt;
     let mut m = tokio::net::UnixStream::connect(monitor)
         .await
         .expect("QEMU's monitor");
-    m.write_all(b"system_reset\n").await.expect("sent");
+    m.write_all(format!("{command}\n").as_bytes())
+        .await
+        .expect("sent");
     // The monitor echoes the command and prompts again once it is done.
+    let echo = format!("{command}\u{1b}[K\r\n");
     let mut seen = Vec::new();
     let mut buf = [0u8; 512];
-    while !String::from_utf8_lossy(&seen).contains("system_reset\u{1b}[K\r\n(qemu)") {
+    loop {
+        let text = String::from_utf8_lossy(&seen);
+        if let Some(answer) = text
+            .split_once(&echo)
+            .and_then(|(_, rest)| rest.strip_suffix("(qemu) "))
+        {
+            return answer.to_string();
+        }
         let n = tokio::time::timeout(
             Duration::from_secs(10),
             tokio::io::AsyncReadExt::read(&mut m, &mut buf),
@@ -281,13 +332,49 @@ async fn reset_chip(monitor: &Path) {
         .await
         .expect("the monitor answers")
         .expect("read");
-        assert!(
-            n > 0,
-            "the monitor closed: {}",
-            String::from_utf8_lossy(&seen)
-        );
+        assert!(n > 0, "the monitor closed: {text}");
         seen.extend_from_slice(&buf[..n]);
     }
+}
+
+/// The word at `addr` of the image's address space, read through the monitor.
+async fn word_at(monitor: &Path, addr: u32) -> u32 {
+    // "e000e014: 0x0000833f"
+    let answer = monitor_says(monitor, &format!("x /1wx {addr:#x}")).await;
+    answer
+        .split_once(": 0x")
+        .and_then(|(_, w)| u32::from_str_radix(w.trim(), 16).ok())
+        .unwrap_or_else(|| panic!("a word in {answer:?}"))
+}
+
+/// Waits until the image's own clock (its ticks since boot, `CLOCK_ADDR`)
+/// has run `ms` past `since`: for a timer on the robot that no link shows.
+/// The image's clock, not the wall clock: a loaded host costs QEMU ticks.
+async fn image_time_passes(monitor: &Path, since: u32, ms: u32) {
+    let t0 = std::time::Instant::now();
+    while word_at(monitor, CLOCK_ADDR).await.wrapping_sub(since) < ms {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the image's clock stood still"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// A monitor on a unix socket at `path`, as QEMU's `-monitor` takes it.
+fn monitor_arg(path: &Path) -> std::ffi::OsString {
+    let mut arg = std::ffi::OsString::from("unix:");
+    arg.push(path);
+    arg.push(",server,nowait");
+    arg
+}
+
+/// Resets the emulated chip through QEMU's monitor: the same system reset QEMU
+/// carries out when the firmware writes `SYSRESETREQ` (as its panic and fault
+/// handlers do). RAM is kept, as on the chip; registers and the image's
+/// initialised data start again.
+async fn reset_chip(monitor: &Path) {
+    monitor_says(monitor, "system_reset").await;
 }
 
 /// The messages of robot `q`'s event lines in the (one) MCAP log under `logs`.
@@ -323,13 +410,14 @@ async fn a_reset_of_the_image_is_a_new_boot_that_forgets_its_plan() {
     let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
     let monitor = dir.path().join("monitor.sock");
-    let mut monitor_arg = std::ffi::OsString::from("unix:");
-    monitor_arg.push(&monitor);
-    monitor_arg.push(",server,nowait");
-    let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), &monitor_arg]).await;
+    let (qemu, pty) = start_qemu(
+        Path::new(&elf),
+        &["-monitor".as_ref(), &monitor_arg(&monitor)],
+    )
+    .await;
     let logs = dir.path().join("logs");
     let (daemon, base) = serve_at(
-        1.0,
+        f64::from(scale()),
         &[
             "--robot".into(),
             format!("q={}", pty.display()),
@@ -414,7 +502,12 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     };
     let t0 = std::time::Instant::now();
     let dir = tempfile::tempdir().expect("tempdir");
-    let (qemu, pty) = start_qemu(Path::new(&elf), &["-monitor".as_ref(), "none".as_ref()]).await;
+    let monitor = dir.path().join("monitor.sock");
+    let (qemu, pty) = start_qemu(
+        Path::new(&elf),
+        &["-monitor".as_ref(), &monitor_arg(&monitor)],
+    )
+    .await;
     let args = [
         "--robot".to_string(),
         format!("q={}", pty.display()),
@@ -423,7 +516,7 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     ];
     let c = reqwest::Client::new();
     let long = Duration::from_secs(30);
-    let (daemon, base) = serve_at(1.0, &args).await;
+    let (daemon, base) = serve_at(f64::from(scale()), &args).await;
     robot_until(&c, &base, "the link", long, |v| v["link_state"] == "up").await;
     phase(t0, "link up");
     let plan = json!({"start": true, "params": fast_params(),
@@ -442,16 +535,18 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     .await;
     // Killed outright: nothing more is sent and the pty's host end closes; the
     // firmware only notices the silence (1.5 s, the default `stop` policy the
-    // daemon announces), which nothing here can watch: QEMU's clock is the host's,
-    // so its timeout and a margin for a loaded machine are waited out.
+    // daemon announces), which no link shows: the image's own clock, read
+    // through QEMU's monitor, is watched until the timeout and 200 ms more have
+    // passed since the kill (the last frame it heard came before).
     stop(daemon, Signal::SIGKILL).await;
+    let killed_at = word_at(&monitor, CLOCK_ADDR).await;
     phase(t0, "running; daemon killed");
-    let silence_ms = hilare_protocol::LinkLoss::DEFAULT.effective_timeout_ms() as u64;
-    tokio::time::sleep(Duration::from_millis(silence_ms + 500)).await;
+    let silence_ms = hilare_protocol::LinkLoss::DEFAULT.effective_timeout_ms();
+    image_time_passes(&monitor, killed_at, silence_ms + 200).await;
 
     // A new daemon opens the pty again and finds the robot stopped on its own,
     // its plan still held.
-    let (daemon, base) = serve_at(1.0, &args).await;
+    let (daemon, base) = serve_at(f64::from(scale()), &args).await;
     let v = robot_until(&c, &base, "the robot's state", long, |v| {
         v["telemetry"]["state"].is_string() && v["plan"]["plan_id"] == plan_id
     })
@@ -461,7 +556,8 @@ async fn the_image_stops_by_itself_when_its_daemon_vanishes_and_keeps_its_plan()
     let steps = v["telemetry"]["steps_left"].as_i64().expect("steps");
     assert!(steps > 200 && steps < 5000, "stopped part way: {v}");
     // Moving, it would make 230 steps in this time.
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    let seen_at = word_at(&monitor, CLOCK_ADDR).await;
+    image_time_passes(&monitor, seen_at, 300).await;
     let later = robot_until(&c, &base, "telemetry", long, |_| true).await;
     assert_eq!(later["telemetry"]["steps_left"], steps, "{later}");
 

@@ -173,7 +173,7 @@ fn main() -> ! {
     }
     let mut syst = cp.SYST;
     syst.set_clock_source(SystClkSource::Core);
-    syst.set_reload(pins::SYSTICK_RELOAD);
+    syst.set_reload(systick_reload());
     syst.clear_current();
     syst.enable_interrupt();
     syst.enable_counter();
@@ -199,6 +199,8 @@ fn SysTick() {
         return;
     };
     BOARD.tick(&mut MotorPort, &mut parts.link);
+    #[cfg(feature = "qemu")]
+    publish_clock();
     let leds = BOARD.status_leds();
     if leds != parts.leds {
         parts.led_body.set_state(leds.body.into());
@@ -266,6 +268,41 @@ fn start_clocks(rcc: pac::RCC) -> stm32f4xx_hal::rcc::Rcc {
     assert_eq!(rcc.clocks.sysclk().raw(), pins::SYSCLK_HZ);
     assert_eq!(rcc.clocks.pclk1().raw(), pins::PCLK1_HZ);
     rcc
+}
+
+/// SysTick's reload for the 1 ms tick: one millisecond of the core clock.
+#[cfg(not(feature = "qemu"))]
+fn systick_reload() -> u32 {
+    pins::SYSTICK_RELOAD
+}
+
+/// In QEMU, the tick every `1/scale` ms of QEMU's clock, for the time scale
+/// the host left at `TIME_SCALE_ADDR` (0, none: real time); see `qemu.rs`.
+#[cfg(feature = "qemu")]
+fn systick_reload() -> u32 {
+    // SAFETY: an aligned word of QEMU's SRAM that memory-netduino.x keeps
+    // out of every region, so nothing in the image aliases it. Volatile:
+    // only QEMU's loader writes it, before the first instruction.
+    let scale = unsafe {
+        core::ptr::read_volatile(hilare_epuck2::qemu::TIME_SCALE_ADDR as usize as *const u32)
+    };
+    hilare_epuck2::qemu::systick_reload(scale)
+}
+
+/// In QEMU, the ticks since boot where the host reads them (`qemu.rs`).
+#[cfg(feature = "qemu")]
+fn publish_clock() {
+    static mut TICKS: u32 = 0;
+    // SAFETY: only this handler, which never preempts itself, touches TICKS
+    // and the word, which memory-netduino.x keeps out of every region.
+    unsafe {
+        let ticks = core::ptr::addr_of_mut!(TICKS);
+        ticks.write(ticks.read().wrapping_add(1));
+        core::ptr::write_volatile(
+            hilare_epuck2::qemu::CLOCK_ADDR as usize as *mut u32,
+            ticks.read(),
+        );
+    }
 }
 
 /// Boots counted since QEMU started, kept where the start-up code does not

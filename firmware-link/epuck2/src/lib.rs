@@ -13,6 +13,7 @@
 pub mod board;
 pub mod coils;
 pub mod pins;
+pub mod qemu;
 pub mod scenario;
 pub mod serial;
 
