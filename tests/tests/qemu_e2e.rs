@@ -49,10 +49,17 @@ const HALF_STEP_TABLE: [[bool; 4]; 8] = [
 ];
 
 /// How many times faster than real time the image and the daemon's link to it
-/// run: the tests' [`time_scale`], in whole numbers, as the image takes it.
+/// run: the tests' [`time_scale`], in whole numbers, as the image takes it, and
+/// at most [`QEMU_SCALE_CAP`].
 fn scale() -> u32 {
-    (time_scale().round() as u32).clamp(1, MAX_TIME_SCALE)
+    (time_scale().round() as u32).clamp(1, QEMU_SCALE_CAP.min(MAX_TIME_SCALE))
 }
+
+/// QEMU's guest clock follows the host's wall clock, and does not slip when
+/// QEMU is starved of CPU as an emulated robot's does: at 5x the image's 1.5 s
+/// link-loss timeout is 300 ms of wall clock, which two busy cores exceeded
+/// (the run then ends as `link_lost`); at 3x it is 500 ms.
+const QEMU_SCALE_CAP: u32 = 3;
 
 /// Starts QEMU with the image at [`scale`], USART3 (the third `-serial`) on a
 /// new pty, and `extra` arguments; returns it and the pty.
