@@ -25,18 +25,23 @@ async fn put_plan(c: &reqwest::Client, base: &str, id: &str, waypoints: Value) {
     assert_eq!(r.status(), 202, "{:?}", r.text().await);
 }
 
-/// Waits until robot `id` has a finished run and returns it.
-async fn finished_run(c: &reqwest::Client, base: &str, id: &str, limit: Duration) -> Value {
+/// Waits until robot `id`'s first run has ended and its record against the
+/// truth is final (the tracker's late poses in), and returns it as the run's
+/// own endpoint gives it.
+async fn settled_run(c: &reqwest::Client, base: &str, id: &str, limit: Duration) -> Value {
     let t0 = Instant::now();
     loop {
         let runs = get_json(c, format!("{base}/api/v1/robots/{id}/runs")).await;
         if let Some(r) = runs.as_array().and_then(|a| a.first()) {
-            if r["active"] == false {
-                return r.clone();
+            if r["active"] == false && r["ground_truth_settled"] == true {
+                let run =
+                    get_json(c, format!("{base}/api/v1/robots/{id}/runs/{}", r["run_id"])).await;
+                assert_eq!(&run, r, "the list and the run's endpoint agree");
+                return run;
             }
         }
-        assert!(t0.elapsed() < limit, "no finished run on {id}: {runs}");
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert!(t0.elapsed() < limit, "no settled run on {id}: {runs}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
@@ -107,33 +112,17 @@ start = { x_mm = 200, y_mm = 200 }
     put_plan(&c, &base, "fixed", rectangle()).await;
     put_plan(&c, &base, "blind", json!([{"x_mm": 240, "y_mm": 200}])).await;
 
-    let blind = finished_run(&c, &base, "blind", Duration::from_secs(30)).await;
+    let blind = settled_run(&c, &base, "blind", Duration::from_secs(30)).await;
     assert_eq!(blind["end_state"], "completed", "{blind}");
     assert!(
         blind["ground_truth"].is_null(),
         "no tracker, no truth: {blind}"
     );
 
-    let slippy = finished_run(&c, &base, "slippy", Duration::from_secs(120)).await;
-    let grippy = finished_run(&c, &base, "grippy", Duration::from_secs(30)).await;
-    let fixed = finished_run(&c, &base, "fixed", Duration::from_secs(30)).await;
-    // The record settles once the tracker's late poses are in.
-    tokio::time::sleep(Duration::from_millis(1500)).await;
-    let slippy = get_json(
-        &c,
-        format!("{base}/api/v1/robots/slippy/runs/{}", slippy["run_id"]),
-    )
-    .await;
-    let grippy = get_json(
-        &c,
-        format!("{base}/api/v1/robots/grippy/runs/{}", grippy["run_id"]),
-    )
-    .await;
-    let fixed = get_json(
-        &c,
-        format!("{base}/api/v1/robots/fixed/runs/{}", fixed["run_id"]),
-    )
-    .await;
+    // Each record is final once the tracker's late poses are in.
+    let slippy = settled_run(&c, &base, "slippy", Duration::from_secs(120)).await;
+    let grippy = settled_run(&c, &base, "grippy", Duration::from_secs(30)).await;
+    let fixed = settled_run(&c, &base, "fixed", Duration::from_secs(30)).await;
     println!("slippy: {slippy:#}\ngrippy: {grippy:#}\nfixed: {fixed:#}");
     for run in [&slippy, &grippy] {
         assert_eq!(run["end_state"], "completed", "{run}");
@@ -277,8 +266,9 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
     // late, stamped with the capture time: only a daemon that places each
     // pose at its t_s (not at its receive time less the configured 20 ms)
     // finds the true path on the odometric one. The leg turns a corner, so
-    // a pose placed 280 ms late (56 mm of path at time scale 5) would count
-    // against the wrong segment, and the drift at the end would show it.
+    // a pose placed 280 ms late (56 mm of path at time scale 5, of legs of
+    // 150 mm) would count against the wrong segment, and the drift at the
+    // end would show it.
     // The UDP tracker reports the robot 3 mm left of where odometry has it
     // (without stamps or a configured latency) until the daemon has
     // corrected odometry, and where odometry has it after that.
@@ -286,10 +276,10 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
         &c,
         &base,
         "ws",
-        json!([{"x_mm": 300, "y_mm": 0}, {"x_mm": 300, "y_mm": 300}]),
+        json!([{"x_mm": 150, "y_mm": 0}, {"x_mm": 150, "y_mm": 150}]),
     )
     .await;
-    put_plan(&c, &base, "udp", json!([{"x_mm": 400, "y_mm": 0}])).await;
+    put_plan(&c, &base, "udp", json!([{"x_mm": 300, "y_mm": 0}])).await;
     let t0 = Instant::now();
     let mut done = [false, false];
     let mut delayed: std::collections::VecDeque<(Instant, String)> = Default::default();
@@ -345,8 +335,7 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    tokio::time::sleep(Duration::from_millis(1500)).await;
-    let run = finished_run(&c, &base, "ws", Duration::from_secs(10)).await;
+    let run = settled_run(&c, &base, "ws", Duration::from_secs(10)).await;
     let truth = &run["ground_truth"];
     assert!(f(&truth["samples"]) > 20.0, "{run}");
     assert!(f(&truth["coverage"]) > 0.9, "{run}");
@@ -370,7 +359,7 @@ ground_truth = {{ source = "udp", port = {udp_port}, correct = true, correct_per
         "the bad line counted: {ws_input}"
     );
 
-    let run = finished_run(&c, &base, "udp", Duration::from_secs(10)).await;
+    let run = settled_run(&c, &base, "udp", Duration::from_secs(10)).await;
     assert!(f(&run["ground_truth"]["samples"]) > 20.0, "{run}");
     let udp_input = &get_json(&c, format!("{base}/api/v1/robots/udp")).await["ground_truth"];
     assert!(

@@ -92,6 +92,7 @@ impl Runs {
         for (id, m) in self.truth.take_settled() {
             if let Some(v) = self.ended.iter_mut().rev().find(|v| v.run_id == id) {
                 v.ground_truth = m;
+                v.ground_truth_settled = true;
             }
         }
     }
@@ -167,6 +168,8 @@ impl Runs {
         for run in &mut v {
             if self.truth.is_open(run.run_id) {
                 run.ground_truth = self.truth.metrics(run.run_id);
+            } else {
+                run.ground_truth_settled = !run.active;
             }
         }
         v
@@ -197,5 +200,6 @@ fn view(run: &Run<RunLabel>) -> RunView {
         samples: run.samples(),
         start_log_ns: label.start_log_ns,
         ground_truth: None,
+        ground_truth_settled: false,
     }
 }

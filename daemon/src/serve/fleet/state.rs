@@ -1308,5 +1308,12 @@ mod tests {
             "{g:?}"
         );
         assert_eq!(g.samples, 51);
+        assert!(!runs[0].ground_truth_settled, "late poses may still come");
+        // A second on, the record is final, and says so.
+        s.apply(at(2100, RunState::Completed));
+        let runs = s.runs();
+        assert_eq!(runs.len(), 1);
+        assert!(runs[0].ground_truth_settled);
+        assert_eq!(runs[0].ground_truth, Some(g));
     }
 }

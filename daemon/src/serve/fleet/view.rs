@@ -149,6 +149,9 @@ pub struct RunView {
     pub start_log_ns: u64,
     /// The same run measured against the robot's ground truth (`null` when no true pose covered it).
     pub ground_truth: Option<crate::truth::GroundTruthMetrics>,
+    /// Whether `ground_truth` is final: false while the run is under way and for a second
+    /// after it ended, while a tracker's late poses may still come in.
+    pub ground_truth_settled: bool,
 }
 
 /// What the API says about a robot.

@@ -132,15 +132,37 @@ const FLOOR: f64 = 140.0;
 
 /// Renders `tags` as `camera` sees them, `ss × ss` samples a pixel.
 pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradation) -> GrayFrame {
+    render_culled(camera, tags, ss, d, true)
+}
+
+/// [`render`]; `cull`: sample only the pixels a tag can cover (false: every pixel, to check
+/// that culling changes no pixel).
+fn render_culled(
+    camera: &SynthCamera,
+    tags: &[PlacedTag],
+    ss: usize,
+    d: Degradation,
+    cull: bool,
+) -> GrayFrame {
     let c = camera.calibration;
     let (w, h) = (c.width as usize, c.height as usize);
     let [ax, ay, az] = camera.axes();
-    // The undistorted ray at every pixel corner; samples in between are interpolated (the
-    // distortion is smooth over a pixel).
+    // The undistorted ray at every pixel corner, worked out when a pixel needs it; samples in
+    // between are interpolated (the distortion is smooth over a pixel).
     let gw = w + 1;
-    let grid: Vec<[f64; 2]> = (0..=h)
-        .flat_map(|v| (0..=w).map(move |u| (u, v)))
-        .map(|(u, v)| c.undistort(u as f64 - 0.5, v as f64 - 0.5))
+    let mut grid: Vec<[f64; 2]> = vec![[f64::NAN; 2]; gw * (h + 1)];
+    let mut corner = |u: usize, v: usize| {
+        let g = &mut grid[v * gw + u];
+        if g[0].is_nan() {
+            *g = c.undistort(u as f64 - 0.5, v as f64 - 0.5);
+        }
+        *g
+    };
+    // Where in the image each tag can be; a pixel outside them all is floor at every sample,
+    // so it is not sampled, and one inside is sampled against the tags that can cover it.
+    let boxes: Vec<[f64; 4]> = tags
+        .iter()
+        .map(|t| if cull { image_box(camera, t) } else { WHOLE })
         .collect();
     // Each tag's heading and cell size, worked out once rather than at every sample.
     let placed: Vec<_> = tags
@@ -151,7 +173,7 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
             (t, st, ct, cell, cell * t.bitmap.cells as f64 / 2.0)
         })
         .collect();
-    let shade = |n: [f64; 2]| -> f64 {
+    let shade = |n: [f64; 2], near: &[usize]| -> f64 {
         let dir = [
             ax[0] * n[0] + ay[0] * n[1] + az[0],
             ax[1] * n[0] + ay[1] * n[1] + az[1],
@@ -160,7 +182,7 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
         let o = camera.position_mm;
         // The highest tag plane hit first: a raised tag hides the floor under it.
         let mut best: Option<(f64, f64)> = None;
-        for &(t, st, ct, cell, half) in &placed {
+        for &(t, st, ct, cell, half) in near.iter().map(|&i| &placed[i]) {
             if dir[2].abs() < 1e-12 {
                 continue;
             }
@@ -185,11 +207,21 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
         }
         best.map_or(FLOOR, |(_, v)| v)
     };
-    let mut img = vec![0.0f64; w * h];
+    let mut img = vec![FLOOR; w * h];
+    let mut near = Vec::with_capacity(tags.len());
     for v in 0..h {
         for u in 0..w {
-            let (p00, p10) = (grid[v * gw + u], grid[v * gw + u + 1]);
-            let (p01, p11) = (grid[(v + 1) * gw + u], grid[(v + 1) * gw + u + 1]);
+            let (x, y) = (u as f64, v as f64);
+            near.clear();
+            near.extend((0..tags.len()).filter(|&i| {
+                let [u0, u1, v0, v1] = boxes[i];
+                x + 0.5 >= u0 && x - 0.5 <= u1 && y + 0.5 >= v0 && y - 0.5 <= v1
+            }));
+            if near.is_empty() {
+                continue;
+            }
+            let (p00, p10) = (corner(u, v), corner(u + 1, v));
+            let (p01, p11) = (corner(u, v + 1), corner(u + 1, v + 1));
             let mut acc = 0.0;
             for j in 0..ss {
                 let fy = (j as f64 + 0.5) / ss as f64;
@@ -199,7 +231,7 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
                         (1.0 - fy) * ((1.0 - fx) * p00[k] + fx * p10[k])
                             + fy * ((1.0 - fx) * p01[k] + fx * p11[k])
                     };
-                    acc += shade([lerp(0), lerp(1)]);
+                    acc += shade([lerp(0), lerp(1)], &near);
                 }
             }
             img[v * w + u] = acc / (ss * ss) as f64;
@@ -227,6 +259,44 @@ pub fn render(camera: &SynthCamera, tags: &[PlacedTag], ss: usize, d: Degradatio
         height: h as u32,
         pixels,
     }
+}
+
+/// A box holding every pixel.
+const WHOLE: [f64; 4] = [
+    f64::NEG_INFINITY,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+    f64::INFINITY,
+];
+
+/// The pixels tag `t` can cover, `[u_min, u_max, v_min, v_max]`: its outline projected, each
+/// edge at 17 points (the distortion bends it), widened by 2 px; the whole image if any of it
+/// is behind the camera.
+fn image_box(camera: &SynthCamera, t: &PlacedTag) -> [f64; 4] {
+    let (st, ct) = t.theta_rad.sin_cos();
+    let half = t.size_mm / t.bitmap.black_cells as f64 * t.bitmap.cells as f64 / 2.0;
+    let mut b = [
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    const STEPS: usize = 16;
+    for k in 0..=STEPS {
+        let s = -half + 2.0 * half * k as f64 / STEPS as f64;
+        for (a, bb) in [(-half, s), (half, s), (s, -half), (s, half)] {
+            // The inverse of the turn `shade` reads a tag's cells with.
+            let (px, py) = (a * st + bb * ct, -a * ct + bb * st);
+            let Some([u, v]) = camera.project([t.x_mm + px, t.y_mm + py, t.z_mm]) else {
+                return WHOLE;
+            };
+            if !(u.is_finite() && v.is_finite()) {
+                return WHOLE;
+            }
+            b = [b[0].min(u), b[1].max(u), b[2].min(v), b[3].max(v)];
+        }
+    }
+    [b[0] - 2.0, b[1] + 2.0, b[2] - 2.0, b[3] + 2.0]
 }
 
 fn gaussian_blur(img: &[f64], w: usize, h: usize, sigma: f64) -> Vec<f64> {
@@ -355,5 +425,44 @@ pub mod lab {
                 })
             }))
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn culling_changes_no_pixel() {
+        // Small, for speed, and wide-angle, for the distortion that bends the tags' edges;
+        // tags by the image's edges and corners, where it bends them most, and one raised
+        // over a corner tag, hiding part of it.
+        let camera = lab::camera(200, 150);
+        let mut tags = lab::scene(&[
+            (60.0, 60.0, 0.4),
+            (600.0, 400.0, -1.2),
+            (1150.0, 420.0, 2.9),
+        ]);
+        tags.push(PlacedTag {
+            x_mm: 1130.0,
+            y_mm: 770.0,
+            ..tags[5].clone()
+        });
+        let d = Degradation {
+            blur_px: 0.0,
+            noise: 0.0,
+            seed: 1,
+        };
+        let culled = render_culled(&camera, &tags, 2, d, true);
+        let full = render_culled(&camera, &tags, 2, d, false);
+        let tagged = full.pixels.iter().filter(|&&p| p != FLOOR as u8).count();
+        assert!(tagged > 300, "the tags are in view: {tagged} pixels");
+        let differ = culled
+            .pixels
+            .iter()
+            .zip(&full.pixels)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(differ, 0, "pixels changed by culling");
     }
 }
