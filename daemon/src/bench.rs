@@ -271,6 +271,7 @@ pub async fn serve(robots: u32, window_s: f64, clients: u32) -> anyhow::Result<S
             .collect(),
         rotate_bytes: u64::MAX / 2,
         rotate_age: Duration::from_secs(24 * 3600),
+        log_flush: crate::serve::mcap_log::TICK,
         foxglove: None,
         web: Default::default(),
         limits: Default::default(),

@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tokio_serial::SerialStream;
 
 use crate::robot::link::{
-    fresh_nonce, open_port, device_error, LinkError, LinkOptions, UploadReport,
+    device_error, fresh_nonce, open_port, LinkError, LinkOptions, UploadReport,
 };
 use crate::robot::reconnect::{wait_refusing, Backoff, Waited};
 

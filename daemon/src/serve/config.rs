@@ -71,6 +71,8 @@ pub struct ServerSection {
     pub log_rotate_mib: Option<u64>,
     /// Start a new MCAP file after this many minutes.
     pub log_rotate_minutes: Option<u64>,
+    /// Seconds between flushes of the MCAP files: what a daemon killed outright loses (default 1).
+    pub log_flush_s: Option<f64>,
     /// Foxglove WebSocket live view address; `false` is not accepted, use `--no-foxglove`.
     pub foxglove: Option<SocketAddr>,
     /// Web origins (`http://host:port`) whose pages may call the API (CORS); none by default.
@@ -247,6 +249,8 @@ pub struct ServeConfig {
     pub rotate_bytes: u64,
     /// Rotate MCAP files at this age.
     pub rotate_age: Duration,
+    /// Flush the MCAP files this often.
+    pub log_flush: Duration,
     /// Foxglove WebSocket live view address, if enabled.
     pub foxglove: Option<SocketAddr>,
     /// What web pages may do and which names the daemon answers to.
@@ -676,6 +680,11 @@ impl ServeConfig {
                 60,
                 MAX_ROTATE_MINUTES,
             )?),
+            log_flush: seconds(
+                "log_flush_s",
+                file.server.log_flush_s,
+                super::mcap_log::TICK,
+            )?,
         })
     }
 }
@@ -799,6 +808,27 @@ mod tests {
             .expect("a GiB and a day are fine");
         assert_eq!(c.rotate_bytes, 1 << 30);
         assert_eq!(c.rotate_age, Duration::from_secs(86_400));
+    }
+
+    #[test]
+    fn the_log_is_flushed_every_second_unless_told_otherwise() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let resolve = |body: &str| {
+            let p = dir.path().join("f.toml");
+            std::fs::write(&p, body).expect("write");
+            ServeConfig::resolve(&ServeFlags {
+                config: Some(p),
+                ..ServeFlags::default()
+            })
+        };
+        assert_eq!(
+            resolve("").expect("defaults").log_flush,
+            Duration::from_secs(1)
+        );
+        let c = resolve("[server]\nlog_flush_s = 0.2\n").expect("a fifth of a second");
+        assert_eq!(c.log_flush, Duration::from_millis(200));
+        let e = resolve("[server]\nlog_flush_s = 0\n").expect_err("never flushed");
+        assert!(e.to_string().contains("log_flush_s"), "{e}");
     }
 
     #[test]

@@ -127,8 +127,9 @@ pub struct McapLogger {
 
 const QUEUE: usize = 16_384;
 
-/// How often the writer flushes, rotates, or retries a file that could not be written.
-const TICK: Duration = Duration::from_secs(1);
+/// How often the writer flushes, rotates, or retries a file that could not be written,
+/// unless `[server] log_flush_s` says otherwise: what a daemon killed outright loses.
+pub(crate) const TICK: Duration = Duration::from_secs(1);
 
 /// The tests' tick: what they wait for comes twenty times sooner than in a daemon.
 #[cfg(test)]
@@ -210,15 +211,17 @@ impl McapLogger {
     }
 
     /// Starts logging into one new file per format in `dir` (the first one's name is
-    /// [`Self::current_file`]); the live view gets the Foxglove format whatever the files'.
+    /// [`Self::current_file`]), flushing every `tick`; the live view gets the Foxglove
+    /// format whatever the files'.
     pub fn start_formats(
         dir: &Path,
         formats: &[LogFormat],
         rotate_bytes: u64,
         rotate_age: Duration,
         live: Option<Arc<super::live::LiveView>>,
+        tick: Duration,
     ) -> anyhow::Result<Self> {
-        Self::start_inner(dir, formats, rotate_bytes, rotate_age, live, None, TICK)
+        Self::start_inner(dir, formats, rotate_bytes, rotate_age, live, None, tick)
     }
 
     fn start_inner(

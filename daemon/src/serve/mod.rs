@@ -68,6 +68,7 @@ pub async fn run_until(
         cfg.rotate_bytes,
         cfg.rotate_age,
         live.clone(),
+        cfg.log_flush,
     )?;
     tracing::info!(file = %logger.current_file(), dir = %cfg.log_dir.display(), "logging to MCAP");
     clean_stale_runtime_dirs(&std::env::temp_dir());

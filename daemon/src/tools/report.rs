@@ -425,6 +425,7 @@ mod tests {
             u64::MAX / 2,
             Duration::from_secs(3600),
             None,
+            crate::serve::mcap_log::TICK,
         )
         .expect("starts")
     }
@@ -601,6 +602,7 @@ mod truth_tests {
             u64::MAX / 2,
             Duration::from_secs(3600),
             None,
+            crate::serve::mcap_log::TICK,
         )
         .expect("starts");
         let t0: u64 = 1_765_000_000_000_000_000;
