@@ -42,7 +42,7 @@ async fn plans_survive_a_daemon_restart_and_not_a_robot_restart() {
     let (daemon, base) = serve_robot(&dev, &logs).await;
     robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
     let plan = json!({"waypoints": [
-        {"x_mm": 300, "y_mm": 200}, {"x_mm": 300, "y_mm": 260}, {"x_mm": 360, "y_mm": 260}
+        {"x_mm": 250, "y_mm": 200}, {"x_mm": 250, "y_mm": 230}, {"x_mm": 280, "y_mm": 230}
     ]});
     let r = c
         .put(format!("{base}/api/v1/robots/r/plan"))

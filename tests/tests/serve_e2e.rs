@@ -22,6 +22,14 @@ struct Server {
 }
 
 async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
+    // Twice the suite's scale: the run's figures are in robot time, and at 10x
+    // they still match the README's to 10 % (its clock, the time scale, is
+    // also what paces the 50 Hz telemetry the MCAP check counts).
+    serve_at(2.0 * hilare_tests::time_scale(), extra, env).await
+}
+
+/// [`serve`] with its emulated robots at `scale` times real time.
+async fn serve_at(scale: f64, extra: &[&str], env: &[(&str, &str)]) -> Server {
     let dir = tempfile::tempdir().expect("tempdir");
     let log_dir = dir.path().join("logs");
     let mut cmd = Command::new(hilare_bin());
@@ -34,13 +42,7 @@ async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
         "--log-dir",
     ])
     .arg(&log_dir)
-    // Twice the suite's scale: the run's figures are in robot time, and at 10x
-    // they still match the README's to 10 % (its clock, the time scale, is
-    // also what paces the 50 Hz telemetry the MCAP check counts).
-    .args([
-        "--time-scale".to_string(),
-        (2.0 * hilare_tests::time_scale()).to_string(),
-    ])
+    .args(["--time-scale".to_string(), scale.to_string()])
     .args(extra)
     .stdout(Stdio::piped())
     .stderr(Stdio::null())
@@ -123,7 +125,9 @@ fn rectangle() -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rectangle_through_the_api_is_run_measured_and_logged() {
-    let server = serve(&[], &[]).await;
+    // Three times the suite's scale: the 29 s rectangle is most of this
+    // binary's time, and its figures, in robot time, hold at 15x too.
+    let server = serve_at(3.0 * hilare_tests::time_scale(), &[], &[]).await;
     let c = reqwest::Client::new();
     let robot = wait_for(
         &c,
@@ -816,7 +820,14 @@ async fn driven_ms(c: &reqwest::Client, url: &str) -> [u64; 2] {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_loses_about_a_second_of_log() {
-    let server = serve(&[], &[]).await;
+    // The daemon flushes every `log_flush_s` (1 s unless told otherwise);
+    // here every 0.2 s, so six flushes pass in 1.2 s where four took 4 s.
+    let flush_s = 0.2;
+    let conf = tempfile::tempdir().expect("tempdir");
+    let cfg = conf.path().join("hilare.toml");
+    std::fs::write(&cfg, format!("[server]\nlog_flush_s = {flush_s}\n")).expect("config");
+    let cfg = cfg.display().to_string();
+    let server = serve(&["--config", &cfg], &[]).await;
     let c = reqwest::Client::new();
     wait_for(
         &c,
@@ -826,7 +837,7 @@ async fn sigkill_loses_about_a_second_of_log() {
     )
     .await;
     let connected = Instant::now();
-    tokio::time::sleep(Duration::from_secs(4)).await;
+    tokio::time::sleep(Duration::from_secs_f64(6.0 * flush_s)).await;
     let mut server = server;
     server.child.start_kill().expect("SIGKILL");
     let _ = server.child.wait().await;
@@ -848,10 +859,12 @@ async fn sigkill_loses_about_a_second_of_log() {
     }
     assert!(!odom.is_empty(), "nothing recoverable");
     let span = (odom[odom.len() - 1] - odom[0]) as f64 / 1e9;
+    // At most about one flush interval lost (two and a half, for a loaded machine).
     assert!(
-        span > uptime - 2.5,
-        "recovered {span:.1} s of {uptime:.1} s"
+        span > uptime - 2.5 * flush_s,
+        "recovered {span:.2} s of {uptime:.2} s"
     );
+    eprintln!("recovered {span:.2} s of {uptime:.2} s, flushing every {flush_s} s");
     // `hilare recover` finishes it: an indexed reader (as Foxglove's) opens it, nothing lost.
     let out = std::process::Command::new(hilare_bin())
         .arg("recover")

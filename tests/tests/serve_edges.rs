@@ -415,56 +415,53 @@ async fn slow_and_idle_clients_are_cut_off_and_the_cap_holds() {
     wait_link_up(&a).await;
     // Partial headers; an idle socket, before and after a request; a partial
     // body. Each on its own connection, all at once: every one is cut off
-    // after its own timeout, whatever the others do.
-    let partial_headers = async {
-        let mut s = TcpStream::connect(&a).await.expect("connect");
-        s.write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: x")
-            .await
-            .expect("write");
-        closed_within(&mut s, Duration::from_secs(15)).await;
-    };
-    let idle = async {
-        let mut s = TcpStream::connect(&a).await.expect("connect");
-        closed_within(&mut s, Duration::from_secs(15)).await;
-    };
-    let idle_after_request = async {
-        let mut s = TcpStream::connect(&a).await.expect("connect");
-        s.write_all(format!("GET /healthz HTTP/1.1\r\nHost: {a}\r\n\r\n").as_bytes())
-            .await
-            .expect("write");
-        closed_within(&mut s, Duration::from_secs(15)).await;
-    };
-    // A partial body gets a 408 problem, then the connection is closed.
-    let partial_body = async {
-        let mut s = TcpStream::connect(&a).await.expect("connect");
-        s.write_all(
-            format!("PUT /api/v1/robots/sim-1/pose HTTP/1.1\r\nHost: {a}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"x_mm\"")
-                .as_bytes(),
-        )
+    // after its own timeout, whatever the others do. With four more idle
+    // ones they fill the cap of 8.
+    let mut partial_headers = TcpStream::connect(&a).await.expect("connect");
+    partial_headers
+        .write_all(b"GET /api/v1/robots HTTP/1.1\r\nHost: x")
         .await
         .expect("write");
+    let mut idle_after_request = TcpStream::connect(&a).await.expect("connect");
+    idle_after_request
+        .write_all(format!("GET /healthz HTTP/1.1\r\nHost: {a}\r\n\r\n").as_bytes())
+        .await
+        .expect("write");
+    let mut partial_body = TcpStream::connect(&a).await.expect("connect");
+    partial_body.write_all(
+        format!("PUT /api/v1/robots/sim-1/pose HTTP/1.1\r\nHost: {a}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{\"x_mm\"")
+            .as_bytes(),
+    )
+    .await
+    .expect("write");
+    let mut idle = Vec::new();
+    for _ in 0..5 {
+        idle.push(TcpStream::connect(&a).await.expect("connect"));
+    }
+    // More connections than the cap: the one over it is told so at once (the
+    // server accepts in order, so the eight above hold the slots).
+    let over = raw(&a, "GET /api/v1/robots HTTP/1.1", b"").await;
+    assert!(over.problem(503).contains("max_connections"));
+    let limit = Duration::from_secs(15);
+    let headers = async { closed_within(&mut partial_headers, limit).await };
+    let after_request = async { closed_within(&mut idle_after_request, limit).await };
+    // A partial body gets a 408 problem, then the connection is closed.
+    let body = async {
         let mut out = Vec::new();
-        tokio::time::timeout(Duration::from_secs(15), s.read_to_end(&mut out))
+        tokio::time::timeout(limit, partial_body.read_to_end(&mut out))
             .await
             .expect("closed in time")
             .expect("read");
         let d = parse_http_answer(&out).problem(408);
         assert!(d.contains("did not arrive"), "{d}");
     };
-    tokio::join!(partial_headers, idle, idle_after_request, partial_body);
-
-    // More idle connections than the cap: those over it are told so at once,
-    // and once the idle ones time out the API answers again.
-    let mut idle = Vec::new();
-    for _ in 0..8 {
-        idle.push(TcpStream::connect(&a).await.expect("connect"));
-    }
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let over = raw(&a, "GET /api/v1/robots HTTP/1.1", b"").await;
-    assert!(over.problem(503).contains("max_connections"));
-    for s in &mut idle {
-        closed_within(s, Duration::from_secs(15)).await;
-    }
+    let idle_ones = async {
+        for s in &mut idle {
+            closed_within(s, limit).await;
+        }
+    };
+    tokio::join!(headers, after_request, body, idle_ones);
+    // Once they have timed out, the API answers again.
     let r = raw(&a, "GET /api/v1/robots HTTP/1.1", b"").await;
     assert_eq!(r.status, 200, "{r:?}");
 
@@ -477,7 +474,7 @@ async fn an_event_stream_nobody_reads_is_ended() {
     // telemetry fills the socket buffers 4x sooner.
     let server = serve_at(
         4.0 * hilare_tests::time_scale(),
-        "[server]\nsend_timeout_s = 2\n",
+        "[server]\nsend_timeout_s = 0.5\n",
         &["--no-foxglove"],
     )
     .await;
