@@ -132,8 +132,7 @@ async fn a_robot_of_another_daemon_is_listed_driven_streamed_and_gone_when_it_di
     assert_eq!(remote["clash_with"], json!([]));
     assert_eq!(remote["plan_capacity"], 4096);
 
-    // Through A: pose, a plan (the rectangle's first side: what crosses the
-    // bus is the same for any plan), its progress.
+    // Through A: pose, the rectangle, its progress.
     let robot = format!("{base_a}/api/v1/robots/bravo-1");
     let r = c
         .put(format!("{robot}/pose"))
@@ -152,7 +151,10 @@ async fn a_robot_of_another_daemon_is_listed_driven_streamed_and_gone_when_it_di
     assert_eq!(bad.headers()["content-type"], "application/problem+json");
     let r = c
         .put(format!("{robot}/plan"))
-        .json(&json!({"waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 600, "y_mm": 200}]}))
+        .json(&json!({"waypoints": [
+            {"x_mm": 200, "y_mm": 200}, {"x_mm": 600, "y_mm": 200},
+            {"x_mm": 600, "y_mm": 500}, {"x_mm": 200, "y_mm": 500}
+        ]}))
         .send()
         .await
         .expect("plan");
@@ -206,14 +208,11 @@ async fn a_robot_of_another_daemon_is_listed_driven_streamed_and_gone_when_it_di
             _ => {}
         }
     };
-    // As many as the rectangle's 25 s of its 29 s at 50 Hz once were: 87 %.
-    let run_s = run["duration_s"].as_f64().expect("duration");
     assert!(
-        telemetry as f64 > 0.87 * 50.0 * run_s,
-        "B's telemetry at about 50 Hz on A: {telemetry} in {run_s} s"
+        telemetry > 25 * 50,
+        "B's telemetry at about 50 Hz on A: {telemetry}"
     );
-    eprintln!("{telemetry} samples on A in {run_s} s of run");
-    assert!(moved, "the samples show the robot driving the plan");
+    assert!(moved, "the samples show the robot driving the rectangle");
     assert_eq!(run["plan_id"], plan_id);
     assert_eq!(run["end_state"], "completed");
     assert_eq!(run["reached_final_waypoint"], true);

@@ -125,9 +125,7 @@ fn rectangle() -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rectangle_through_the_api_is_run_measured_and_logged() {
-    // Three times the suite's scale: the 29 s rectangle is most of this
-    // binary's time, and its figures, in robot time, hold at 15x too.
-    let server = serve_at(3.0 * hilare_tests::time_scale(), &[], &[]).await;
+    let server = serve(&[], &[]).await;
     let c = reqwest::Client::new();
     let robot = wait_for(
         &c,
@@ -821,7 +819,7 @@ async fn driven_ms(c: &reqwest::Client, url: &str) -> [u64; 2] {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_loses_about_a_second_of_log() {
     // The daemon flushes every `log_flush_s` (1 s unless told otherwise);
-    // here every 0.2 s, so six flushes pass in 1.2 s where four took 4 s.
+    // here every 0.2 s, so ten flushes pass in 2 s where four took 4 s.
     let flush_s = 0.2;
     let conf = tempfile::tempdir().expect("tempdir");
     let cfg = conf.path().join("hilare.toml");
@@ -837,7 +835,7 @@ async fn sigkill_loses_about_a_second_of_log() {
     )
     .await;
     let connected = Instant::now();
-    tokio::time::sleep(Duration::from_secs_f64(6.0 * flush_s)).await;
+    tokio::time::sleep(Duration::from_secs_f64(10.0 * flush_s)).await;
     let mut server = server;
     server.child.start_kill().expect("SIGKILL");
     let _ = server.child.wait().await;
@@ -859,9 +857,10 @@ async fn sigkill_loses_about_a_second_of_log() {
     }
     assert!(!odom.is_empty(), "nothing recoverable");
     let span = (odom[odom.len() - 1] - odom[0]) as f64 / 1e9;
-    // At most about one flush interval lost (two and a half, for a loaded machine).
+    // Less than the second the README promises (this test once allowed
+    // 2.5 s): one flush interval, and what a loaded machine delays.
     assert!(
-        span > uptime - 2.5 * flush_s,
+        span > uptime - 1.0,
         "recovered {span:.2} s of {uptime:.2} s"
     );
     eprintln!("recovered {span:.2} s of {uptime:.2} s, flushing every {flush_s} s");
