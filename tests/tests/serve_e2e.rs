@@ -22,14 +22,6 @@ struct Server {
 }
 
 async fn serve(extra: &[&str], env: &[(&str, &str)]) -> Server {
-    // Twice the suite's scale: the run's figures are in robot time, and at 10x
-    // they still match the README's to 10 % (its clock, the time scale, is
-    // also what paces the 50 Hz telemetry the MCAP check counts).
-    serve_at(2.0 * hilare_tests::time_scale(), extra, env).await
-}
-
-/// [`serve`] with its emulated robots at `scale` times real time.
-async fn serve_at(scale: f64, extra: &[&str], env: &[(&str, &str)]) -> Server {
     let dir = tempfile::tempdir().expect("tempdir");
     let log_dir = dir.path().join("logs");
     let mut cmd = Command::new(hilare_bin());
@@ -42,7 +34,13 @@ async fn serve_at(scale: f64, extra: &[&str], env: &[(&str, &str)]) -> Server {
         "--log-dir",
     ])
     .arg(&log_dir)
-    .args(["--time-scale".to_string(), scale.to_string()])
+    // Twice the suite's scale: the run's figures are in robot time, and at 10x
+    // they still match the README's to 10 % (its clock, the time scale, is
+    // also what paces the 50 Hz telemetry the MCAP check counts).
+    .args([
+        "--time-scale".to_string(),
+        (2.0 * hilare_tests::time_scale()).to_string(),
+    ])
     .args(extra)
     .stdout(Stdio::piped())
     .stderr(Stdio::null())
