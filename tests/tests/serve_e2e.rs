@@ -816,7 +816,14 @@ async fn driven_ms(c: &reqwest::Client, url: &str) -> [u64; 2] {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigkill_loses_about_a_second_of_log() {
-    let server = serve(&[], &[]).await;
+    // The daemon flushes every `log_flush_s` (1 s unless told otherwise);
+    // here every 0.2 s, so ten flushes pass in 2 s where four took 4 s.
+    let flush_s = 0.2;
+    let conf = tempfile::tempdir().expect("tempdir");
+    let cfg = conf.path().join("hilare.toml");
+    std::fs::write(&cfg, format!("[server]\nlog_flush_s = {flush_s}\n")).expect("config");
+    let cfg = cfg.display().to_string();
+    let server = serve(&["--config", &cfg], &[]).await;
     let c = reqwest::Client::new();
     wait_for(
         &c,
@@ -826,7 +833,7 @@ async fn sigkill_loses_about_a_second_of_log() {
     )
     .await;
     let connected = Instant::now();
-    tokio::time::sleep(Duration::from_secs(4)).await;
+    tokio::time::sleep(Duration::from_secs_f64(10.0 * flush_s)).await;
     let mut server = server;
     server.child.start_kill().expect("SIGKILL");
     let _ = server.child.wait().await;
@@ -848,10 +855,13 @@ async fn sigkill_loses_about_a_second_of_log() {
     }
     assert!(!odom.is_empty(), "nothing recoverable");
     let span = (odom[odom.len() - 1] - odom[0]) as f64 / 1e9;
+    // Less than the second the README promises (this test once allowed
+    // 2.5 s): one flush interval, and what a loaded machine delays.
     assert!(
-        span > uptime - 2.5,
-        "recovered {span:.1} s of {uptime:.1} s"
+        span > uptime - 1.0,
+        "recovered {span:.2} s of {uptime:.2} s"
     );
+    eprintln!("recovered {span:.2} s of {uptime:.2} s, flushing every {flush_s} s");
     // `hilare recover` finishes it: an indexed reader (as Foxglove's) opens it, nothing lost.
     let out = std::process::Command::new(hilare_bin())
         .arg("recover")
