@@ -385,11 +385,14 @@ async fn telemetry(
             StreamEvent::Plan(_) => "plan",
             StreamEvent::Run(_) => "run",
         };
-        Ok(SseEvent::default()
-            .event(name)
-            .id(p.id.to_string())
-            .json_data(&p.event)
-            .unwrap_or_else(|_| SseEvent::default().event("error")))
+        // The JSON the history encoded once for every client.
+        let ev = SseEvent::default().event(name).id(p.id.to_string());
+        Ok(match std::str::from_utf8(&p.json) {
+            Ok(json) => ev.data(json),
+            Err(_) => ev
+                .json_data(&p.event)
+                .unwrap_or_else(|_| SseEvent::default().event("error")),
+        })
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }

@@ -13,7 +13,7 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -129,6 +129,13 @@ const QUEUE: usize = 16_384;
 
 /// How often the writer flushes, rotates, or retries a file that could not be written.
 const TICK: Duration = Duration::from_secs(1);
+
+/// Longest an item waits for the writer while items keep coming, with a
+/// live view to feed: the view's latency grows by at most this much.
+const LIVE_BATCH: Duration = Duration::from_millis(5);
+
+/// The same with files only, which are flushed every [`TICK`] anyway.
+const FILE_BATCH: Duration = Duration::from_millis(20);
 
 /// The tests' tick: what they wait for comes twenty times sooner than in a daemon.
 #[cfg(test)]
@@ -257,22 +264,51 @@ impl McapLogger {
         };
         let truth_queued = Arc::new(AtomicUsize::new(0));
         let truth_out = truth_queued.clone();
+        let batch = if sinks.live.is_some() {
+            LIVE_BATCH
+        } else {
+            FILE_BATCH
+        };
         let thread = std::thread::Builder::new()
             .name("hilare-mcap".into())
             .spawn(move || -> anyhow::Result<()> {
                 let mut last_flush = Instant::now();
-                loop {
-                    let wait = tick.saturating_sub(last_flush.elapsed());
-                    match rx.recv_timeout(wait) {
-                        Ok(Msg::Item(item)) => {
-                            if matches!(item, LogItem::GroundTruth { .. }) {
-                                truth_out.fetch_sub(1, Ordering::AcqRel);
+                let take = |item: LogItem, sinks: &mut Sinks| {
+                    if matches!(item, LogItem::GroundTruth { .. }) {
+                        truth_out.fetch_sub(1, Ordering::AcqRel);
+                    }
+                    sinks.item(&item)
+                };
+                // Items that came while the thread was busy or asleep: it
+                // sleeps between batches while items keep coming, so senders
+                // find it awake or asleep, never blocked in `recv` to be woken
+                // once per item (500 a second for ten robots).
+                let mut busy = false;
+                'run: loop {
+                    if busy {
+                        std::thread::sleep(batch.min(tick.saturating_sub(last_flush.elapsed())));
+                        busy = false;
+                        loop {
+                            match rx.try_recv() {
+                                Ok(Msg::Item(item)) => {
+                                    take(item, &mut sinks);
+                                    busy = true;
+                                }
+                                Ok(Msg::Finish) | Err(TryRecvError::Disconnected) => break 'run,
+                                Err(TryRecvError::Empty) => break,
                             }
-                            sinks.item(&item)
                         }
-                        Ok(Msg::Finish) => break,
-                        Err(RecvTimeoutError::Timeout) => {}
-                        Err(RecvTimeoutError::Disconnected) => break,
+                    } else {
+                        let wait = tick.saturating_sub(last_flush.elapsed());
+                        match rx.recv_timeout(wait) {
+                            Ok(Msg::Item(item)) => {
+                                take(item, &mut sinks);
+                                busy = true;
+                            }
+                            Ok(Msg::Finish) => break,
+                            Err(RecvTimeoutError::Timeout) => {}
+                            Err(RecvTimeoutError::Disconnected) => break,
+                        }
                     }
                     if last_flush.elapsed() >= tick {
                         last_flush = Instant::now();

@@ -1,7 +1,7 @@
 //! Who drives which robot, as the bus's liveliness tokens say, and the last
 //! view of each remote robot. A plain state machine: the bus task feeds it.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use serde_json::Value;
 
@@ -31,6 +31,10 @@ pub struct Directory {
     views: BTreeMap<(String, String), Value>,
     /// Robot → the daemon that drove it when it left.
     gone: BTreeMap<String, String>,
+    /// Remote robot → its latest telemetry sample since its last view, as sent
+    /// (JSON text): read into the view only when the list is asked for, so
+    /// that the 50 Hz stream costs a copy, not a parse, per sample.
+    latest: HashMap<String, String>,
 }
 
 impl Directory {
@@ -42,6 +46,7 @@ impl Directory {
             owners: BTreeMap::new(),
             views: BTreeMap::new(),
             gone: BTreeMap::new(),
+            latest: HashMap::new(),
         }
     }
 
@@ -75,6 +80,7 @@ impl Directory {
             return;
         }
         self.views.remove(&(robot.to_string(), host.to_string()));
+        self.latest.remove(robot);
         if hosts.is_empty() {
             self.owners.remove(robot);
             self.gone.insert(robot.to_string(), host.to_string());
@@ -99,31 +105,43 @@ impl Directory {
         if self.owners.get(robot).is_some_and(|h| h.contains(host)) {
             self.views
                 .insert((robot.to_string(), host.to_string()), view);
+            // The view carries the owner's latest sample: older ones are stale.
+            self.latest.remove(robot);
         }
     }
 
-    /// A telemetry sample of a remote robot: the view's pose and telemetry follow it.
-    pub fn telemetry(&mut self, robot: &str, sample: &Value) {
-        let Some(host) = self.single_owner(robot) else {
-            return;
-        };
-        if let Some(Value::Object(v)) = self.views.get_mut(&(robot.to_string(), host)) {
-            let mut t = sample.clone();
-            if let Value::Object(m) = &mut t {
-                m.remove("type");
-                if let Some(p) = m.get("pose") {
-                    v.insert("pose".into(), p.clone());
-                }
+    /// A telemetry sample of a remote robot (its JSON text): the view's pose
+    /// and telemetry follow it.
+    pub fn telemetry(&mut self, robot: &str, sample: &str) {
+        match self.latest.get_mut(robot) {
+            Some(t) => {
+                t.clear();
+                t.push_str(sample);
             }
-            v.insert("telemetry".into(), t);
+            None => {
+                self.latest.insert(robot.to_string(), sample.to_string());
+            }
         }
     }
 
-    fn single_owner(&self, robot: &str) -> Option<String> {
-        let hosts = self.owners.get(robot)?;
-        (hosts.len() == 1)
-            .then(|| hosts.iter().next().cloned())
-            .flatten()
+    /// `view` with the latest telemetry sample of `robot` since it came, if any.
+    fn with_telemetry(
+        &self,
+        robot: &str,
+        mut view: serde_json::Map<String, Value>,
+    ) -> serde_json::Map<String, Value> {
+        let sample = self
+            .latest
+            .get(robot)
+            .and_then(|t| serde_json::from_str::<Value>(t).ok());
+        if let Some(Value::Object(mut t)) = sample {
+            t.remove("type");
+            if let Some(p) = t.get("pose") {
+                view.insert("pose".into(), p.clone());
+            }
+            view.insert("telemetry".into(), Value::Object(t));
+        }
+        view
     }
 
     /// Where `id` is. This daemon's own robot is served here even in a clash.
@@ -164,7 +182,9 @@ impl Directory {
         let mut out = Vec::new();
         for (robot, hosts) in &self.owners {
             for host in hosts {
+                let single = hosts.len() == 1;
                 let mut v = match self.views.get(&(robot.clone(), host.clone())) {
+                    Some(Value::Object(m)) if single => self.with_telemetry(robot, m.clone()),
                     Some(Value::Object(m)) => m.clone(),
                     // Its token came before its first view: what is known.
                     _ => {
@@ -251,7 +271,7 @@ mod tests {
         d.set_view("sim-2", "b", json!({"id": "sim-2", "pose": null}));
         d.telemetry(
             "sim-2",
-            &json!({"type": "telemetry", "time_ms": 5, "pose": {"x_mm": 1.0, "y_mm": 2.0, "theta_rad": 0.0}}),
+            &json!({"type": "telemetry", "time_ms": 5, "pose": {"x_mm": 1.0, "y_mm": 2.0, "theta_rad": 0.0}}).to_string(),
         );
         let e = &d.remote_entries()[0];
         assert_eq!(e["pose"]["x_mm"], 1.0);

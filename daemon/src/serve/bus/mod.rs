@@ -138,19 +138,21 @@ impl Bus {
                     let Ok(text) = sample.payload().try_to_string() else {
                         return;
                     };
-                    let v = serde_json::from_str::<Value>(&text).ok();
-                    let name = match (&v, telemetry) {
-                        (_, true) => "telemetry".to_string(),
-                        (Some(v), false) => v
-                            .get("type")
+                    // Telemetry (50 Hz) is passed on as it came, not parsed.
+                    let name = if telemetry {
+                        if let Some(bus) = weak.upgrade() {
+                            bus.dir().telemetry(&robot, &text);
+                        }
+                        "telemetry".to_string()
+                    } else {
+                        serde_json::from_str::<Value>(&text)
+                            .ok()
+                            .as_ref()
+                            .and_then(|v| v.get("type"))
                             .and_then(Value::as_str)
                             .unwrap_or("event")
-                            .to_string(),
-                        (None, false) => "event".to_string(),
+                            .to_string()
                     };
-                    if let (true, Some(v), Some(bus)) = (telemetry, &v, weak.upgrade()) {
-                        bus.dir().telemetry(&robot, v);
-                    }
                     // No SSE client left: nothing to do.
                     let _ = tx.send(RemoteEvent {
                         name,

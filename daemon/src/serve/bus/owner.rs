@@ -118,7 +118,8 @@ async fn publish(bus: Arc<Bus>, robot: Arc<Robot>) {
         tokio::select! {
             r = rx.recv() => match r {
                 Ok(p) => {
-                    let Ok(bytes) = serde_json::to_vec(&p.event) else { continue };
+                    // Shared with the SSE streams, not encoded again.
+                    let bytes = p.json.clone();
                     let sse_id = p.id.to_string();
                     if matches!(p.event, StreamEvent::Telemetry(_)) {
                         let _ = telemetry.put(bytes).attachment(sse_id).await;

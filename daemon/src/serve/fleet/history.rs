@@ -3,6 +3,7 @@
 
 use std::collections::VecDeque;
 
+use axum::body::Bytes;
 use tokio::sync::broadcast;
 
 use super::view::StreamEvent;
@@ -14,6 +15,9 @@ pub struct Published {
     pub id: u64,
     /// The event.
     pub event: StreamEvent,
+    /// The event as JSON, encoded once here for every consumer (each SSE
+    /// client, the bus) rather than once by each of them.
+    pub json: Bytes,
 }
 
 /// Events other than telemetry kept for clients that reconnect.
@@ -39,9 +43,12 @@ impl History {
 
     /// Sends `event` to every subscriber, and keeps it unless it is telemetry.
     pub(super) fn publish(&mut self, event: StreamEvent) {
+        // A view type always encodes; an empty object is the fallback of the impossible.
+        let json = serde_json::to_vec(&event).unwrap_or_else(|_| b"{}".to_vec());
         let p = Published {
             id: self.next_id,
             event,
+            json: Bytes::from(json),
         };
         self.next_id += 1;
         if !matches!(p.event, StreamEvent::Telemetry(_)) {
