@@ -293,6 +293,10 @@ impl McapLogger {
                                 Ok(Msg::Item(item)) => {
                                     take(item, &mut sinks);
                                     busy = true;
+                                    // A flood must not hold off the flush and the rotation.
+                                    if last_flush.elapsed() >= tick {
+                                        break;
+                                    }
                                 }
                                 Ok(Msg::Finish) | Err(TryRecvError::Disconnected) => break 'run,
                                 Err(TryRecvError::Empty) => break,
