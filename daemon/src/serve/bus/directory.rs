@@ -263,6 +263,24 @@ mod tests {
     }
 
     #[test]
+    fn a_view_that_comes_after_a_sample_wins_over_it() {
+        let mut d = dir();
+        d.alive("sim-2", "b");
+        d.set_view("sim-2", "b", json!({"id": "sim-2"}));
+        let sample = json!({"type": "telemetry", "time_ms": 5, "pose": {"x_mm": 1.0, "y_mm": 2.0, "theta_rad": 0.0}});
+        d.telemetry("sim-2", &sample.to_string());
+        assert_eq!(d.remote_entries()[0]["telemetry"]["time_ms"], 5);
+        d.set_view(
+            "sim-2",
+            "b",
+            json!({"id": "sim-2", "pose": {"x_mm": 9.0, "y_mm": 0.0, "theta_rad": 0.0}, "telemetry": {"time_ms": 7}}),
+        );
+        let e = &d.remote_entries()[0];
+        assert_eq!(e["pose"]["x_mm"], 9.0);
+        assert_eq!(e["telemetry"]["time_ms"], 7);
+    }
+
+    #[test]
     fn telemetry_updates_the_remote_view_and_views_of_the_dead_are_ignored() {
         let mut d = dir();
         d.set_view("sim-2", "b", json!({"id": "sim-2"}));
