@@ -149,7 +149,8 @@ document.querySelectorAll('input[name="mode"]').forEach((r) => r.addEventListene
 
 $("fit").onclick = () => { touched = false; fit(); };
 $("undo").onclick = () => editor.undo();
-$("clear").onclick = () => editor.clear();
+// Clearing is a success too: an error about the path or obstacles cleared goes with them.
+$("clear").onclick = () => act($("clear"), () => editor.clear());
 $("save").onclick = () => {
   const blob = new Blob([JSON.stringify({ waypoints: editor.waypoints }, null, 1)], { type: "application/json" });
   const a = document.createElement("a");
@@ -172,7 +173,7 @@ $("load").onchange = async (e) => {
   });
   e.target.value = "";
 };
-$("clear-obstacles").onclick = () => { editor.obstacles = []; edited(); };
+$("clear-obstacles").onclick = () => act($("clear-obstacles"), () => { editor.obstacles = []; edited(); });
 $("arena-w").onchange = $("arena-h").onchange = redraw;
 $("plan-path").onclick = () => act($("plan-path"), async () => {
   const goal = editor.waypoints[editor.waypoints.length - 1];

@@ -248,8 +248,8 @@ test("on a phone an API error appears by the button tapped, and the next success
   await page.waitForFunction(() => document.getElementById("count").textContent === "2");
   await page.locator("#upload").scrollIntoViewIfNeeded();
   await page.click("#upload");
-  await page.waitForFunction(() => /^422/.test(document.getElementById("error").textContent), null, { timeout: 10000 });
-  assert.match(await text(page, "error"), /100000|±100/);
+  // The previous test's planner refusal (also a 422) may still be shown: wait for this upload's own.
+  await page.waitForFunction(() => /^422.*(100000|±100)/.test(document.getElementById("error").textContent), null, { timeout: 10000 });
   const [button, error] = [await page.locator("#upload").boundingBox(), await page.locator("#error").boundingBox()];
   assert.ok(error.y > button.y && error.y - (button.y + button.height) < 120, `the error (y ${error.y}) is just below the button (y ${button.y})`);
   await page.screenshot({ path: join(shots, "7-error.png") });
