@@ -294,6 +294,9 @@ impl Default for ConnLimits {
     }
 }
 
+/// The shortest `[server] log_flush_s` taken.
+const MIN_LOG_FLUSH: Duration = Duration::from_millis(50);
+
 fn seconds(name: &str, v: Option<f64>, default: Duration) -> anyhow::Result<Duration> {
     match v {
         None => Ok(default),
@@ -680,11 +683,19 @@ impl ServeConfig {
                 60,
                 MAX_ROTATE_MINUTES,
             )?),
-            log_flush: seconds(
+            log_flush: match seconds(
                 "log_flush_s",
                 file.server.log_flush_s,
                 super::mcap_log::TICK,
-            )?,
+            )? {
+                // Each flush ends an MCAP chunk: far more often, the logger spins and the file bloats.
+                d if d < MIN_LOG_FLUSH => anyhow::bail!(
+                    "[server] log_flush_s = {} is below the {} s the logger can keep up with",
+                    d.as_secs_f64(),
+                    MIN_LOG_FLUSH.as_secs_f64()
+                ),
+                d => d,
+            },
         })
     }
 }
@@ -829,6 +840,8 @@ mod tests {
         assert_eq!(c.log_flush, Duration::from_millis(200));
         let e = resolve("[server]\nlog_flush_s = 0\n").expect_err("never flushed");
         assert!(e.to_string().contains("log_flush_s"), "{e}");
+        let e = resolve("[server]\nlog_flush_s = 0.000001\n").expect_err("a spinning logger");
+        assert!(e.to_string().contains("0.05 s"), "{e}");
     }
 
     #[test]

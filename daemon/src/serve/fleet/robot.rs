@@ -353,9 +353,10 @@ impl Robot {
         self.lock().plan_waypoints()
     }
 
-    /// Runs, oldest first, the active one last.
+    /// Runs, oldest first, the active one last; a run's ground truth is final
+    /// once its settling time has passed, whether or not a sample came since.
     pub fn runs(&self) -> Vec<RunView> {
-        self.lock().runs()
+        self.lock().runs_at(now_ns())
     }
 
     /// Sends one request to the robot and waits for its result.

@@ -87,6 +87,12 @@ impl Runs {
         self.truth.stats()
     }
 
+    /// Measures for good the runs whose ground truth has settled by `now_ns`.
+    pub(super) fn settle(&mut self, now_ns: u64) {
+        self.truth.settle(now_ns);
+        self.keep_settled();
+    }
+
     /// Writes each run's settled truth metrics into its record, once.
     fn keep_settled(&mut self) {
         for (id, m) in self.truth.take_settled() {

@@ -616,8 +616,17 @@ impl RobotState {
         })
     }
 
-    /// Runs, oldest first, the active one last.
+    /// Runs, oldest first, the active one last, as the last input left them.
+    #[cfg(test)]
     pub fn runs(&self) -> Vec<RunView> {
+        self.runs.all()
+    }
+
+    /// Runs as at `now_ns`: those whose ground truth has settled by then are
+    /// measured for good first, so a run on a robot that sends nothing more
+    /// (its link lost, no tracker) still comes to `ground_truth_settled`.
+    pub fn runs_at(&mut self, now_ns: u64) -> Vec<RunView> {
+        self.runs.settle(now_ns);
         self.runs.all()
     }
 
@@ -1309,11 +1318,18 @@ mod tests {
         );
         assert_eq!(g.samples, 51);
         assert!(!runs[0].ground_truth_settled, "late poses may still come");
-        // A second on, the record is final, and says so.
-        s.apply(at(2100, RunState::Completed));
-        let runs = s.runs();
+        // No sample nor pose comes again (the link lost, the tracker silent):
+        // asked a second on, the record is final all the same.
+        assert!(!s
+            .runs_at(1900 * MS)
+            .last()
+            .is_some_and(|r| r.ground_truth_settled));
+        let runs = s.runs_at(2100 * MS);
         assert_eq!(runs.len(), 1);
         assert!(runs[0].ground_truth_settled);
         assert_eq!(runs[0].ground_truth, Some(g));
+        // And it stays so as samples come again.
+        s.apply(at(2200, RunState::Completed));
+        assert_eq!(s.runs(), runs);
     }
 }
