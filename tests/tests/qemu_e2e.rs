@@ -238,7 +238,7 @@ async fn the_firmware_image_on_qemu_drives_a_path_as_the_emulator_does() {
         .expect("sent");
     let sent = std::time::Instant::now();
     assert_eq!(r.status(), 202, "{:?}", r.text().await);
-    // Polled often: at time scale 5 the run takes 1.4 s of wall clock.
+    // Polled often: at time scale 3 the run takes 2.5 s of wall clock.
     let every = Duration::from_millis(20);
     let end = hilare_tests::robot_until_every(
         &c,

@@ -34,9 +34,10 @@ pub const TIME_SCALE_ADDR: u32 = 0x2002_FFF0;
 /// QEMU's monitor (`xp /1wx 0x2002fff4`): the second word of the same 16 bytes.
 pub const CLOCK_ADDR: u32 = TIME_SCALE_ADDR + 4;
 
-/// The largest time scale the image takes; the tick then comes every 50 µs,
-/// ample for a tick of at most about 22,000 instructions (`docs/benchmarks.md`).
-pub const MAX_TIME_SCALE: u32 = 20;
+/// The largest time scale the image takes: its tick then comes every 200 µs,
+/// which holds the slowest tick measured (22,463 instructions, 134 µs at
+/// 168 MHz, `docs/benchmarks.md`); at 7 or more it would not.
+pub const MAX_TIME_SCALE: u32 = 5;
 
 /// SysTick's reload for a tick every `1/scale` ms, from the word at
 /// [`TIME_SCALE_ADDR`]: 0 (none written) and anything above
