@@ -36,7 +36,7 @@ pub const CLOCK_ADDR: u32 = TIME_SCALE_ADDR + 4;
 
 /// The largest time scale the image takes: its tick then comes every 200 µs,
 /// which holds the slowest tick measured (22,463 instructions, 134 µs at
-/// 168 MHz, `docs/benchmarks.md`); at 7 or more it would not.
+/// 168 MHz, `docs/benchmarks.md`); at 8 or more (125 µs) it would not.
 pub const MAX_TIME_SCALE: u32 = 5;
 
 /// SysTick's reload for a tick every `1/scale` ms, from the word at

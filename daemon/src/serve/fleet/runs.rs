@@ -98,7 +98,6 @@ impl Runs {
         for (id, m) in self.truth.take_settled() {
             if let Some(v) = self.ended.iter_mut().rev().find(|v| v.run_id == id) {
                 v.ground_truth = m;
-                v.ground_truth_settled = true;
             }
         }
     }
@@ -172,11 +171,12 @@ impl Runs {
         // True poses still arrive for a while after a run ends (a tracker's
         // latency): until it settles, a run is measured as far as they go.
         for run in &mut v {
-            if self.truth.is_open(run.run_id) {
+            let open = self.truth.is_open(run.run_id);
+            if open {
                 run.ground_truth = self.truth.metrics(run.run_id);
-            } else {
-                run.ground_truth_settled = !run.active;
             }
+            // Derived, not kept: a run's truth is final once it has ended and left `open`.
+            run.ground_truth_settled = !run.active && !open;
         }
         v
     }
