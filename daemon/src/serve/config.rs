@@ -704,6 +704,17 @@ impl ServeConfig {
 mod tests {
     use super::*;
 
+    /// The configuration a file with `body` gives, with no flags.
+    fn resolve(body: &str) -> anyhow::Result<ServeConfig> {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("hilare.toml");
+        std::fs::write(&p, body).expect("write");
+        ServeConfig::resolve(&ServeFlags {
+            config: Some(p),
+            ..ServeFlags::default()
+        })
+    }
+
     #[test]
     fn defaults_to_one_emulated_robot_on_loopback() {
         let c = ServeConfig::resolve(&ServeFlags::default()).expect("valid");
@@ -739,15 +750,6 @@ mod tests {
 
     #[test]
     fn web_security_and_limits_are_read_and_checked() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let resolve = |body: &str| {
-            let p = dir.path().join("w.toml");
-            std::fs::write(&p, body).expect("write");
-            ServeConfig::resolve(&ServeFlags {
-                config: Some(p),
-                ..ServeFlags::default()
-            })
-        };
         let c = resolve("").expect("defaults");
         assert!(
             c.web.cors_origins.is_empty(),
@@ -770,15 +772,6 @@ mod tests {
 
     #[test]
     fn a_measured_geometry_is_checked_and_kept() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let resolve = |body: &str| {
-            let p = dir.path().join("g.toml");
-            std::fs::write(&p, body).expect("write");
-            ServeConfig::resolve(&ServeFlags {
-                config: Some(p),
-                ..ServeFlags::default()
-            })
-        };
         let c = resolve("[[robots]]\nid = \"s\"\ndevice = \"/dev/x\"\nprotocol = \"asercom\"\n")
             .expect("valid");
         assert_eq!(c.robots[0].geometry, None, "the driver's default applies");
@@ -800,15 +793,6 @@ mod tests {
 
     #[test]
     fn huge_rotation_limits_are_refused_not_wrapped() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let resolve = |body: &str| {
-            let p = dir.path().join("r.toml");
-            std::fs::write(&p, body).expect("write");
-            ServeConfig::resolve(&ServeFlags {
-                config: Some(p),
-                ..ServeFlags::default()
-            })
-        };
         let e =
             resolve("[server]\nlog_rotate_mib = 18446744073709551615\n").expect_err("overflows");
         assert!(e.to_string().contains("log_rotate_mib"), "{e}");
@@ -823,15 +807,6 @@ mod tests {
 
     #[test]
     fn the_log_is_flushed_every_second_unless_told_otherwise() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let resolve = |body: &str| {
-            let p = dir.path().join("f.toml");
-            std::fs::write(&p, body).expect("write");
-            ServeConfig::resolve(&ServeFlags {
-                config: Some(p),
-                ..ServeFlags::default()
-            })
-        };
         assert_eq!(
             resolve("").expect("defaults").log_flush,
             Duration::from_secs(1)
