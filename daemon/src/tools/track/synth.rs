@@ -169,7 +169,7 @@ fn render_culled(
         .iter()
         .map(|t| {
             let (st, ct) = t.theta_rad.sin_cos();
-            let cell = t.size_mm / t.bitmap.black_cells as f64;
+            let cell = cell_mm(t);
             (t, st, ct, cell, cell * t.bitmap.cells as f64 / 2.0)
         })
         .collect();
@@ -261,6 +261,11 @@ fn render_culled(
     }
 }
 
+/// The side of one of tag `t`'s cells: `size_mm` spans its black cells.
+fn cell_mm(t: &PlacedTag) -> f64 {
+    t.size_mm / t.bitmap.black_cells as f64
+}
+
 /// A box holding every pixel.
 const WHOLE: [f64; 4] = [
     f64::NEG_INFINITY,
@@ -274,7 +279,7 @@ const WHOLE: [f64; 4] = [
 /// is behind the camera.
 fn image_box(camera: &SynthCamera, t: &PlacedTag) -> [f64; 4] {
     let (st, ct) = t.theta_rad.sin_cos();
-    let half = t.size_mm / t.bitmap.black_cells as f64 * t.bitmap.cells as f64 / 2.0;
+    let half = cell_mm(t) * t.bitmap.cells as f64 / 2.0;
     let mut b = [
         f64::INFINITY,
         f64::NEG_INFINITY,
