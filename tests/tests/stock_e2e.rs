@@ -7,18 +7,19 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::Signal;
 use serde_json::{json, Value};
 
-// The run whose accuracy is pinned against `hilare simulate` is in real time:
-// the stock driver's control loop runs in the daemon, across the pty, and a
-// time scale multiplies the wall clock's jitter into robot time (at 5x the
-// rectangle's cross-track error went from 3.7 to 6.0 mm). The tests of the
-// link (byte loss and stalls, a lost byte then the daemon's exit, a robot
-// named on the command line) pin no accuracy figure, only bounds a jittered
-// loop keeps by far, so they run at the tests' time scale ([`time_scale`]):
-// the driver's timers and the emulator's impairments are all in robot time.
-// The rectangle's figures for the stock robot are pinned in virtual time, on
-// the same driver and emulated robot (`bench::tests`, docs/benchmarks.md).
+// Every test here runs at the tests' time scale ([`time_scale`]): the stock
+// driver's timers and the emulator's impairments are all in robot time. The
+// driver's control loop runs in the daemon, across the pty, so a time scale
+// also multiplies the wall clock's jitter into robot time: at 5x the
+// rectangle's cross-track error went from 3.7 to 6.0 mm. On the short path
+// pinned against `hilare simulate` it does not show: at 1x to 5x, and at 5x
+// beside two CPU hogs, cross-track and velocity error stayed within 1.4 % of
+// the emulator's and the duration within 0.8 %, against tolerances of 10 %
+// and 2 %. The rectangle's figures for the stock robot are pinned in virtual
+// time, on the same driver and emulated robot (`bench::tests`,
+// docs/benchmarks.md).
 use hilare_tests::{
-    emulate_at, emulate_piped, emulator_final_line, get_json, serve_at, stop, time_scale,
+    emulate, emulate_piped, emulator_final_line, get_json, serve_at, stop, time_scale,
 };
 
 /// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds
@@ -119,19 +120,12 @@ fn numbers_after(line: &str, key: &str) -> Vec<f64> {
         .collect()
 }
 
-// Named to sort first: the test harness starts tests in name order, and this
-// one, in real time, is the longest; the others share the second thread.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stock_robot_drives_a_path_with_a_turn_end_to_end() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
-    let emu = emulate_at(
-        1.0,
-        &dev,
-        &["--protocol", "asercom", "--start", "200,200,0"],
-    )
-    .await;
-    let (daemon, base) = serve_stock(1.0, dir.path(), &dev).await;
+    let emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
     let c = reqwest::Client::new();
     let robot = wait_up(&c, &base).await;
     assert_eq!(
@@ -300,8 +294,7 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
 async fn a_stock_robot_named_on_the_command_line_says_how_to_reach_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("epuck");
-    let _emu =
-        hilare_tests::emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
+    let _emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
     let c = reqwest::Client::new();
     let logs = dir.path().join("logs").display().to_string();
     let robot_until = |base: String, pred: fn(&Value) -> bool| {
