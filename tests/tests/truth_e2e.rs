@@ -45,10 +45,14 @@ async fn settled_run(c: &reqwest::Client, base: &str, id: &str, limit: Duration)
     }
 }
 
+/// A rectangle of 200 x 150 mm, half the paper's in each side, so the run
+/// takes 15.5 s of robot time instead of 29 s (the paper's rectangle's
+/// figures are in docs/ground-truth.md): its slip drift, about 5.4 mm, is
+/// still several times the corrected drift and the tracker's noise.
 fn rectangle() -> Value {
     json!([
-        {"x_mm": 200, "y_mm": 200}, {"x_mm": 600, "y_mm": 200},
-        {"x_mm": 600, "y_mm": 500}, {"x_mm": 200, "y_mm": 500}
+        {"x_mm": 200, "y_mm": 200}, {"x_mm": 400, "y_mm": 200},
+        {"x_mm": 400, "y_mm": 350}, {"x_mm": 200, "y_mm": 350}
     ])
 }
 
@@ -184,7 +188,7 @@ start = { x_mm = 200, y_mm = 200 }
         f(&truth_f["final_position_error_mm"])
     );
     println!(
-        "rectangle, slip 0.02 noise 0.05 seed 1: odometric XTE {odom_s:.2} mm, true XTE {xte_s:.2} mm, drift {drift:.2} mm, final error {fin:.2} mm; no slip: odometric {odom_g:.2}, true {xte_g:.2}"
+        "200 x 150 mm rectangle, slip 0.02 noise 0.05 seed 1: odometric XTE {odom_s:.2} mm, true XTE {xte_s:.2} mm, drift {drift:.2} mm, final error {fin:.2} mm; no slip: odometric {odom_g:.2}, true {xte_g:.2}"
     );
     assert!(stop(server, nix::sys::signal::Signal::SIGINT)
         .await

@@ -119,7 +119,9 @@ impl PoseMessage {
 /// beyond it a run is measured over its first part only.
 pub const MAX_RUN_SAMPLES: usize = 360_000;
 
-/// How long after a run ends its true poses may still arrive (a tracker's latency).
+/// How long after a run ends its true poses may still arrive (a tracker's
+/// latency), in robot time: under a test's time scale an emulated tracker's
+/// latency is robot time too, so the wall-clock wait is this over the scale.
 pub const SETTLE_NS: u64 = 1_000_000_000;
 
 /// True poses kept from before a run, for the speed at its start.
@@ -178,16 +180,21 @@ impl RunTruth {
     /// clock, so its speeds are in mm per wall second: compared with v_r scaled
     /// likewise, and the error brought back to robot time.
     fn metrics(&self, time_scale: f64) -> Option<GroundTruthMetrics> {
-        let n = if time_scale.is_finite() && time_scale > 0.0 {
-            time_scale
-        } else {
-            1.0
-        };
+        let n = scale_or_one(time_scale);
         let v_r = (self.v_r_mm_s as f64 * n) as f32;
         let mut m =
             metrics::ground_truth_metrics(&self.odom, &self.truth, self.final_waypoint, v_r)?;
         m.avg_linear_velocity_error_mm_s = m.avg_linear_velocity_error_mm_s.map(|v| v / n);
         Some(m)
+    }
+}
+
+/// A time scale as given, or 1 (real time) where it is unset (0) or not a scale.
+fn scale_or_one(time_scale: f64) -> f64 {
+    if time_scale.is_finite() && time_scale > 0.0 {
+        time_scale
+    } else {
+        1.0
     }
 }
 
@@ -458,7 +465,7 @@ impl TruthRecorder {
         }
     }
 
-    /// Run `run_id` ended at `now_ns`; its true poses settle for [`SETTLE_NS`].
+    /// Run `run_id` ended at `now_ns`; its true poses settle for [`SETTLE_NS`] of robot time.
     pub fn end_run(&mut self, run_id: u32, now_ns: u64) {
         if let Some(run) = self.open.get_mut(&run_id) {
             run.ended_ns.get_or_insert(now_ns);
@@ -466,12 +473,19 @@ impl TruthRecorder {
         self.pending.clear();
     }
 
-    /// Measures and forgets the data of runs that ended more than [`SETTLE_NS`] before `now_ns`.
+    /// The wall-clock time a run's true poses settle for: [`SETTLE_NS`] of robot time.
+    fn settle_ns(&self) -> u64 {
+        (SETTLE_NS as f64 / scale_or_one(self.time_scale)) as u64
+    }
+
+    /// Measures and forgets the data of runs that ended more than [`SETTLE_NS`]
+    /// of robot time before `now_ns`.
     pub fn settle(&mut self, now_ns: u64) {
+        let wait_ns = self.settle_ns();
         let settled: Vec<u32> = self
             .open
             .iter()
-            .filter(|(_, r)| r.ended_ns.is_some_and(|e| e + SETTLE_NS <= now_ns))
+            .filter(|(_, r)| r.ended_ns.is_some_and(|e| e + wait_ns <= now_ns))
             .map(|(id, _)| *id)
             .collect();
         for id in settled {
@@ -594,6 +608,16 @@ mod tests {
         assert_eq!(settled, vec![(1, Some(open))], "settled as measured, once");
         assert!(r.take_settled().is_empty());
         assert!(!r.is_open(1));
+        // At five times real time the tracker is five times quicker: a run
+        // settles after a fifth of the wall-clock time.
+        let mut fast = TruthRecorder::new().with_time_scale(5.0);
+        fast.start_run(2, Waypoint::new(100.0, 0.0), 40.0);
+        fast.odometry(2, odom(T0, 0.0));
+        fast.end_run(2, T0);
+        fast.settle(T0 + SETTLE_NS / 5 - MS);
+        assert!(fast.is_open(2), "still settling");
+        fast.settle(T0 + SETTLE_NS / 5);
+        assert!(!fast.is_open(2), "settled after 1 s of robot time");
         let m = open;
         assert_eq!(m.samples, 101);
         assert!(
