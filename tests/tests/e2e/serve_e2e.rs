@@ -595,7 +595,7 @@ async fn bad_input_gets_clear_problems() {
 
     // Path planning: a path for the paper's case, and a clear refusal for a goal inside an obstacle.
     let arena: Value =
-        serde_json::from_str(include_str!("../../docs/arenas/paper.json")).expect("arena");
+        serde_json::from_str(include_str!("../../../docs/arenas/paper.json")).expect("arena");
     let r = c
         .post(server.url("/api/v1/plan"))
         .json(&json!({"arena": arena, "from": {"x_mm": 200, "y_mm": 200}, "to": {"x_mm": 700, "y_mm": 1400}}))
