@@ -238,7 +238,7 @@ async fn link_ms(c: &reqwest::Client, base: &str) -> u64 {
 }
 
 /// When, in robot time since the emulator started, a set-speed byte is lost.
-const LOST_AT_MS: u64 = 10_000;
+const LOST_AT_MS: u64 = 6_000;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
@@ -246,9 +246,11 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let dev = dir.path().join("stock");
     // On the first straight the speeds are 0x013E steps/s: without its
     // 0xBC, a packet holds no CR or LF and the firmware would stay deaf.
-    // The straight takes 10 s: lost 10 s into the emulator's life, the byte
-    // is lost on it if the plan started in those 10 s (2 s of wall clock at
-    // the default scale, for two processes to start and a link to come up).
+    // The straight takes 10 s: lost 6 s into the emulator's life, the byte
+    // is lost on it if the plan started in those 6 s (1.2 s of wall clock at
+    // the default scale, for two processes to start and a link to come up;
+    // the plan started 130 ms into the link's life, with or without two CPU
+    // hogs beside the test).
     let (emu, out) = emulate_piped(
         &dev,
         &[
@@ -265,9 +267,9 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_plan(&c, &base, rectangle()).await;
-    // Past the lost byte (10 s into the emulator's life, which began before
+    // Past the lost byte (6 s into the emulator's life, which began before
     // the daemon's link clock) and the resync it costs, the robot driving its
-    // plan: 2 s of driving, and at least 11 s on that clock.
+    // plan: 2 s of driving, and at least 7 s on that clock.
     let started_ms = link_ms(&c, &base).await;
     assert!(
         started_ms < LOST_AT_MS,
