@@ -120,8 +120,8 @@ impl PoseMessage {
 pub const MAX_RUN_SAMPLES: usize = 360_000;
 
 /// How long after a run ends its true poses may still arrive (a tracker's
-/// latency), in robot time: under a test's time scale an emulated tracker's
-/// latency is robot time too, so the wall-clock wait is this over the scale.
+/// latency): wall-clock time for a real tracker, robot time for the emulated
+/// one, whose latency runs on the robot's clock (a fifth of this at a test's 5x).
 pub const SETTLE_NS: u64 = 1_000_000_000;
 
 /// True poses kept from before a run, for the speed at its start.
@@ -214,6 +214,8 @@ pub struct TruthRecorder {
     corrector: Option<correct::Corrector>,
     /// Robot seconds per wall second (1 but for tests' `--time-scale`); 0 means 1.
     time_scale: f64,
+    /// The tracker runs on the robot's clock (the emulated one): runs settle in robot time.
+    tracker_on_robot_clock: bool,
 }
 
 fn insert_sorted(v: &mut Vec<TimedPose>, p: TimedPose) {
@@ -237,6 +239,13 @@ impl TruthRecorder {
     /// The same for a robot whose clock runs `time_scale` robot seconds per wall second.
     pub fn with_time_scale(mut self, time_scale: f64) -> Self {
         self.time_scale = time_scale;
+        self
+    }
+
+    /// The same with a tracker on the robot's clock (`true`: the emulated one),
+    /// whose runs' true poses settle for [`SETTLE_NS`] of robot time, not of wall time.
+    pub fn with_tracker_on_robot_clock(mut self, on: bool) -> Self {
+        self.tracker_on_robot_clock = on;
         self
     }
 
@@ -465,7 +474,7 @@ impl TruthRecorder {
         }
     }
 
-    /// Run `run_id` ended at `now_ns`; its true poses settle for [`SETTLE_NS`] of robot time.
+    /// Run `run_id` ended at `now_ns`; its true poses settle for [`SETTLE_NS`].
     pub fn end_run(&mut self, run_id: u32, now_ns: u64) {
         if let Some(run) = self.open.get_mut(&run_id) {
             run.ended_ns.get_or_insert(now_ns);
@@ -473,13 +482,18 @@ impl TruthRecorder {
         self.pending.clear();
     }
 
-    /// The wall-clock time a run's true poses settle for: [`SETTLE_NS`] of robot time.
+    /// The wall-clock time a run's true poses settle for: [`SETTLE_NS`], of
+    /// robot time if the tracker runs on the robot's clock.
     fn settle_ns(&self) -> u64 {
-        (SETTLE_NS as f64 / scale_or_one(self.time_scale)) as u64
+        if self.tracker_on_robot_clock {
+            (SETTLE_NS as f64 / scale_or_one(self.time_scale)) as u64
+        } else {
+            SETTLE_NS
+        }
     }
 
-    /// Measures and forgets the data of runs that ended more than [`SETTLE_NS`]
-    /// of robot time before `now_ns`.
+    /// Measures and forgets the data of runs that ended more than
+    /// [`Self::settle_ns`] before `now_ns`.
     pub fn settle(&mut self, now_ns: u64) {
         let wait_ns = self.settle_ns();
         let settled: Vec<u32> = self
@@ -608,9 +622,11 @@ mod tests {
         assert_eq!(settled, vec![(1, Some(open))], "settled as measured, once");
         assert!(r.take_settled().is_empty());
         assert!(!r.is_open(1));
-        // At five times real time the tracker is five times quicker: a run
-        // settles after a fifth of the wall-clock time.
-        let mut fast = TruthRecorder::new().with_time_scale(5.0);
+        // At five times real time the emulated tracker is five times quicker:
+        // a run settles after a fifth of the wall-clock time.
+        let mut fast = TruthRecorder::new()
+            .with_time_scale(5.0)
+            .with_tracker_on_robot_clock(true);
         fast.start_run(2, Waypoint::new(100.0, 0.0), 40.0);
         fast.odometry(2, odom(T0, 0.0));
         fast.end_run(2, T0);
@@ -618,6 +634,18 @@ mod tests {
         assert!(fast.is_open(2), "still settling");
         fast.settle(T0 + SETTLE_NS / 5);
         assert!(!fast.is_open(2), "settled after 1 s of robot time");
+        // A real tracker's lateness is the wall clock's, whatever the robot's.
+        let mut real = TruthRecorder::new().with_time_scale(5.0);
+        real.start_run(3, Waypoint::new(100.0, 0.0), 40.0);
+        real.odometry(3, odom(T0, 0.0));
+        real.end_run(3, T0);
+        real.settle(T0 + SETTLE_NS - MS);
+        assert!(
+            real.is_open(3),
+            "a real tracker's late poses may still come"
+        );
+        real.settle(T0 + SETTLE_NS);
+        assert!(!real.is_open(3), "settled after 1 s of wall time");
         let m = open;
         assert_eq!(m.samples, 101);
         assert!(

@@ -258,7 +258,11 @@ impl RobotState {
                     ),
                     None => crate::truth::TruthRecorder::new(),
                 }
-                .with_time_scale(config.time_scale),
+                .with_time_scale(config.time_scale)
+                .with_tracker_on_robot_clock(matches!(
+                    config.ground_truth.map(|g| g.source),
+                    Some(crate::truth::config::TruthSource::Emulated(_))
+                )),
             ),
             params: config.params,
             pose_set: false,
