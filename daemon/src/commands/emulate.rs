@@ -63,10 +63,16 @@ pub(super) async fn run(cmd: EmulateCmd) -> anyhow::Result<()> {
         Some((l, r)) => format!("{l},{r}"),
         None => "-".into(),
     };
+    let lost = match stats.dropped_set_speed {
+        Some((at_ms, (l, r))) => {
+            format!(", set-speed byte lost at {at_ms} ms at wheel speeds {l},{r}")
+        }
+        None => String::new(),
+    };
     let mut out = std::io::stdout();
     let _ = writeln!(
         out,
-        "final wheel speeds {speeds} steps/s, true pose {:.2},{:.2},{:.4}",
+        "final wheel speeds {speeds} steps/s, true pose {:.2},{:.2},{:.4}{lost}",
         p.x_mm, p.y_mm, p.theta_rad
     );
     let _ = out.flush();

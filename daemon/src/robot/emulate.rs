@@ -103,6 +103,14 @@ impl Emulated {
         }
     }
 
+    /// A stock robot's lost set-speed byte, if `drop_set_speed_at_ms` took it.
+    fn dropped_set_speed(&self) -> Option<(u64, (i16, i16))> {
+        match self {
+            Self::Hilare(_) => None,
+            Self::Stock(r) => r.dropped_set_speed(),
+        }
+    }
+
     /// Wheel speeds the motors run at, steps/s, for a stock robot.
     fn motor_speeds(&self) -> Option<(i16, i16)> {
         match self {
@@ -256,6 +264,8 @@ pub struct EmulatorStats {
     pub boots: u32,
     /// A stock robot's motor speeds at the end (left, right), steps/s.
     pub final_speeds: Option<(i16, i16)>,
+    /// A stock robot's lost set-speed byte: when (robot ms) and the motor speeds then.
+    pub dropped_set_speed: Option<(u64, (i16, i16))>,
     /// Where the robot really was at the end.
     pub true_pose: Pose,
 }
@@ -441,6 +451,7 @@ impl Machine {
                         downlink: self.downlink.stats(),
                         boots: self.boots,
                         final_speeds: self.robot.motor_speeds(),
+                        dropped_set_speed: self.robot.dropped_set_speed(),
                         true_pose: self.robot.true_pose(),
                     })
                 }

@@ -79,7 +79,8 @@ pub struct StockRobot {
     rng: ChaCha8Rng,
     answers: u32,
     held_until_ms: u64,
-    dropped_set_speed: bool,
+    /// When the set-speed byte was lost (robot time, ms) and the speeds the motors then ran at.
+    dropped_set_speed: Option<(u64, (i16, i16))>,
 }
 
 impl StockRobot {
@@ -108,7 +109,7 @@ impl StockRobot {
             rng: ChaCha8Rng::seed_from_u64(imp.seed),
             answers: 0,
             held_until_ms: 0,
-            dropped_set_speed: false,
+            dropped_set_speed: None,
         }
     }
 
@@ -133,6 +134,12 @@ impl StockRobot {
         (self.motor[0], self.motor[1])
     }
 
+    /// When `drop_set_speed_at_ms` took its byte (robot time, ms), and the
+    /// speeds the motors ran at then, so a test knows the robot was driving.
+    pub fn dropped_set_speed(&self) -> Option<(u64, (i16, i16))> {
+        self.dropped_set_speed
+    }
+
     /// Whether the firmware is in the middle of a text line (deaf to binary packets).
     pub fn in_text_line(&self) -> bool {
         matches!(self.mode, Mode::Line(_) | Mode::SkipLineEnds)
@@ -143,13 +150,13 @@ impl StockRobot {
         for &b in bytes {
             if let Some(b) = self.impair(b) {
                 if b == SET_SPEED
-                    && !self.dropped_set_speed
+                    && self.dropped_set_speed.is_none()
                     && self
                         .imp
                         .drop_set_speed_at_ms
                         .is_some_and(|t| self.now_ms >= t)
                 {
-                    self.dropped_set_speed = true;
+                    self.dropped_set_speed = Some((self.now_ms, self.speeds()));
                     continue;
                 }
                 self.byte(b);

@@ -250,7 +250,8 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     // is lost on it if the plan started in those 6 s (1.2 s of wall clock at
     // the default scale, for two processes to start and a link to come up;
     // the plan started 130 ms into the link's life, with or without two CPU
-    // hogs beside the test).
+    // hogs beside the test). The emulator says when it took the byte and
+    // how fast the wheels turned then, so a late start fails, clearly.
     let (emu, out) = emulate_piped(
         &dev,
         &[
@@ -285,6 +286,14 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
     assert_eq!(plan["state"], "running", "{plan}");
     assert!(stop(daemon, Signal::SIGINT).await.success());
     let last = emulator_final_line(emu, out).await;
+    // The byte went from a packet sent while the robot drove, not from one
+    // of the zero-speed packets the driver sends before the plan starts.
+    let lost_at = numbers_after(&last, "set-speed byte lost at ");
+    let wheels = numbers_after(&last, "at wheel speeds ");
+    assert!(
+        wheels.iter().all(|w| *w > 0.0),
+        "the byte was lost at {lost_at:?} ms with the wheels at {wheels:?}: {last}"
+    );
     assert_eq!(
         numbers_after(&last, "final wheel speeds "),
         [0.0, 0.0],
