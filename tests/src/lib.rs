@@ -127,31 +127,8 @@ pub async fn robot_time_passes(ms: u64) {
 
 /// Starts `hilare emulate --pty DEV` with `args`, at [`time_scale`], and waits until the device exists.
 pub async fn emulate(dev: &std::path::Path, args: &[&str]) -> tokio::process::Child {
-    emulate_at(time_scale(), dev, args).await
-}
-
-/// [`emulate`] at `scale` (1: real time, for a stock robot whose control loop runs
-/// in the daemon, across the pty, where a scale would multiply the wall clock's
-/// jitter into robot time).
-pub async fn emulate_at(scale: f64, dev: &std::path::Path, args: &[&str]) -> tokio::process::Child {
-    use tokio::io::AsyncBufReadExt;
-    let mut emu = tokio::process::Command::new(hilare_bin())
-        .arg("emulate")
-        .args(["--time-scale".to_string(), scale.to_string()])
-        .args(args)
-        .arg("--pty")
-        .arg(dev)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .kill_on_drop(true)
-        .spawn()
-        .expect("emulator starts");
-    let mut line = String::new();
-    tokio::io::BufReader::new(emu.stdout.take().expect("piped"))
-        .read_line(&mut line)
-        .await
-        .expect("prints its path");
-    emu
+    // Its stdout is no longer read: the final line it prints goes nowhere, which it allows.
+    emulate_piped(dev, args).await.0
 }
 
 /// Like [`emulate`], keeping the emulator's stdout for [`emulator_final_line`].
@@ -162,22 +139,10 @@ pub async fn emulate_piped(
     tokio::process::Child,
     tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
 ) {
-    emulate_piped_at(time_scale(), dev, args).await
-}
-
-/// [`emulate_piped`] at `scale`.
-pub async fn emulate_piped_at(
-    scale: f64,
-    dev: &std::path::Path,
-    args: &[&str],
-) -> (
-    tokio::process::Child,
-    tokio::io::Lines<tokio::io::BufReader<tokio::process::ChildStdout>>,
-) {
     use tokio::io::AsyncBufReadExt;
     let mut emu = tokio::process::Command::new(hilare_bin())
         .arg("emulate")
-        .args(["--time-scale".to_string(), scale.to_string()])
+        .args(time_scale_args())
         .args(args)
         .arg("--pty")
         .arg(dev)
@@ -215,7 +180,7 @@ pub async fn serve(args: &[String]) -> (tokio::process::Child, String) {
     serve_at(time_scale(), args).await
 }
 
-/// [`serve`] with its links at `scale` (1 for a robot in real time, as one in QEMU).
+/// [`serve`] with its links at `scale` (QEMU's image runs at a lower one than the emulator).
 pub async fn serve_at(scale: f64, args: &[String]) -> (tokio::process::Child, String) {
     use tokio::io::AsyncBufReadExt;
     let mut serve = tokio::process::Command::new(hilare_bin())

@@ -19,12 +19,12 @@ use serde_json::{json, Value};
 // time, on the same driver and emulated robot (`bench::tests`,
 // docs/benchmarks.md).
 use hilare_tests::{
-    emulate, emulate_piped, emulator_final_line, get_json, serve_at, stop, time_scale,
+    emulate, emulate_piped, emulator_final_line, get_json, serve, serve_at, stop, time_scale,
 };
 
 /// `hilare serve` with one stock robot `stock` on `dev`, as the emulator builds
-/// it, its link at `scale` times real time.
-async fn serve_stock(scale: f64, dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
+/// it, its link at the tests' time scale.
+async fn serve_stock(dir: &Path, dev: &Path) -> (tokio::process::Child, String) {
     let cfg = dir.join("h.toml");
     std::fs::write(
         &cfg,
@@ -34,15 +34,12 @@ async fn serve_stock(scale: f64, dir: &Path, dev: &Path) -> (tokio::process::Chi
         ),
     )
     .expect("config");
-    serve_at(
-        scale,
-        &[
-            "--config".into(),
-            cfg.display().to_string(),
-            "--log-dir".into(),
-            dir.join("logs").display().to_string(),
-        ],
-    )
+    serve(&[
+        "--config".into(),
+        cfg.display().to_string(),
+        "--log-dir".into(),
+        dir.join("logs").display().to_string(),
+    ])
     .await
 }
 
@@ -125,7 +122,7 @@ async fn a_stock_robot_drives_a_path_with_a_turn_end_to_end() {
     let dir = tempfile::tempdir().expect("tempdir");
     let dev = dir.path().join("stock");
     let emu = emulate(&dev, &["--protocol", "asercom", "--start", "200,200,0"]).await;
-    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
     let c = reqwest::Client::new();
     let robot = wait_up(&c, &base).await;
     assert_eq!(
@@ -197,7 +194,7 @@ async fn stock_robot_runs_a_path_with_a_turn_through_byte_loss_and_stalls() {
         ],
     )
     .await;
-    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_plan(&c, &base, short_path()).await;
@@ -215,7 +212,7 @@ async fn stock_robot_runs_a_path_with_a_turn_through_byte_loss_and_stalls() {
     let truth = numbers_after(&last, "true pose ");
     let off = (x - truth[0]).hypot(y - truth[1]);
     // Before the driver framed and checked its answers, this setting put the
-    // odometry hundreds of mm off. What a real-time run may still lose: a
+    // odometry hundreds of mm off. What a run on a pty may still lose: a
     // lost 0xBC can make the firmware read a packet's bytes as a text line,
     // and a `P` among them resets its counters; if the `p` answering it is
     // lost too, nothing the daemon can see tells it. Which bytes are lost
@@ -264,7 +261,7 @@ async fn a_stock_robot_stops_when_the_daemon_exits_after_a_lost_byte() {
         ],
     )
     .await;
-    let (daemon, base) = serve_stock(time_scale(), dir.path(), &dev).await;
+    let (daemon, base) = serve_stock(dir.path(), &dev).await;
     let c = reqwest::Client::new();
     wait_up(&c, &base).await;
     start_plan(&c, &base, rectangle()).await;
