@@ -10,6 +10,15 @@
 
 use std::time::{Duration, Instant};
 
+/// `scale` as a link clock runs it: anything not finite and positive is 1 (real time).
+pub fn effective_scale(scale: f64) -> f64 {
+    if scale.is_finite() && scale > 0.0 {
+        scale
+    } else {
+        1.0
+    }
+}
+
 /// Milliseconds since the clock started: wall-clock time times a scale.
 #[derive(Clone, Copy, Debug)]
 pub struct LinkClock {
@@ -23,11 +32,7 @@ impl LinkClock {
     pub fn start(scale: f64) -> Self {
         Self {
             epoch: Instant::now(),
-            scale: if scale.is_finite() && scale > 0.0 {
-                scale
-            } else {
-                1.0
-            },
+            scale: effective_scale(scale),
         }
     }
 

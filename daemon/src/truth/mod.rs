@@ -18,6 +18,8 @@ use std::collections::{BTreeMap, VecDeque};
 use hilare_protocol::{Pose, Waypoint};
 use serde::{Deserialize, Serialize};
 
+use crate::robot::clock::effective_scale;
+
 pub use metrics::{GroundTruthMetrics, OdomSample, TimedPose};
 
 /// One pose from a tracker, as sent over the WebSocket (one JSON object a
@@ -180,21 +182,12 @@ impl RunTruth {
     /// clock, so its speeds are in mm per wall second: compared with v_r scaled
     /// likewise, and the error brought back to robot time.
     fn metrics(&self, time_scale: f64) -> Option<GroundTruthMetrics> {
-        let n = scale_or_one(time_scale);
+        let n = effective_scale(time_scale);
         let v_r = (self.v_r_mm_s as f64 * n) as f32;
         let mut m =
             metrics::ground_truth_metrics(&self.odom, &self.truth, self.final_waypoint, v_r)?;
         m.avg_linear_velocity_error_mm_s = m.avg_linear_velocity_error_mm_s.map(|v| v / n);
         Some(m)
-    }
-}
-
-/// A time scale as given, or 1 (real time) where it is unset (0) or not a scale.
-fn scale_or_one(time_scale: f64) -> f64 {
-    if time_scale.is_finite() && time_scale > 0.0 {
-        time_scale
-    } else {
-        1.0
     }
 }
 
@@ -486,7 +479,7 @@ impl TruthRecorder {
     /// robot time if the tracker runs on the robot's clock.
     fn settle_ns(&self) -> u64 {
         if self.tracker_on_robot_clock {
-            (SETTLE_NS as f64 / scale_or_one(self.time_scale)) as u64
+            (SETTLE_NS as f64 / effective_scale(self.time_scale)) as u64
         } else {
             SETTLE_NS
         }
