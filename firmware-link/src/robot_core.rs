@@ -13,7 +13,7 @@
 
 use hilare_protocol::{
     coordinate_ok, geometry_length_ok, ControllerParams, ErrorCode, Event, Fault, HostMsg,
-    PlanInfo, Pose, RunState, Waypoint,
+    PlanInfo, Pose, RunState, Waypoint, MAX_SHIFT_MM,
 };
 
 use crate::control::wheel_speeds;
@@ -272,6 +272,31 @@ impl<const CAP: usize> RobotCore<CAP> {
                     && pose.theta_rad.is_finite()
                 {
                     self.odom.set_pose(pose);
+                    Ok(())
+                } else {
+                    Err(ErrorCode::BadPose)
+                }
+            }
+            HostMsg::ShiftPose {
+                dx_mm,
+                dy_mm,
+                dtheta_rad,
+            } => {
+                let now = self.odom.pose();
+                let shifted = Pose::new(
+                    now.x_mm + dx_mm,
+                    now.y_mm + dy_mm,
+                    crate::control::wrap_angle(now.theta_rad + dtheta_rad),
+                );
+                let shift_ok = |d: f32| d.is_finite() && d.abs() <= MAX_SHIFT_MM;
+                if shift_ok(dx_mm)
+                    && shift_ok(dy_mm)
+                    && dtheta_rad.is_finite()
+                    && dtheta_rad.abs() <= core::f32::consts::PI
+                    && coordinate_ok(shifted.x_mm)
+                    && coordinate_ok(shifted.y_mm)
+                {
+                    self.odom.set_pose(shifted);
                     Ok(())
                 } else {
                     Err(ErrorCode::BadPose)
@@ -549,6 +574,48 @@ mod tests {
             "a repeated commit is no new plan"
         );
         assert_eq!(r.core.state(), RunState::Ready);
+    }
+
+    #[test]
+    fn a_shift_moves_odometry_from_wherever_it_is() {
+        let mut r = Rig::new();
+        assert_eq!(
+            r.command(HostMsg::SetPose(Pose::new(100.0, 50.0, 3.0))),
+            Ok(())
+        );
+        assert_eq!(
+            r.command(HostMsg::ShiftPose {
+                dx_mm: 2.5,
+                dy_mm: -4.0,
+                dtheta_rad: 0.5,
+            }),
+            Ok(())
+        );
+        let p = r.core.pose();
+        assert!(
+            (p.x_mm - 102.5).abs() < 1e-4 && (p.y_mm - 46.0).abs() < 1e-4,
+            "{p:?}"
+        );
+        // 3.5 rad is past π: the heading wraps.
+        let want = 3.5 - 2.0 * core::f32::consts::PI;
+        assert!((p.theta_rad - want).abs() < 1e-4, "{p:?}");
+        for bad in [
+            (f32::NAN, 0.0, 0.0),
+            (0.0, MAX_SHIFT_MM + 1.0, 0.0),
+            (0.0, 0.0, 4.0),
+            (0.0, 0.0, f32::INFINITY),
+        ] {
+            assert_eq!(
+                r.command(HostMsg::ShiftPose {
+                    dx_mm: bad.0,
+                    dy_mm: bad.1,
+                    dtheta_rad: bad.2,
+                }),
+                Err(ErrorCode::BadPose),
+                "{bad:?}"
+            );
+            assert_eq!(r.core.pose(), p, "a refused shift moves nothing");
+        }
     }
 
     #[test]

@@ -48,8 +48,9 @@ pub use time::Millis;
 
 /// Version of the wire protocol; both ends refuse frames of any other version.
 ///
-/// Version 2 added the link-loss policy to the host's hello.
-pub const PROTOCOL_VERSION: u8 = 2;
+/// Version 2 added the link-loss policy to the host's hello; version 3 added
+/// [`HostMsg::ShiftPose`].
+pub const PROTOCOL_VERSION: u8 = 3;
 
 /// Longest frame on the wire in bytes, including the trailing 0x00 delimiter.
 pub const MAX_FRAME_LEN: usize = 128;

@@ -454,7 +454,22 @@ pub enum HostMsg {
         /// Distance between the wheels `W_T`, 10 to 500 mm.
         axle_mm: f32,
     },
+    /// Adds an offset to the odometry pose, wherever the robot is when it
+    /// lands: a ground-truth correction that holds however late it arrives
+    /// (an absolute `SetPose` would be off by how far the robot moved since
+    /// the host last heard from it).
+    ShiftPose {
+        /// Added to x, mm (at most [`MAX_SHIFT_MM`] either way).
+        dx_mm: f32,
+        /// Added to y, mm (at most [`MAX_SHIFT_MM`] either way).
+        dy_mm: f32,
+        /// Added to the heading, rad (at most π either way).
+        dtheta_rad: f32,
+    },
 }
+
+/// Largest offset in x or y of one [`HostMsg::ShiftPose`], mm.
+pub const MAX_SHIFT_MM: f32 = 1000.0;
 
 /// What a robot does on its own when it hears nothing from its host.
 ///

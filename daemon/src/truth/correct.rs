@@ -1,12 +1,13 @@
 //! Feeding the true pose back to the robot during a run, so that odometry
 //! drift stops accumulating (`ground_truth.correct = true`).
 //!
-//! A true pose arrives late (the tracker's latency), and a pose set on the
-//! robot arrives later still: setting odometry to the true pose as seen
-//! would put the robot back where it was. Instead the offset between truth
-//! and odometry *at the capture time* is taken over a window (its median, so
-//! one outlier moves nothing), capped, and applied to the newest odometry,
-//! carried forward over its age at the speed the robot reported.
+//! A true pose arrives late (the tracker's latency), and a correction sent
+//! to the robot arrives later still: setting odometry to the true pose as
+//! seen would put the robot back where it was. Instead the offset between
+//! truth and odometry *at the capture time* is taken over a window (its
+//! median, so one outlier moves nothing), capped, and sent as an offset
+//! (`ShiftPose`) that the robot adds to its odometry wherever it is when the
+//! offset lands, so neither latency is guessed.
 //!
 //! A correction changes odometry, so offsets measured against odometry from
 //! before it landed are stale: applied again they double it (with a tracker
@@ -65,11 +66,22 @@ impl Default for CorrectorConfig {
     }
 }
 
+/// An offset to add to the robot's odometry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shift {
+    /// Added to x, mm.
+    pub dx_mm: f32,
+    /// Added to y, mm.
+    pub dy_mm: f32,
+    /// Added to the heading, rad.
+    pub dtheta_rad: f32,
+}
+
 /// What the corrector decided.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Decision {
-    /// Set the robot's odometry to this pose.
-    Set(Pose),
+    /// Add this offset to the robot's odometry, wherever it is when it lands.
+    Shift(Shift),
     /// Truth and odometry disagree too much to be drift: correction stops for this run.
     Stop(String),
 }
@@ -85,19 +97,6 @@ pub struct Corrector {
     /// Poses captured, and odometry received, before this do not count.
     blind_until_ns: u64,
     stopped: bool,
-}
-
-/// Odometry as the daemon last saw it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LatestOdometry {
-    /// The pose.
-    pub pose: Pose,
-    /// Linear velocity, mm/s.
-    pub v_mm_s: f32,
-    /// Angular velocity, rad/s.
-    pub omega_rad_s: f32,
-    /// How long ago the pose held, plus the time a request takes to reach the robot, ns.
-    pub age_ns: u64,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -167,7 +166,7 @@ impl Corrector {
     }
 
     /// What to do now, if a period has passed and the window holds enough poses.
-    pub fn poll(&mut self, now_ns: u64, latest: LatestOdometry) -> Option<Decision> {
+    pub fn poll(&mut self, now_ns: u64) -> Option<Decision> {
         let due = self
             .last_ns
             .is_none_or(|t| now_ns.saturating_sub(t) >= self.config.period_ns);
@@ -197,21 +196,13 @@ impl Corrector {
         } else {
             1.0
         };
-        let (dx, dy) = (dx * k, dy * k);
         let dth = dth.clamp(-self.config.max_rad, self.config.max_rad);
-        // Where the robot's odometry will be when the correction lands.
-        let dt = latest.age_ns as f64 * 1e-9;
-        let th = latest.pose.theta_rad as f64 + 0.5 * latest.omega_rad_s as f64 * dt;
-        let ahead = latest.v_mm_s as f64 * dt;
-        let x = latest.pose.x_mm as f64 + ahead * th.cos() + dx;
-        let y = latest.pose.y_mm as f64 + ahead * th.sin() + dy;
-        let theta = latest.pose.theta_rad as f64 + latest.omega_rad_s as f64 * dt + dth;
         self.in_flight = true;
-        Some(Decision::Set(Pose::new(
-            x as f32,
-            y as f32,
-            hilare_firmware_link::control::wrap_angle(theta as f32),
-        )))
+        Some(Decision::Shift(Shift {
+            dx_mm: (dx * k) as f32,
+            dy_mm: (dy * k) as f32,
+            dtheta_rad: dth as f32,
+        }))
     }
 }
 
@@ -228,56 +219,38 @@ mod tests {
         })
     }
 
-    fn still(pose: Pose) -> LatestOdometry {
-        LatestOdometry {
-            pose,
-            v_mm_s: 0.0,
-            omega_rad_s: 0.0,
-            age_ns: 0,
-        }
-    }
-
-    fn set(d: Option<Decision>) -> Pose {
+    fn shift(d: Option<Decision>) -> Shift {
         match d {
-            Some(Decision::Set(p)) => p,
+            Some(Decision::Shift(s)) => s,
             other => panic!("expected a correction, got {other:?}"),
         }
     }
 
     #[test]
-    fn the_median_offset_is_applied_to_odometry_carried_forward() {
+    fn the_median_offset_is_sent() {
         let mut c = corrector();
         // Truth is 5 mm left of odometry, with ±1 mm of tracker noise and one wild pose.
         for (i, noise) in [1.0f32, -1.0, 0.5, -0.5, 0.0, 60.0].into_iter().enumerate() {
             let odom = Pose::new(i as f32 * 4.0, 0.0, 0.0);
             c.observe(Pose::new(odom.x_mm, 5.0 + noise, 0.0), odom, 0);
         }
-        let latest = LatestOdometry {
-            pose: Pose::new(100.0, 0.0, 0.0),
-            v_mm_s: 40.0,
-            omega_rad_s: 0.0,
-            age_ns: S / 20,
-        };
-        let p = set(c.poll(10 * S, latest));
+        let d = shift(c.poll(10 * S));
+        assert!(d.dx_mm.abs() < 1e-3, "{d:?}");
         assert!(
-            (p.x_mm - 102.0).abs() < 1e-3,
-            "50 ms at 40 mm/s ahead: {p:?}"
-        );
-        assert!(
-            (p.y_mm - 5.25).abs() < 1e-3,
-            "the median, not the mean: {p:?}"
+            (d.dy_mm - 5.25).abs() < 1e-3,
+            "the median, not the mean: {d:?}"
         );
         // Until the robot acknowledges it, nothing measured counts.
         for _ in 0..10 {
             c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 11 * S);
         }
-        assert_eq!(c.poll(12 * S, latest), None, "in flight");
+        assert_eq!(c.poll(12 * S), None, "in flight");
         c.applied(true, 12 * S);
         // Odometry from before the acknowledgement (and its settling) is stale.
         for _ in 0..10 {
             c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 12 * S);
         }
-        assert_eq!(c.poll(13 * S, latest), None, "stale odometry");
+        assert_eq!(c.poll(13 * S), None, "stale odometry");
         for _ in 0..MIN_POSES {
             c.observe(
                 Pose::new(0.0, 9.0, 0.0),
@@ -285,22 +258,21 @@ mod tests {
                 12 * S + SETTLE_NS,
             );
         }
-        assert!(c.poll(13 * S, latest).is_some());
+        assert!(c.poll(13 * S).is_some());
     }
 
     #[test]
     fn a_negligible_offset_too_few_poses_or_none_sends_nothing() {
         let mut c = corrector();
-        let latest = still(Pose::default());
-        assert_eq!(c.poll(S, latest), None, "nothing observed");
+        assert_eq!(c.poll(S), None, "nothing observed");
         for _ in 0..MIN_POSES - 1 {
             c.observe(Pose::new(0.0, 10.0, 0.0), Pose::default(), 0);
         }
-        assert_eq!(c.poll(S, latest), None, "one pose is not a window");
+        assert_eq!(c.poll(S), None, "one pose is not a window");
         for _ in 0..MIN_POSES {
             c.observe(Pose::new(0.1, 0.1, 0.0), Pose::default(), 0);
         }
-        assert_eq!(c.poll(3 * S, latest), None, "within the tracker's noise");
+        assert_eq!(c.poll(3 * S), None, "within the tracker's noise");
     }
 
     #[test]
@@ -309,12 +281,12 @@ mod tests {
         for _ in 0..MIN_POSES {
             c.observe(Pose::new(60.0, 80.0, 0.3), Pose::default(), 0);
         }
-        let p = set(c.poll(S, still(Pose::default())));
+        let d = shift(c.poll(S));
         assert!(
-            (p.x_mm - 12.0).abs() < 1e-3 && (p.y_mm - 16.0).abs() < 1e-3,
-            "{p:?}"
+            (d.dx_mm - 12.0).abs() < 1e-3 && (d.dy_mm - 16.0).abs() < 1e-3,
+            "{d:?}"
         );
-        assert!((p.theta_rad - 0.1).abs() < 1e-6, "{p:?}");
+        assert!((d.dtheta_rad - 0.1).abs() < 1e-6, "{d:?}");
     }
 
     #[test]
@@ -329,7 +301,7 @@ mod tests {
             for _ in 0..MIN_POSES {
                 c.observe(seen, Pose::new(200.0, 200.0, 0.0), 0);
             }
-            let Some(Decision::Stop(why)) = c.poll(S, still(Pose::default())) else {
+            let Some(Decision::Stop(why)) = c.poll(S) else {
                 panic!("{seen:?} followed")
             };
             assert!(why.contains("correction stopped"), "{why}");
@@ -341,11 +313,7 @@ mod tests {
                     0,
                 );
             }
-            assert_eq!(
-                c.poll(5 * S, still(Pose::default())),
-                None,
-                "for the rest of the run"
-            );
+            assert_eq!(c.poll(5 * S), None, "for the rest of the run");
             c.reset();
             for _ in 0..MIN_POSES {
                 c.observe(
@@ -354,7 +322,7 @@ mod tests {
                     0,
                 );
             }
-            assert!(c.poll(9 * S, still(Pose::default())).is_some(), "a new run");
+            assert!(c.poll(9 * S).is_some(), "a new run");
         }
     }
 }

@@ -142,9 +142,6 @@ pub const MAX_REORDER_NS: u64 = 2_000_000_000;
 /// Most true poses a robot takes a second (by receive time); more are dropped and counted.
 pub const MAX_RATE_PER_S: u64 = 1_000;
 
-/// Receive time over which a correction measures the robot's velocity.
-const VELOCITY_SPAN_NS: u64 = 200_000_000;
-
 /// True poses held until odometry reaches their capture time, for correction.
 const MAX_PENDING: usize = 1_024;
 
@@ -282,36 +279,14 @@ impl TruthRecorder {
         }
     }
 
-    /// What to do now about the robot's odometry, if anything: `uplink_ns`
-    /// is how long a request takes to reach the robot.
-    pub fn correction(&mut self, now_ns: u64, uplink_ns: u64) -> Option<correct::Decision> {
+    /// What to do now about the robot's odometry, if anything.
+    pub fn correction(&mut self, now_ns: u64) -> Option<correct::Decision> {
+        // Only while a run is running, not while it is paused.
         let run = self.open.values().find(|r| r.ended_ns.is_none())?;
-        let b = run.odom.last()?;
-        b.segment?;
-        // Velocity over a span of receive times, not the last two samples:
-        // telemetry a radio held back arrives in a burst, microseconds apart,
-        // which would read as a robot moving at kilometres a second and throw
-        // its corrected odometry metres ahead.
-        let a = run
-            .odom
-            .iter()
-            .rev()
-            .find(|o| b.t_ns.saturating_sub(o.t_ns) >= VELOCITY_SPAN_NS)?;
-        a.segment?;
-        let dt = (b.t_ns.saturating_sub(a.t_ns)).max(1) as f64 * 1e-9;
-        let latest = correct::LatestOdometry {
-            pose: b.pose,
-            v_mm_s: ((b.pose.x_mm - a.pose.x_mm) as f64).hypot((b.pose.y_mm - a.pose.y_mm) as f64)
-                as f32
-                / dt as f32,
-            omega_rad_s: hilare_firmware_link::control::wrap_angle(
-                b.pose.theta_rad - a.pose.theta_rad,
-            ) / dt as f32,
-            age_ns: now_ns.saturating_sub(b.t_ns) + uplink_ns,
-        };
-        let d = self.corrector.as_mut()?.poll(now_ns, latest)?;
+        run.odom.last()?.segment?;
+        let d = self.corrector.as_mut()?.poll(now_ns)?;
         match &d {
-            correct::Decision::Set(_) => self.stats.corrections += 1,
+            correct::Decision::Shift(_) => self.stats.corrections += 1,
             correct::Decision::Stop(why) => self.stats.correction_stopped = Some(why.clone()),
         }
         Some(d)
@@ -701,19 +676,25 @@ mod tests {
     /// 2 mm/s off where odometry has it; its controller steers odometry back
     /// to the line (τ = 0.5 s), moving the robot with it. A tracker sees it
     /// every 10 ms, `latency_ms` late, stamped (or not) with its capture time;
-    /// telemetry comes at 50 Hz; corrections land 5 ms after they are sent
-    /// and are acknowledged 10 ms after; with `burst_ms`, the radio holds
-    /// telemetry back and delivers it in a burst every `burst_ms`, a
-    /// microsecond apart. Returns the largest error of odometry (true −
-    /// odometric y) after the first 5 s, and the corrections.
-    fn corrected_run(latency_ms: u64, period_ms: u64, stamped: bool, burst_ms: u64) -> (f64, u64) {
+    /// telemetry comes at 50 Hz; corrections land `land_ms` after they are
+    /// sent and are acknowledged 5 ms after that; with `burst_ms`, the radio
+    /// holds telemetry back and delivers it in a burst every `burst_ms`, a
+    /// microsecond apart. Returns the largest error of odometry (in x, and
+    /// true − odometric y) after the first 5 s, and the corrections.
+    fn corrected_run(
+        latency_ms: u64,
+        period_ms: u64,
+        stamped: bool,
+        burst_ms: u64,
+        land_ms: u64,
+    ) -> (f64, u64) {
         let mut r = TruthRecorder::with_correction(correct::CorrectorConfig {
             period_ns: period_ms * MS,
             ..correct::CorrectorConfig::default()
         });
         r.start_run(1, Waypoint::new(10_000.0, 0.0), 40.0);
         let (mut x, mut x_true, mut y_odom, mut err) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-        let mut landing: Option<(u64, Pose)> = None;
+        let mut landing: Option<(u64, correct::Shift)> = None;
         let mut ack: Option<u64> = None;
         let mut in_flight: VecDeque<(u64, TimedPose)> = VecDeque::new();
         let mut held: Vec<Pose> = Vec::new();
@@ -724,11 +705,11 @@ mod tests {
             x_true += 0.04;
             y_odom -= y_odom / 500.0;
             err += 0.002;
-            if let Some((_, p)) = landing.filter(|(at, _)| *at == now) {
-                // Setting odometry leaves the robot where it is.
-                err -= p.y_mm as f64 - y_odom;
-                y_odom = p.y_mm as f64;
-                x = p.x_mm as f64;
+            if let Some((_, d)) = landing.filter(|(at, _)| *at == now) {
+                // Shifting odometry leaves the robot where it is.
+                err -= d.dy_mm as f64;
+                y_odom += d.dy_mm as f64;
+                x += d.dx_mm as f64;
                 landing = None;
             }
             if ack == Some(now) {
@@ -765,10 +746,10 @@ mod tests {
                     p.t_ns = now;
                 }
                 r.pose(p, now).expect("in order");
-                match r.correction(now, 5 * MS) {
-                    Some(correct::Decision::Set(p)) => {
-                        landing = Some((now + 5 * MS, p));
-                        ack = Some(now + 10 * MS);
+                match r.correction(now) {
+                    Some(correct::Decision::Shift(d)) => {
+                        landing = Some((now + land_ms * MS, d));
+                        ack = Some(now + (land_ms + 5) * MS);
                     }
                     Some(correct::Decision::Stop(why)) => panic!("{why}"),
                     None => {}
@@ -787,10 +768,10 @@ mod tests {
     #[test]
     fn correction_with_a_latency_longer_than_its_period_stays_bounded() {
         // The reviewer's diverging case: 200 ms of tracker latency, a 100 ms period.
-        let (worst, n) = corrected_run(200, 100, true, 0);
+        let (worst, n) = corrected_run(200, 100, true, 0, 5);
         assert!(n > 10, "it corrects: {n}");
         assert!(worst < 3.0, "bounded: {worst:.1} mm off, {n} corrections");
-        let (worst, n) = corrected_run(30, 1_000, true, 0);
+        let (worst, n) = corrected_run(30, 1_000, true, 0, 5);
         assert!(worst < 4.0 && n > 10, "{worst:.1} mm, {n}");
     }
 
@@ -800,15 +781,29 @@ mod tests {
         // delivered five samples at a time. Measured from the last two
         // samples' receive times, the robot's speed read 800 m/s and one
         // correction put odometry metres ahead (truth_e2e, on a busy machine).
-        let (worst, n) = corrected_run(30, 1_000, true, 100);
+        let (worst, n) = corrected_run(30, 1_000, true, 100, 5);
         assert!(n > 10, "it corrects: {n}");
         assert!(worst < 6.0, "bounded: {worst:.1} mm off, {n} corrections");
     }
 
     #[test]
+    fn a_correction_that_lands_late_is_as_good() {
+        // A loaded host or a busy radio: 300 ms from the decision to the
+        // robot, 12 mm of travel at 40 mm/s. An absolute pose computed for a
+        // guessed uplink would be off by that much; an offset is not.
+        let (on_time, _) = corrected_run(30, 1_000, true, 0, 5);
+        let (late, n) = corrected_run(30, 1_000, true, 0, 300);
+        assert!(n > 10, "it corrects: {n}");
+        assert!(
+            late < 4.0,
+            "{late:.2} mm off, against {on_time:.2} mm on time"
+        );
+    }
+
+    #[test]
     fn a_tracker_without_latency_or_stamps_still_corrects() {
         // Placed at its receive time, each pose is newer than any odometry yet.
-        let (worst, n) = corrected_run(0, 1_000, false, 0);
+        let (worst, n) = corrected_run(0, 1_000, false, 0, 5);
         assert!(n > 10, "it corrects: {n}");
         assert!(worst < 4.0, "{worst:.1} mm");
     }

@@ -180,11 +180,17 @@ impl Robot {
                     log_ns,
                     pose,
                 }),
-                Effect::CorrectPose(pose) => {
+                Effect::CorrectPose(d) => {
                     let me = self.clone();
                     tokio::spawn(async move {
                         // The corrector takes no measure until it hears how this went.
-                        let r = me.request(HostMsg::SetPose(pose)).await;
+                        let r = me
+                            .request(HostMsg::ShiftPose {
+                                dx_mm: d.dx_mm,
+                                dy_mm: d.dy_mm,
+                                dtheta_rad: d.dtheta_rad,
+                            })
+                            .await;
                         if let Err(e) = &r {
                             tracing::warn!(robot = %me.config.id, "ground-truth correction not applied: {e}");
                         }

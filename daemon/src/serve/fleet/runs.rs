@@ -58,16 +58,14 @@ impl Runs {
     }
 
     /// A true pose of the robot, received at `now_ns`; returns what to do about
-    /// the robot's odometry when a correction is due (`uplink_ns`: how long a
-    /// request takes to arrive), or why the pose was refused.
+    /// the robot's odometry when a correction is due, or why the pose was refused.
     pub(super) fn ground_truth(
         &mut self,
         p: TimedPose,
         now_ns: u64,
-        uplink_ns: u64,
     ) -> Result<Option<Decision>, String> {
         self.truth.pose(p, now_ns)?;
-        let d = self.truth.correction(now_ns, uplink_ns);
+        let d = self.truth.correction(now_ns);
         self.keep_settled();
         Ok(d)
     }

@@ -160,8 +160,8 @@ pub enum Effect {
         /// When it was received (the log time).
         log_ns: u64,
     },
-    /// Set the robot's odometry to this pose: a correction from ground truth.
-    CorrectPose(Pose),
+    /// Shift the robot's odometry by this offset: a correction from ground truth.
+    CorrectPose(crate::truth::correct::Shift),
     /// Log a plan the robot holds.
     LogPlan {
         /// Its id.
@@ -190,9 +190,6 @@ pub enum Effect {
     /// Give the robot back these parameters (an upload that brought others failed).
     RestoreParams(ControllerParams),
 }
-
-/// Time a correction takes to reach the robot (a frame at 115200 baud, and a little).
-const CORRECTION_UPLINK_NS: u64 = 5_000_000;
 
 /// How long after a link loss a run on hilare's firmware counts as ended by
 /// it: the robot's own link-loss timeout (1.5 s), and a second to spare.
@@ -329,7 +326,7 @@ impl RobotState {
                 if !self.runs.admit_ground_truth(now_ns) {
                     return fx;
                 }
-                match self.runs.ground_truth(pose, now_ns, CORRECTION_UPLINK_NS) {
+                match self.runs.ground_truth(pose, now_ns) {
                     Err(_) => {}
                     Ok(d) => {
                         fx.push(Effect::LogGroundTruth {
@@ -337,7 +334,7 @@ impl RobotState {
                             log_ns: now_ns,
                         });
                         match d {
-                            Some(Decision::Set(p)) => fx.push(Effect::CorrectPose(p)),
+                            Some(Decision::Shift(d)) => fx.push(Effect::CorrectPose(d)),
                             Some(Decision::Stop(why)) => {
                                 fx.push(warn(why.clone()));
                                 fx.push(Effect::Event(Level::Warning, why));
