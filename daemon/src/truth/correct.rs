@@ -7,13 +7,15 @@
 //! truth and odometry *at the capture time* is taken over a window (its
 //! median, so one outlier moves nothing), capped, and sent as an offset
 //! (`ShiftPose`) that the robot adds to its odometry wherever it is when the
-//! offset lands, so neither latency is guessed.
+//! offset lands, so the uplink's delay need not be guessed.
 //!
 //! A correction changes odometry, so offsets measured against odometry from
 //! before it landed are stale: applied again they double it (with a tracker
 //! latency longer than the period, the loop diverges). After each correction
 //! the corrector is blind until the robot has acknowledged it, and then takes
-//! only true poses captured, and odometry received, after that.
+//! only true poses captured, and odometry received, after that. One the
+//! robot does not acknowledge stops correction for the run: its frame may
+//! still be resent and land, and the next offset would double it.
 //!
 //! A tracker that disagrees with odometry by more than [`DISAGREE_MM`] or
 //! [`DISAGREE_RAD`] (flipped axes, metres, the wrong tag, a heading off by
@@ -150,13 +152,22 @@ impl Corrector {
         self.stopped = false;
     }
 
-    /// The correction sent last reached the robot (`ok`) or not, at `now_ns`.
-    pub fn applied(&mut self, ok: bool, now_ns: u64) {
+    /// The correction sent last reached the robot (`ok`) or not, at `now_ns`;
+    /// if not, correction stops for this run and this says why.
+    pub fn applied(&mut self, ok: bool, now_ns: u64) -> Option<String> {
         self.in_flight = false;
-        // Not applied, or not known to be: it may still land; wait a period.
-        let wait = if ok { SETTLE_NS } else { self.config.period_ns };
-        self.blind_until_ns = now_ns.saturating_add(wait);
+        self.blind_until_ns = now_ns.saturating_add(SETTLE_NS);
         self.offsets.clear();
+        if ok || self.stopped {
+            return None;
+        }
+        // A request that timed out is still retransmitted, and may land any
+        // time: an offset sent after it would then be applied twice.
+        self.stopped = true;
+        Some(
+            "a ground-truth correction was not acknowledged by the robot: correction stopped for this run, so that a late one is not applied twice"
+                .into(),
+        )
     }
 
     /// Whether correction stopped for this run because truth and odometry disagree.
@@ -245,7 +256,7 @@ mod tests {
             c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 11 * S);
         }
         assert_eq!(c.poll(12 * S), None, "in flight");
-        c.applied(true, 12 * S);
+        assert_eq!(c.applied(true, 12 * S), None);
         // Odometry from before the acknowledgement (and its settling) is stale.
         for _ in 0..10 {
             c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 12 * S);
@@ -259,6 +270,28 @@ mod tests {
             );
         }
         assert!(c.poll(13 * S).is_some());
+    }
+
+    #[test]
+    fn a_correction_not_acknowledged_stops_correction_for_the_run() {
+        let mut c = corrector();
+        for _ in 0..MIN_POSES {
+            c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 0);
+        }
+        shift(c.poll(S));
+        let why = c.applied(false, S).expect("it says why");
+        assert!(why.contains("correction stopped"), "{why}");
+        assert!(c.stopped());
+        for t in 2..10 {
+            c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), t * S);
+            assert_eq!(c.poll(t * S), None, "not for the rest of the run");
+        }
+        c.reset();
+        for _ in 0..MIN_POSES {
+            c.observe(Pose::new(0.0, 9.0, 0.0), Pose::default(), 10 * S);
+        }
+        assert!(c.poll(11 * S).is_some(), "a new run");
+        assert_eq!(c.applied(true, 11 * S), None);
     }
 
     #[test]

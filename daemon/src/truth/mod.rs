@@ -292,11 +292,12 @@ impl TruthRecorder {
         Some(d)
     }
 
-    /// The correction sent last reached the robot (`ok`), or not, at `now_ns`.
-    pub fn correction_applied(&mut self, ok: bool, now_ns: u64) {
-        if let Some(c) = self.corrector.as_mut() {
-            c.applied(ok, now_ns);
-        }
+    /// The correction sent last reached the robot (`ok`), or not, at `now_ns`;
+    /// says why if correction stopped for the run.
+    pub fn correction_applied(&mut self, ok: bool, now_ns: u64) -> Option<String> {
+        let why = self.corrector.as_mut()?.applied(ok, now_ns)?;
+        self.stats.correction_stopped = Some(why.clone());
+        Some(why)
     }
 
     /// What the input has seen.
@@ -713,7 +714,7 @@ mod tests {
                 landing = None;
             }
             if ack == Some(now) {
-                r.correction_applied(true, now);
+                assert_eq!(r.correction_applied(true, now), None);
                 ack = None;
             }
             if ms % 20 == 0 {
@@ -795,7 +796,7 @@ mod tests {
         let (late, n) = corrected_run(30, 1_000, true, 0, 300);
         assert!(n > 10, "it corrects: {n}");
         assert!(
-            late < 4.0,
+            late < 4.0 && late < on_time + 0.5,
             "{late:.2} mm off, against {on_time:.2} mm on time"
         );
     }

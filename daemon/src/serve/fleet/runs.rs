@@ -75,9 +75,10 @@ impl Runs {
         self.truth.refused(why);
     }
 
-    /// The correction sent last was acknowledged by the robot (`ok`), or not, at `now_ns`.
-    pub(super) fn correction_applied(&mut self, ok: bool, now_ns: u64) {
-        self.truth.correction_applied(ok, now_ns);
+    /// The correction sent last was acknowledged by the robot (`ok`), or not,
+    /// at `now_ns`; says why if correction stopped for the run.
+    pub(super) fn correction_applied(&mut self, ok: bool, now_ns: u64) -> Option<String> {
+        self.truth.correction_applied(ok, now_ns)
     }
 
     /// What the ground-truth input has seen.

@@ -245,11 +245,9 @@ impl RobotState {
                     // The period is the robot's time, as the tracker's latency is.
                     Some(c) => crate::truth::TruthRecorder::with_correction(
                         crate::truth::correct::CorrectorConfig {
-                            period_ns: if config.time_scale > 1.0 {
-                                (c.period_ns as f64 / config.time_scale) as u64
-                            } else {
-                                c.period_ns
-                            },
+                            period_ns: (c.period_ns as f64
+                                / crate::robot::clock::effective_scale(config.time_scale))
+                                as u64,
                             ..c
                         },
                     ),
@@ -345,7 +343,12 @@ impl RobotState {
                 }
             }
             Input::GroundTruthRefused(why) => self.runs.ground_truth_refused(why),
-            Input::CorrectionApplied { ok, now_ns } => self.runs.correction_applied(ok, now_ns),
+            Input::CorrectionApplied { ok, now_ns } => {
+                if let Some(why) = self.runs.correction_applied(ok, now_ns) {
+                    fx.push(warn(why.clone()));
+                    fx.push(Effect::Event(Level::Warning, why));
+                }
+            }
             Input::RobotEvent(e) => {
                 let msg = match e {
                     Event::WaypointReached { index } => format!("waypoint {index} reached"),
@@ -1332,5 +1335,73 @@ mod tests {
         // And it stays so as samples come again.
         s.apply(at(2200, RunState::Completed));
         assert_eq!(s.runs(), runs);
+    }
+
+    #[test]
+    fn a_correction_goes_as_an_offset_and_one_not_acknowledged_stops_correction() {
+        let mut c = config(RobotProtocol::Hilare, LinkLossPolicy::Stop);
+        c.ground_truth = Some(crate::truth::config::GroundTruthConfig {
+            source: crate::truth::config::TruthSource::Websocket,
+            latency_ms: 0,
+            correct: Some(crate::truth::correct::CorrectorConfig {
+                period_ns: 200_000_000,
+                ..Default::default()
+            }),
+        });
+        let mut s = with_plan(RobotState::new(c), 3);
+        const MS: u64 = 1_000_000;
+        // Odometry says y = 3 on the way to waypoint 1; the tracker sees y = 5.
+        let mut fx = Vec::new();
+        let feed = |s: &mut RobotState, k: u32| -> Vec<Effect> {
+            s.apply(Input::Telemetry {
+                telemetry: Telemetry {
+                    time_ms: k * 20,
+                    pose: Pose::new(k as f32 * 0.6, 3.0, 0.0),
+                    v_mm_s: 30.0,
+                    waypoint_index: 1,
+                    state: RunState::Running,
+                    ..Telemetry::default()
+                },
+                log_ns: k as u64 * 20 * MS,
+                log_file: "hilare-1.mcap".into(),
+            });
+            let truth = crate::truth::TimedPose {
+                t_ns: k as u64 * 20 * MS - 10 * MS,
+                pose: Pose::new(k as f32 * 0.6 - 0.3, 5.0, 0.0),
+            };
+            s.apply(Input::GroundTruth {
+                pose: truth,
+                now_ns: k as u64 * 20 * MS,
+            })
+        };
+        let mut k = 1;
+        while k < 50 && !fx.iter().any(|e| matches!(e, Effect::CorrectPose(_))) {
+            fx = feed(&mut s, k);
+            k += 1;
+        }
+        let Some(Effect::CorrectPose(d)) = fx.iter().find(|e| matches!(e, Effect::CorrectPose(_)))
+        else {
+            panic!("no correction in a second: {fx:?}")
+        };
+        assert!(
+            d.dx_mm.abs() < 0.01 && (d.dy_mm - 2.0).abs() < 0.01,
+            "{d:?}"
+        );
+        // The robot never acknowledged it: it may land late, so no more are sent.
+        let fx = s.apply(Input::CorrectionApplied {
+            ok: false,
+            now_ns: k as u64 * 20 * MS,
+        });
+        assert!(
+            fx.iter().any(|e| matches!(e, Effect::Event(Level::Warning, m) if m.contains("correction stopped"))),
+            "{fx:?}"
+        );
+        for k in k + 1..k + 50 {
+            let fx = feed(&mut s, k);
+            assert!(
+                !fx.iter().any(|e| matches!(e, Effect::CorrectPose(_))),
+                "{fx:?}"
+            );
+        }
     }
 }
