@@ -603,6 +603,7 @@ mod tests {
             (f32::NAN, 0.0, 0.0),
             (0.0, MAX_SHIFT_MM + 1.0, 0.0),
             (0.0, 0.0, 4.0),
+            (0.0, 0.0, -4.0),
             (0.0, 0.0, f32::INFINITY),
         ] {
             assert_eq!(
@@ -616,6 +617,18 @@ mod tests {
             );
             assert_eq!(r.core.pose(), p, "a refused shift moves nothing");
         }
+        // Within a shift's bound, but it would put the robot beyond the arena's.
+        let edge = Pose::new(hilare_protocol::MAX_COORDINATE_MM - 1.0, 0.0, 0.0);
+        assert_eq!(r.command(HostMsg::SetPose(edge)), Ok(()));
+        assert_eq!(
+            r.command(HostMsg::ShiftPose {
+                dx_mm: 2.0,
+                dy_mm: 0.0,
+                dtheta_rad: 0.0,
+            }),
+            Err(ErrorCode::BadPose)
+        );
+        assert_eq!(r.core.pose(), edge);
     }
 
     #[test]

@@ -90,6 +90,28 @@ mod corpus {
         replay("frame_decoder", 5, super::fuzz_decode);
     }
 
+    /// Seeds written at another protocol version would all stop at the
+    /// version byte and test nothing beyond it: rerun
+    /// `cargo run -p hilare-tests --example seed_corpus` after a bump.
+    #[test]
+    fn the_seeds_speak_this_protocol_version() {
+        use crate::frame::FrameDecoder;
+        use crate::messages::{HostPacket, RobotPacket};
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus/frame_decoder");
+        for seed in ["hello", "upload", "params", "shift_pose", "telemetry"] {
+            let bytes = std::fs::read(dir.join(seed)).expect("the seed exists");
+            let (mut host, mut robot) = (FrameDecoder::new(), FrameDecoder::new());
+            let decoded = bytes.iter().any(|&b| {
+                matches!(host.push::<HostPacket>(b), Some(Ok(_)))
+                    | matches!(robot.push::<RobotPacket>(b), Some(Ok(_)))
+            });
+            assert!(
+                decoded,
+                "seed {seed} does not decode at this protocol version"
+            );
+        }
+    }
+
     #[test]
     fn host_link_corpus_replays_clean() {
         replay("host_link", 3, super::fuzz_host);

@@ -60,6 +60,14 @@ fn host_msg() -> impl Strategy<Value = HostMsg> {
             wheel_diameter_mm: w,
             axle_mm: a,
         }),
+        // Past the robot's bounds too: the wire carries what the robot refuses.
+        (-2e3f32..2e3, -2e3f32..2e3, -7.0f32..7.0).prop_map(|(dx, dy, dth)| {
+            HostMsg::ShiftPose {
+                dx_mm: dx,
+                dy_mm: dy,
+                dtheta_rad: dth,
+            }
+        }),
     ]
 }
 

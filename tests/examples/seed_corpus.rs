@@ -93,6 +93,17 @@ fn main() -> std::io::Result<()> {
             "params",
             host(9, HostMsg::SetParams(ControllerParams::PAPER_AS_PRINTED)),
         ),
+        (
+            "shift_pose",
+            host(
+                10,
+                HostMsg::ShiftPose {
+                    dx_mm: 1.5,
+                    dy_mm: -2.0,
+                    dtheta_rad: 0.01,
+                },
+            ),
+        ),
         ("telemetry", telemetry),
         ("garbage", vec![0x55; 300]),
         ("empty_frames", vec![0, 0, 0, 1, 0]),
@@ -117,6 +128,46 @@ fn main() -> std::io::Result<()> {
                 (host(5, HostMsg::Pause), 50),
                 (host(6, HostMsg::Resume), 50),
                 (host(7, HostMsg::Stop), 10),
+            ]),
+        ),
+        (
+            // A ground-truth correction while the plan runs, then two the robot refuses.
+            "shift_while_running",
+            pieces(&[
+                (upload.clone(), 100),
+                (
+                    host(
+                        5,
+                        HostMsg::ShiftPose {
+                            dx_mm: 2.0,
+                            dy_mm: -1.0,
+                            dtheta_rad: 0.02,
+                        },
+                    ),
+                    50,
+                ),
+                (
+                    host(
+                        6,
+                        HostMsg::ShiftPose {
+                            dx_mm: f32::NAN,
+                            dy_mm: 0.0,
+                            dtheta_rad: 0.0,
+                        },
+                    ),
+                    50,
+                ),
+                (
+                    host(
+                        7,
+                        HostMsg::ShiftPose {
+                            dx_mm: 0.0,
+                            dy_mm: MAX_SHIFT_MM * 2.0,
+                            dtheta_rad: 0.0,
+                        },
+                    ),
+                    50,
+                ),
             ]),
         ),
         ("garbage", pieces(&[(vec![0xAA; 200], 5), (vec![0; 3], 5)])),
