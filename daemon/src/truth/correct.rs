@@ -161,8 +161,10 @@ impl Corrector {
         if ok || self.stopped {
             return None;
         }
-        // A request that timed out is still retransmitted, and may land any
-        // time: an offset sent after it would then be applied twice.
+        // A request that timed out is still resent, and may land any time:
+        // an offset sent after it would then be applied twice. The daemon
+        // does not tell a timeout from the failures after which nothing can
+        // land (refused, never sent, the link reset), so it takes the safe side.
         self.stopped = true;
         Some(
             "a ground-truth correction was not acknowledged by the robot: correction stopped for this run, so that a late one is not applied twice"
@@ -170,7 +172,7 @@ impl Corrector {
         )
     }
 
-    /// Whether correction stopped for this run because truth and odometry disagree.
+    /// Whether correction stopped for this run (truth and odometry disagree, or a correction failed).
     #[cfg(test)]
     pub fn stopped(&self) -> bool {
         self.stopped

@@ -191,11 +191,9 @@ impl Robot {
                                 dtheta_rad: d.dtheta_rad,
                             })
                             .await;
-                        if let Err(e) = &r {
-                            tracing::warn!(robot = %me.config.id, "ground-truth correction not applied: {e}");
-                        }
+                        // A failure is said once, by the state, with what it means for the run.
                         me.apply(Input::CorrectionApplied {
-                            ok: r.is_ok(),
+                            result: r.map_err(|e| e.to_string()),
                             now_ns: now_ns(),
                         });
                     });

@@ -65,10 +65,10 @@ pub enum Input {
     },
     /// A pose from the robot's tracker was refused (malformed, out of range, sender not allowed).
     GroundTruthRefused(String),
-    /// The robot acknowledged the last correction (`ok`), or it failed, at `now_ns`.
+    /// The robot acknowledged the last correction, or it failed (and why), at `now_ns`.
     CorrectionApplied {
-        /// Whether the robot took it.
-        ok: bool,
+        /// `Ok` if the robot took it.
+        result: Result<(), String>,
         /// When the answer came.
         now_ns: u64,
     },
@@ -343,8 +343,12 @@ impl RobotState {
                 }
             }
             Input::GroundTruthRefused(why) => self.runs.ground_truth_refused(why),
-            Input::CorrectionApplied { ok, now_ns } => {
-                if let Some(why) = self.runs.correction_applied(ok, now_ns) {
+            Input::CorrectionApplied { result, now_ns } => {
+                if let Some(why) = self.runs.correction_applied(result.is_ok(), now_ns) {
+                    let why = match result {
+                        Err(e) => format!("{why} ({e})"),
+                        Ok(()) => why,
+                    };
                     fx.push(warn(why.clone()));
                     fx.push(Effect::Event(Level::Warning, why));
                 }
@@ -1389,11 +1393,11 @@ mod tests {
         );
         // The robot never acknowledged it: it may land late, so no more are sent.
         let fx = s.apply(Input::CorrectionApplied {
-            ok: false,
+            result: Err("no answer from the robot within 10 s".into()),
             now_ns: k as u64 * 20 * MS,
         });
         assert!(
-            fx.iter().any(|e| matches!(e, Effect::Event(Level::Warning, m) if m.contains("correction stopped"))),
+            fx.iter().any(|e| matches!(e, Effect::Event(Level::Warning, m) if m.contains("correction stopped") && m.contains("no answer"))),
             "{fx:?}"
         );
         for k in k + 1..k + 50 {
