@@ -62,7 +62,10 @@ export class Runs {
       el("td", { text: figure(run, run.avg_linear_velocity_error_mm_s, 2) }),
       el("td", { text: figure(run, run.duration_s, 1) }),
       el("td", { text: run.active ? "running" : run.end_state || "–" }),
-      el("td", {}, ...links, fileLink("MCAP", logPath(r, run.log_file), run.log_file, this.hooks.error)));
+      el("td", {}, ...links, run.log_file
+        ? fileLink("MCAP", logPath(r, run.log_file), run.log_file, this.hooks.error)
+        // The log could not be written as it began (a full disk).
+        : el("span", { title: "the log could not be written when this run began" }, "not logged")));
   }
 
   /** The run's figures, and the paper's for the same trajectory when the plan run is one of them. */

@@ -7,6 +7,7 @@
 
 mod cli_link;
 mod device_e2e;
+mod disk_full;
 mod fleet_doors;
 mod fleet_e2e;
 mod link_e2e;

@@ -573,6 +573,12 @@ async fn read_run<T: Send + 'static>(
     out: impl FnOnce(crate::tools::report::ReportRun) -> T + Send + 'static,
 ) -> Result<T, ApiError> {
     let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
+    if run.log_file.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "the run is in no log file: the log could not be written when it began (see /healthz's log_error)",
+        ));
+    }
     let path = s.log_dir.join(&run.log_file);
     crate::serve::heavy::HEAVY
         .run(

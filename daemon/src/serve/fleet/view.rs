@@ -148,7 +148,7 @@ pub struct RunView {
     /// How it ended, once it has: `completed`, `stopped`, `faulted`,
     /// `robot_restarted` (a new boot, or the robot's clock went back) or `link_lost`.
     pub end_state: Option<RunEnd>,
-    /// MCAP file its telemetry is in.
+    /// MCAP file its telemetry is in; empty when the log could not be written as it began (a full disk).
     pub log_file: String,
     /// Telemetry samples averaged over.
     pub samples: u32,

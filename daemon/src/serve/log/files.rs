@@ -30,6 +30,11 @@ pub(crate) struct Files {
     pub(crate) failure: Option<String>,
     /// Items lost since writes began to fail.
     pub(crate) lost: u64,
+    /// The file whose writes failed (the one that filled the disk), to be
+    /// finished with what reached it once the disk takes writes again.
+    pub(crate) unfinished: Option<PathBuf>,
+    /// When finishing it was last tried: it reads the whole file, so not every second.
+    pub(crate) unfinished_tried: Instant,
     pub(crate) path: PathBuf,
     pub(crate) opened: Instant,
     pub(crate) schemas: HashMap<&'static str, u16>,
@@ -40,6 +45,9 @@ pub(crate) struct Files {
     pub(crate) index: u32,
     pub(crate) scratch: Vec<Encoded>,
 }
+
+/// How often finishing the file that filled the disk is tried again while it cannot be.
+pub(crate) const FINISH_RETRY: Duration = Duration::from_secs(10);
 
 /// Name of the lock file in a log directory.
 pub(crate) const LOCK_FILE: &str = ".hilare.lock";
@@ -100,6 +108,8 @@ impl Files {
             fault,
             failure: None,
             lost: 0,
+            unfinished: None,
+            unfinished_tried: Instant::now(),
             path: PathBuf::new(),
             opened: Instant::now(),
             schemas: HashMap::new(),
@@ -110,7 +120,26 @@ impl Files {
             scratch: Vec::new(),
         };
         f.open()?;
+        f.show();
         Ok(f)
+    }
+
+    /// Shows the file being written as the one runs are logged to.
+    fn show(&self) {
+        let name = self
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        self.show_name(name);
+    }
+
+    fn show_name(&self, name: String) {
+        if let Some(c) = &self.current {
+            if let Ok(mut c) = c.lock() {
+                *c = name;
+            }
+        }
     }
 
     pub(crate) fn open(&mut self) -> anyhow::Result<()> {
@@ -135,6 +164,17 @@ impl Files {
                 Err(e) => anyhow::bail!("cannot create {}: {e}", path.display()),
             }
         };
+        let r = self.begin(path.clone(), file);
+        if r.is_err() {
+            // A file begun on a full disk holds nothing worth a file (one a second, else).
+            self.writer = None;
+            let _ = std::fs::remove_file(&path);
+        }
+        r
+    }
+
+    /// Writes a new file's header and the robots' plans.
+    fn begin(&mut self, path: PathBuf, file: File) -> anyhow::Result<()> {
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile(self.format.profile())
@@ -150,11 +190,6 @@ impl Files {
         self.opened = Instant::now();
         self.schemas.clear();
         self.channels.clear();
-        if let Some(c) = &self.current {
-            if let Ok(mut c) = c.lock() {
-                *c = name;
-            }
-        }
         let plans: Vec<LogItem> = self.plans.values().cloned().collect();
         for p in plans {
             let stamp = p.log_ns();
@@ -166,11 +201,16 @@ impl Files {
     /// Writes failed: say so at once (log, robots' views, `/healthz`), drop the
     /// file (what reached the disk stays recoverable) and carry on without one.
     pub(crate) fn fail(&mut self, e: &anyhow::Error) {
-        // Dropping it tries to finish it, which may fail too: nothing more to do then.
-        self.writer = None;
+        // Dropping it tries to finish it, which fails too on a full disk: it is
+        // finished from what reached the disk once writes succeed again.
+        if self.writer.take().is_some() && self.unfinished.is_none() {
+            self.unfinished = Some(self.path.clone());
+        }
         self.lost = 1;
+        // A run that begins now is in no file: it names none rather than one without it.
+        self.show_name(String::new());
         let msg = format!(
-            "cannot write the MCAP log {}: {e:#}; log items are lost until writes succeed again (retrying every second with a new file)",
+            "cannot write the MCAP log {}: {e:#}; log items are lost until writes succeed again (retrying every second, in one new file)",
             self.path.display()
         );
         tracing::error!("{msg}");
@@ -197,6 +237,8 @@ impl Files {
                 tracing::info!(file = %self.path.display(), lost = self.lost, "the MCAP log is written again");
                 self.lost = 0;
                 self.failure = None;
+                self.show();
+                self.finish_unfinished();
             }
             Err(e) => {
                 tracing::debug!("the MCAP log still cannot be written: {e:#}");
@@ -204,6 +246,40 @@ impl Files {
                 // The file just made, not one with data: no file per second of outage.
                 let _ = std::fs::remove_file(&self.path);
             }
+        }
+    }
+
+    /// Finishes the file that filled the disk, with every message that reached it, if the
+    /// disk now has room for its copy; else leaves it for the next try (or the next start).
+    pub(crate) fn finish_unfinished(&mut self) {
+        let Some(path) = self.unfinished.clone() else {
+            return;
+        };
+        self.unfinished_tried = Instant::now();
+        if std::fs::metadata(&path).is_ok_and(|m| m.len() < super::recover::MAGIC.len() as u64) {
+            // Not even its header reached the disk: nothing to keep.
+            let _ = std::fs::remove_file(&path);
+            tracing::warn!(file = %path.display(), "the log whose writes failed held nothing and is removed");
+            self.unfinished = None;
+            return;
+        }
+        match super::recover::recover(&path) {
+            Ok(r) => {
+                tracing::warn!(file = %path.display(), "the log whose writes failed (a full disk) is {r}");
+                self.unfinished = None;
+            }
+            Err(e) => {
+                // recover writes a copy beside it: none may stay to fill the disk again.
+                let _ = std::fs::remove_file(path.with_extension("mcap.recovering"));
+                tracing::debug!(file = %path.display(), "the log whose writes failed cannot be finished yet: {e:#}");
+            }
+        }
+    }
+
+    /// [`Self::finish_unfinished`] again, at most every [`FINISH_RETRY`].
+    pub(crate) fn finish_unfinished_again(&mut self) {
+        if self.unfinished_tried.elapsed() >= FINISH_RETRY {
+            self.finish_unfinished();
         }
     }
 
@@ -226,12 +302,18 @@ impl Files {
         if let Some(mut w) = self.writer.take() {
             w.finish()?;
         }
-        self.open()
+        self.open()?;
+        self.show();
+        Ok(())
     }
 
     pub(crate) fn finish(&mut self) -> anyhow::Result<()> {
         if let Some(mut w) = self.writer.take() {
             w.finish()?;
+        }
+        self.finish_unfinished();
+        if let Some(path) = &self.unfinished {
+            tracing::error!(file = %path.display(), "the log whose writes failed cannot be finished now (is the disk still full?): the next start finishes it");
         }
         Ok(())
     }

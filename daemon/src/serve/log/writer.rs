@@ -431,8 +431,10 @@ impl Sinks {
                         Ok(())
                     }
                 });
-                if let Err(e) = r {
-                    f.fail(&e);
+                match r {
+                    Err(e) => f.fail(&e),
+                    Ok(()) if f.unfinished.is_some() => f.finish_unfinished_again(),
+                    Ok(()) => {}
                 }
             } else {
                 f.retry();
@@ -549,15 +551,38 @@ mod tests {
         };
         until("a first file", &|| log.current_file().ends_with(".mcap"));
         let first = log.current_file();
+        let on_disk = || std::fs::metadata(dir.path().join(&first)).map_or(0, |m| m.len());
+        until("its first chunk on disk", &|| on_disk() > 200);
         full.store(true, Ordering::Relaxed);
         until("the error", &|| errors.borrow().is_some());
         let e = errors.borrow().clone().unwrap_or_default();
         assert!(e.contains("No space left on device"), "{e}");
         assert_eq!(sender.error(), Some(e), "the robots' views see it");
+        assert_eq!(log.current_file(), "", "a run begun now is in no file");
+        std::thread::sleep(TEST_TICK * 4);
+        assert_eq!(log.current_file(), "", "no file while the retries fail");
+        assert!(
+            !is_finished(&dir.path().join(&first)).expect("kept"),
+            "the file that filled the disk is unfinished while it is full"
+        );
         full.store(false, Ordering::Relaxed);
         until("recovery", &|| errors.borrow().is_none());
         let second = log.current_file();
         assert_ne!(second, first, "a new file after the outage");
+        assert!(!second.is_empty(), "the new file is shown");
+        let filled = std::fs::read(dir.path().join(&first)).expect("read");
+        let summary = mcap::Summary::read(&filled)
+            .expect("valid")
+            .expect("the file that filled the disk is finished when writes succeed again");
+        assert!(summary.stats.is_some_and(|s| s.message_count > 0));
+        let names: Vec<String> = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(Result::ok)
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.starts_with('.'))
+            .collect();
+        // Two formats: each its file that filled the disk and its new one, nothing else.
+        assert_eq!(names.len(), 4, "{names:?}");
         for k in 0..5 {
             log.log(sample(k));
             std::thread::sleep(Duration::from_millis(20));
