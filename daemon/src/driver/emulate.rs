@@ -97,7 +97,9 @@ impl Emulated {
                     stall_every: emu.stall_every,
                     stall_ms: emu.stall_ms,
                     drop_set_speed_at_ms: emu.drop_set_speed_at_ms,
-                    seed: emu.seed.wrapping_mul(2).wrapping_add(3) ^ config.boot_id as u64,
+                    // The boot without its process nonce: the same faults in every run.
+                    seed: emu.seed.wrapping_mul(2).wrapping_add(3)
+                        ^ (config.boot_id ^ process_boot_nonce()) as u64,
                 },
             )),
         }
@@ -341,10 +343,28 @@ impl Drop for Emulator {
 /// Most robot time the emulator runs at once to catch up with the wall clock.
 const MAX_LEAP_MS: u64 = 50;
 
+/// Differs from one emulator process to the next (wall clock and pid), as a real
+/// robot's boot id differs from one power-up to the next: a `hilare emulate` run
+/// again is a robot restarted, and must not pass for the boot the daemon knew.
+fn process_boot_nonce() -> u32 {
+    static NONCE: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+    *NONCE.get_or_init(|| {
+        let ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos() ^ d.as_secs() as u32);
+        (ns ^ std::process::id().rotate_left(20)) & 0xFFFF_FF00
+    })
+}
+
 fn sim_config(config: &EmulatorConfig, boot: u32) -> SimConfig {
+    // Boot 0 means "none" (a stock robot's): never given to a boot.
+    let boot_id = match boot ^ (config.seed as u32).rotate_left(16) ^ process_boot_nonce() {
+        0 => 1,
+        id => id,
+    };
     SimConfig {
         start: config.start,
-        boot_id: boot ^ (config.seed as u32).rotate_left(16),
+        boot_id,
         slip: config.slip,
         noise: config.noise,
         seed: config.world_seed.wrapping_add(boot as u64 - 1),

@@ -21,12 +21,19 @@ use hilare_protocol::{plan_crc32, PlanInfo, Waypoint};
 /// How many plans are kept; the least recently stored go first.
 pub(crate) const KEEP_PLANS: usize = 64;
 
-/// A directory of `plan-XXXXXXXX.json` files, one per plan id, mirrored in memory.
+/// A directory of `plan-XXXXXXXX.json` files, one per plan id, mirrored in memory,
+/// and of which robot boot was given its configured start pose (`start-poses.json`).
 #[derive(Clone, Debug)]
 pub struct PlanCache {
     dir: PathBuf,
     kept: Arc<Mutex<HashMap<u32, Arc<Vec<Waypoint>>>>>,
+    /// Robot id → the boot id its start pose went to: a restarted daemon finds
+    /// the same boot keeping its own pose and does not set it back.
+    start_boots: Arc<Mutex<HashMap<String, u32>>>,
 }
+
+/// The file [`PlanCache::start_given_to`] reads, in the cache's directory.
+const START_BOOTS: &str = "start-poses.json";
 
 impl PlanCache {
     /// The cache in `dir` with the plans it already holds read into memory
@@ -47,10 +54,37 @@ impl PlanCache {
                 }
             }
         }
+        // A damaged file counts as none: the start pose goes again, as before it existed.
+        let start_boots = fs::read(dir.join(START_BOOTS))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default();
         Self {
             dir,
             kept: Arc::new(Mutex::new(kept)),
+            start_boots: Arc::new(Mutex::new(start_boots)),
         }
+    }
+
+    /// The boot of robot `id` that was last given its start pose, by this daemon or an
+    /// earlier one on the same log directory. From memory: never waits on the disk.
+    pub fn start_given_to(&self, id: &str) -> Option<u32> {
+        self.start_boots
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(id)
+            .copied()
+    }
+
+    /// Remembers that robot `id`'s boot `boot_id` was given its start pose.
+    /// It writes to disk: call it off the robots' event tasks.
+    pub fn remember_start(&self, id: &str, boot_id: u32) -> io::Result<()> {
+        // Written under the lock: two robots' writes must not land out of order.
+        let mut boots = self.start_boots.lock().unwrap_or_else(|e| e.into_inner());
+        boots.insert(id.to_string(), boot_id);
+        let all = serde_json::to_vec(&*boots).map_err(io::Error::other)?;
+        fs::create_dir_all(&self.dir)?;
+        write_atomically(&self.dir.join(START_BOOTS), &all)
     }
 
     fn path(&self, plan_id: u32) -> PathBuf {
@@ -66,24 +100,10 @@ impl PlanCache {
     pub fn store(&self, plan_id: u32, waypoints: &[Waypoint]) -> io::Result<()> {
         fs::create_dir_all(&self.dir)?;
         let path = self.path(plan_id);
-        // Each copy through a name of its own (two uploads of one plan race here), written,
-        // synced and renamed, so neither a race nor a crash leaves half a plan under the name.
-        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let tmp = path.with_extension(format!("json.{}-{n}.tmp", std::process::id()));
-        let written = (|| {
-            let mut f = fs::File::create(&tmp)?;
-            io::Write::write_all(
-                &mut f,
-                &serde_json::to_vec(waypoints).map_err(io::Error::other)?,
-            )?;
-            f.sync_all()?;
-            fs::rename(&tmp, &path)
-        })();
-        if written.is_err() {
-            let _ = fs::remove_file(&tmp);
-        }
-        written?;
+        write_atomically(
+            &path,
+            &serde_json::to_vec(waypoints).map_err(io::Error::other)?,
+        )?;
         self.kept().insert(plan_id, Arc::new(waypoints.to_vec()));
         self.prune()
     }
@@ -120,6 +140,24 @@ impl PlanCache {
     }
 }
 
+/// Writes `bytes` to `path` through a name of its own (two uploads of one plan race here),
+/// synced and renamed, so neither a race nor a crash leaves half a file under the name.
+fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("json.{}-{n}.tmp", std::process::id()));
+    let written = (|| {
+        let mut f = fs::File::create(&tmp)?;
+        io::Write::write_all(&mut f, bytes)?;
+        f.sync_all()?;
+        fs::rename(&tmp, path)
+    })();
+    if written.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    written
+}
+
 /// The plan id a `plan-XXXXXXXX.json` file is named after.
 fn plan_id_of(p: &Path) -> Option<u32> {
     let name = p.file_name()?.to_str()?;
@@ -130,6 +168,20 @@ fn plan_id_of(p: &Path) -> Option<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn which_boot_has_its_start_pose_is_kept_over_a_restart() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cache = PlanCache::open(dir.path());
+        assert_eq!(cache.start_given_to("r"), None);
+        cache.remember_start("r", 7).expect("kept");
+        cache.remember_start("q", 9).expect("kept");
+        let again = PlanCache::open(dir.path());
+        assert_eq!(again.start_given_to("r"), Some(7));
+        assert_eq!(again.start_given_to("q"), Some(9));
+        std::fs::write(dir.path().join(START_BOOTS), b"{half").expect("damaged");
+        assert_eq!(PlanCache::open(dir.path()).start_given_to("r"), None);
+    }
 
     fn plan(n: usize, k: f32) -> Vec<Waypoint> {
         (0..n).map(|i| Waypoint::new(i as f32 * k, 1.0)).collect()

@@ -476,3 +476,58 @@ async fn a_frozen_daemon_loses_nothing_the_robot_sent_and_says_it_did_not_run() 
     );
     stop(daemon, Signal::SIGKILL).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_daemon_leaves_the_robot_its_pose_and_a_restarted_robot_gets_the_start() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let logs = dir.path().join("logs");
+    let c = reqwest::Client::new();
+    // Placed at (100, 100) but configured to start at (200, 200): the daemon sets it.
+    let emu = emulate(&dev, &["--start", "100,100,0"]).await;
+    let args = robot_config(
+        dir.path(),
+        &dev,
+        "start = { x_mm = 200, y_mm = 200, theta_rad = 0 }",
+    );
+    let x_mm = |v: &Value| v["telemetry"]["pose"]["x_mm"].as_f64().unwrap_or(f64::NAN);
+    let (daemon, base) = serve_with(&args, &logs).await;
+    robot_until(&c, &base, "the start pose", |v| {
+        (x_mm(v) - 200.0).abs() < 1.0
+    })
+    .await;
+    let plan = json!({"start": true, "waypoints": [{"x_mm": 200, "y_mm": 200}, {"x_mm": 300, "y_mm": 200}]});
+    let r = c
+        .put(format!("{base}/api/v1/robots/r/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("sent");
+    assert_eq!(r.status(), 202);
+    let v = robot_until(&c, &base, "the run's end", |v| {
+        v["plan"]["state"] == "completed"
+    })
+    .await;
+    let driven = x_mm(&v);
+    assert!(driven > 280.0, "{v}");
+    stop(daemon, Signal::SIGINT).await;
+
+    // The robot kept running (the same boot): a new daemon leaves its odometry as it is.
+    let (daemon, base) = serve_with(&args, &logs).await;
+    robot_until(&c, &base, "the link", |v| v["link_state"] == "up").await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let v = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+    assert!(
+        (x_mm(&v) - driven).abs() < 2.0,
+        "the robot's own pose, not the configured start: {v}"
+    );
+
+    // A robot restarted has lost its pose: the start pose goes to its new boot.
+    stop(emu, Signal::SIGTERM).await;
+    let _emu = emulate(&dev, &["--start", "100,100,0"]).await;
+    robot_until(&c, &base, "the start pose on the new boot", |v| {
+        (x_mm(v) - 200.0).abs() < 1.0
+    })
+    .await;
+    stop(daemon, Signal::SIGINT).await;
+}

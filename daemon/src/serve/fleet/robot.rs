@@ -124,7 +124,10 @@ impl FleetRobot {
         let robot = Arc::new(Self {
             link_clock: session.clock(),
             commands: session.commands.clone(),
-            state: Mutex::new(RobotState::new(config.clone(), session.clock().timeline())),
+            state: Mutex::new(
+                RobotState::new(config.clone(), session.clock().timeline())
+                    .with_start_given_to(plans.start_given_to(&config.id)),
+            ),
             config,
             history: Mutex::new(History::new()),
             log,
@@ -222,6 +225,7 @@ impl FleetRobot {
                     params,
                     geometry,
                     start,
+                    boot_id,
                 } => {
                     let me = self.clone();
                     tokio::spawn(async move {
@@ -241,8 +245,21 @@ impl FleetRobot {
                             }
                         }
                         if let Some(p) = start {
-                            if let Err(e) = me.request(HostMsg::SetPose(p)).await {
-                                tracing::warn!(robot = %me.config.id, "setting the start pose failed: {e:?}");
+                            match me.request(HostMsg::SetPose(p)).await {
+                                Err(e) => {
+                                    tracing::warn!(robot = %me.config.id, "setting the start pose failed: {e:?}");
+                                }
+                                Ok(_) if boot_id != 0 => {
+                                    let (plans, id) = (me.plans.clone(), me.config.id.clone());
+                                    let kept = tokio::task::spawn_blocking(move || {
+                                        plans.remember_start(&id, boot_id)
+                                    })
+                                    .await;
+                                    if let Ok(Err(e)) = kept {
+                                        tracing::warn!(robot = %me.config.id, "cannot keep which boot has its start pose (a restarted daemon would set it again): {e}");
+                                    }
+                                }
+                                Ok(_) => {}
                             }
                         }
                     });

@@ -192,8 +192,10 @@ pub(super) enum Effect {
         params: ControllerParams,
         /// The measured geometry, for hilare's firmware.
         geometry: Option<Geometry>,
-        /// The start pose, on first contact only.
+        /// The start pose, once per robot boot (see [`RobotState::with_start_given_to`]).
         start: Option<Pose>,
+        /// The boot the start pose goes to, to be remembered once it is set.
+        boot_id: u32,
     },
     /// Look the plan up in the plan cache and feed [`Input::HeldPlanLoaded`], before the next effect.
     LoadHeldPlan(PlanInfo),
@@ -226,7 +228,11 @@ pub(super) struct RobotState {
     plan: Option<PlanState>,
     runs: Runs,
     params: ControllerParams,
+    /// Whether this daemon reached the robot yet (a stock robot's start pose goes then).
     pose_set: bool,
+    /// The boot of hilare's firmware last given the start pose, by this daemon or an
+    /// earlier one: that boot keeps its own pose (odometry) over a daemon restart.
+    start_boot: Option<u32>,
     /// Telemetry samples received so far, to tell whether the link came back.
     telemetry_seen: u64,
     /// Link losses so far, so that only the latest one's timer decides.
@@ -240,6 +246,12 @@ pub(super) struct RobotState {
 }
 
 impl RobotState {
+    /// The same robot, whose boot `boot_id` was given its start pose by an earlier daemon.
+    pub(super) fn with_start_given_to(mut self, boot_id: Option<u32>) -> Self {
+        self.start_boot = boot_id;
+        self
+    }
+
     /// A robot configured so, not yet heard from, whose link runs on `link`.
     pub(super) fn new(config: RobotConfig, link: LinkTimeline) -> Self {
         Self {
@@ -264,6 +276,7 @@ impl RobotState {
             ),
             params: config.params,
             pose_set: false,
+            start_boot: None,
             telemetry_seen: 0,
             link_losses: 0,
             boot_id: None,
@@ -715,6 +728,16 @@ impl RobotState {
         self.incompatible_version = None;
         self.info = Some(info.clone());
         let first = !std::mem::replace(&mut self.pose_set, true);
+        // hilare's firmware keeps its pose for as long as it runs: a boot that was given
+        // the start pose (before a daemon restart too) keeps the pose it has. A stock
+        // robot's odometry is the daemon's own and starts again with it (boot id 0).
+        let give_start = match info.boot_id {
+            0 => first,
+            boot => self.start_boot != Some(boot),
+        };
+        if give_start && info.boot_id != 0 && self.config.start.is_some() {
+            self.start_boot = Some(info.boot_id);
+        }
         self.reconcile_plan(info.plan, fx);
         fx.push(Effect::Trace {
             warn: false,
@@ -731,15 +754,16 @@ impl RobotState {
             state: LinkStateView::Up,
             error: None,
         }));
-        // Parameters go to every boot; the start pose only on the first contact,
-        // so a reconnect mid-run does not reset the robot's odometry.
+        // Parameters go to every boot; the start pose once a boot, so a reconnect
+        // mid-run (or a daemon restart) does not reset the robot's odometry.
         fx.push(Effect::Configure {
             params: self.params,
             geometry: self
                 .config
                 .geometry
                 .filter(|_| self.config.protocol == RobotProtocol::Hilare),
-            start: if first { self.config.start } else { None },
+            start: if give_start { self.config.start } else { None },
+            boot_id: info.boot_id,
         });
     }
 
@@ -997,6 +1021,30 @@ mod tests {
         assert_eq!(s.view(None).link_error.as_deref(), Some("silent"));
         let fx = s.apply(Input::LinkUp(info(1, None)));
         assert_eq!(configure(&fx), (ControllerParams::PAPER, None));
+    }
+
+    #[test]
+    fn a_boot_given_the_start_pose_keeps_its_own_over_a_daemon_restart() {
+        let configure = |fx: &[Effect]| {
+            fx.iter()
+                .find_map(|e| match e {
+                    Effect::Configure { start, boot_id, .. } => Some((*start, *boot_id)),
+                    _ => None,
+                })
+                .expect("configures")
+        };
+        // Boot 1 had it from the daemon before this one.
+        let mut s = hilare().with_start_given_to(Some(1));
+        assert_eq!(configure(&s.apply(Input::LinkUp(info(1, None)))), (None, 1));
+        s.apply(Input::LinkDown("silent".into()));
+        // A new boot is at its odometry's origin: it gets the start pose, once.
+        let start = Some(Pose::new(10.0, 20.0, 0.5));
+        assert_eq!(
+            configure(&s.apply(Input::LinkUp(info(2, None)))),
+            (start, 2)
+        );
+        s.apply(Input::LinkDown("silent".into()));
+        assert_eq!(configure(&s.apply(Input::LinkUp(info(2, None)))), (None, 2));
     }
 
     #[test]
