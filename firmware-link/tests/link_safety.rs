@@ -19,6 +19,7 @@ struct RawHost {
     acking: bool,
     answers: Vec<RobotMsg>,
     bad_frames: Vec<FrameErrorKind>,
+    telemetry: Vec<Telemetry>,
 }
 
 impl RawHost {
@@ -29,6 +30,7 @@ impl RawHost {
             acking: true,
             answers: Vec::new(),
             bad_frames: Vec::new(),
+            telemetry: Vec::new(),
         }
     }
 
@@ -56,7 +58,11 @@ impl RawHost {
 
     /// Reads what the robot sent; reliable messages are recorded once each.
     fn read(&mut self, robot: &mut SimRobot) {
-        for b in robot.host_take() {
+        self.read_bytes(robot.host_take());
+    }
+
+    fn read_bytes(&mut self, bytes: Vec<u8>) {
+        for b in bytes {
             let Some(Ok(pkt)) = self.decoder.push::<RobotPacket>(b) else {
                 continue;
             };
@@ -70,6 +76,7 @@ impl RawHost {
                 Some(_) => {}
                 None => match pkt.msg {
                     RobotMsg::BadFrame(k) => self.bad_frames.push(k),
+                    RobotMsg::Telemetry(t) => self.telemetry.push(t),
                     m @ RobotMsg::Hello { .. } => self.answers.push(m),
                     _ => {}
                 },
@@ -620,4 +627,60 @@ fn a_stop_is_carried_out_at_once_though_the_robots_events_go_unacknowledged() {
         RunState::Stopped,
         "the Stop waited behind the robot's own events"
     );
+}
+
+#[test]
+fn a_robot_whose_host_is_frozen_sends_its_samples_up_to_its_stop_and_after() {
+    // A host that stops reading (its process stopped) while the robot drives:
+    // whatever the robot writes waits in the serial device. The robot keeps
+    // its session through its 1.5 s link-loss stop (20 transmissions of an
+    // event, backing off to 2 s, outlast it many times), and its samples
+    // cover the stop, for the host to read when it runs again.
+    let mut robot = SimRobot::new(&SimConfig::default());
+    let mut h = RawHost::hello(&mut robot);
+    upload_raw(&mut h, &mut robot, true);
+    // Frozen before the first waypoint: its event goes out unacknowledged.
+    let mut ms = 0;
+    while robot.true_pose().x_mm < 250.0 {
+        // A heartbeat, acking what came, as a running host sends.
+        h.send(&mut robot, None, HostMsg::AckOnly);
+        h.run(&mut robot, 10);
+        ms += 10;
+        assert!(ms < 20_000, "never near the first waypoint");
+    }
+    assert_eq!(robot.robot().state(), RunState::Running);
+    h.telemetry.clear();
+    let frozen_at = robot.now().as_ms();
+    let mut held = Vec::new();
+    for _ in 0..3_000 {
+        robot.step_ms();
+        held.extend(robot.host_take());
+        assert!(robot.robot().has_session(), "the session outlasts the stop");
+    }
+    assert_eq!(
+        robot.robot().state(),
+        RunState::Faulted,
+        "it stopped itself"
+    );
+    // The host runs again and reads what the device held.
+    let bytes_per_s = held.len() as f64 / 3.0;
+    h.read_bytes(held);
+    let times: Vec<u32> = h.telemetry.iter().map(|t| t.time_ms - frozen_at).collect();
+    let faulted = h
+        .telemetry
+        .iter()
+        .position(|t| t.state == RunState::Faulted)
+        .unwrap_or_else(|| panic!("no sample of the stop: samples at {times:?}"));
+    assert!(faulted > 0 && h.telemetry[faulted - 1].state == RunState::Running);
+    // 50 Hz throughout the drive, up to the stop and after, none missing.
+    let gaps = times
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .max()
+        .unwrap_or(u32::MAX);
+    assert!(gaps <= 25, "a gap of {gaps} ms in {times:?}");
+    assert!(times[0] <= 25 && times[faulted] >= 1_480, "{times:?}");
+    assert!(*times.last().unwrap_or(&0) >= 2_950, "{times:?}");
+    // What a device must hold for that: bytes a second of the robot's time.
+    assert!(bytes_per_s < 5_000.0, "{bytes_per_s} bytes/s");
 }
