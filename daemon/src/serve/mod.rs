@@ -240,6 +240,7 @@ pub(crate) fn app_state(
         log_dir: cfg.log_dir.clone(),
         token: cfg.token.clone(),
         log_dropped: logger.dropped_handle(),
+        log_lost: logger.lost_handle(),
         log_error: logger.error_watch(),
         shutdown,
         remote: remote(bus),

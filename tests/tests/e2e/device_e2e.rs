@@ -531,3 +531,28 @@ async fn a_restarted_daemon_leaves_the_robot_its_pose_and_a_restarted_robot_gets
     .await;
     stop(daemon, Signal::SIGINT).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn samples_lost_on_the_radio_are_counted_in_the_robots_view() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dev = dir.path().join("epuck");
+    let c = reqwest::Client::new();
+    // One frame in ten lost each way: about a tenth of the 50 Hz samples never arrive.
+    let _emu = emulate(&dev, &["--start", "200,200,0", "--loss", "0.1"]).await;
+    let (daemon, base) = serve_robot(&dev, &dir.path().join("logs")).await;
+    let first = robot_until(&c, &base, "telemetry", |v| v["telemetry"].is_object()).await;
+    let t0 = first["telemetry"]["time_ms"].as_u64().expect("time");
+    // Ten seconds of the robot's time: 500 samples sent.
+    let v = robot_until(&c, &base, "10 s of samples", |v| {
+        v["telemetry"]["time_ms"]
+            .as_u64()
+            .is_some_and(|t| t >= t0 + 10_000)
+    })
+    .await;
+    let missed = v["samples_missed"].as_u64().expect("samples_missed");
+    assert!(
+        (15..=150).contains(&missed),
+        "about 50 of 500 samples missed, counted {missed}: {v}"
+    );
+    stop(daemon, Signal::SIGINT).await;
+}

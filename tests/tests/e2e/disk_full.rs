@@ -173,6 +173,12 @@ async fn a_full_disk_leaves_one_file_finished_with_what_fit_and_names_no_empty_f
         h["log_error"].is_null()
     })
     .await;
+    let h = get_json(&c, format!("{base}/healthz")).await;
+    assert!(
+        h["log_items_lost"].as_u64().is_some_and(|n| n > 0),
+        "what the full disk lost is counted: {h}"
+    );
+    assert_eq!(h["status"], "ok");
     let t0 = Instant::now();
     while finished_messages(&first).is_none() {
         assert!(

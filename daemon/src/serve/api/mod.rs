@@ -35,6 +35,8 @@ pub struct AppState {
     pub token: Option<String>,
     /// Log items dropped because the disk could not keep up.
     pub log_dropped: Arc<std::sync::atomic::AtomicU64>,
+    /// Log items lost because writes failed (a full disk).
+    pub log_lost: Arc<std::sync::atomic::AtomicU64>,
     /// Why the MCAP log is not being written, while it is not.
     pub log_error: tokio::sync::watch::Receiver<Option<String>>,
     /// Turns true when the daemon stops, so open SSE streams end and the
@@ -164,6 +166,11 @@ pub(crate) struct Health {
     pub status: &'static str,
     /// Why the MCAP log is not being written (e.g. the disk is full), while it is not.
     pub log_error: Option<String>,
+    /// Log items (samples, events, plans) dropped since the start because the disk could
+    /// not keep up with them (the logging queue was full).
+    pub log_items_dropped: u64,
+    /// Log items lost since the start because writes failed (a full disk).
+    pub log_items_lost: u64,
 }
 
 /// Liveness, and whether the log is being written.
@@ -177,6 +184,8 @@ async fn healthz(State(s): State<Arc<AppState>>) -> Json<Health> {
             "ok"
         },
         log_error,
+        log_items_dropped: s.log_dropped.load(std::sync::atomic::Ordering::Relaxed),
+        log_items_lost: s.log_lost.load(std::sync::atomic::Ordering::Relaxed),
     })
 }
 

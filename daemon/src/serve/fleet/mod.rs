@@ -20,6 +20,7 @@ use super::plan_cache::PlanCache;
 use crate::driver::session::SessionCommand;
 
 mod history;
+mod losses;
 mod robot;
 mod runs;
 mod state;

@@ -235,6 +235,8 @@ pub(super) struct RobotState {
     start_boot: Option<u32>,
     /// Telemetry samples received so far, to tell whether the link came back.
     telemetry_seen: u64,
+    /// Samples the robot sent that never came.
+    gaps: super::losses::SampleGaps,
     /// Link losses so far, so that only the latest one's timer decides.
     link_losses: u64,
     /// Boot id of the robot's last hello: a new one means it restarted.
@@ -278,6 +280,7 @@ impl RobotState {
             pose_set: false,
             start_boot: None,
             telemetry_seen: 0,
+            gaps: super::losses::SampleGaps::default(),
             link_losses: 0,
             boot_id: None,
             last_upload: None,
@@ -641,6 +644,7 @@ impl RobotState {
             telemetry: self.telemetry.as_ref().map(Into::into),
             plan: self.plan(),
             log_error,
+            samples_missed: self.gaps.missed(),
             ground_truth: self
                 .config
                 .ground_truth
@@ -726,6 +730,8 @@ impl RobotState {
         self.link_state = LinkStateView::Up;
         self.link_error = None;
         self.incompatible_version = None;
+        // However it went down, the time it was down is no gap.
+        self.gaps.link_down();
         self.info = Some(info.clone());
         let first = !std::mem::replace(&mut self.pose_set, true);
         // hilare's firmware keeps its pose for as long as it runs: a boot that was given
@@ -825,6 +831,10 @@ impl RobotState {
 
     fn on_telemetry(&mut self, t: Telemetry, log_ns: u64, log_file: &str, fx: &mut Vec<Effect>) {
         self.telemetry_seen += 1;
+        // A stock robot's samples are the daemon's own (its driver makes them): none go missing.
+        if self.config.protocol == RobotProtocol::Hilare {
+            self.gaps.sample(t.time_ms);
+        }
         let plan_id = self
             .runs
             .active_plan_id()

@@ -191,6 +191,11 @@ pub struct RobotView {
     pub plan: Option<PlanView>,
     /// Why the daemon's MCAP log is not being written, while it is not (this robot's telemetry is then lost).
     pub log_error: Option<String>,
+    /// Telemetry samples the robot sent that never arrived, told from gaps in its clock
+    /// while the link was up (lost bytes, a device buffer that overflowed while the daemon
+    /// did not run); what it did not send while the link was down is not counted. Always 0
+    /// for a stock robot, whose samples the daemon's driver makes.
+    pub samples_missed: u64,
     /// What its ground-truth input has seen (`null` without one configured).
     pub ground_truth: Option<crate::truth::TruthInputStats>,
 }

@@ -48,6 +48,8 @@ pub(crate) struct McapLogger {
     pub(crate) thread: Option<JoinHandle<anyhow::Result<()>>>,
     pub(crate) current: Arc<Mutex<String>>,
     pub(crate) dropped: Arc<AtomicU64>,
+    /// Items not written because writes failed (a full disk), since the start.
+    pub(crate) lost: Arc<AtomicU64>,
     /// Ground-truth items in the queue.
     pub(crate) truth_queued: Arc<AtomicUsize>,
     pub(crate) error: tokio::sync::watch::Receiver<Option<String>>,
@@ -167,6 +169,7 @@ impl McapLogger {
         let (tx, rx) = mpsc::sync_channel(QUEUE);
         let current = Arc::new(Mutex::new(String::new()));
         let (error_tx, error) = tokio::sync::watch::channel(None);
+        let lost = Arc::new(AtomicU64::new(0));
         let mut files = Vec::new();
         for (i, &format) in formats.iter().enumerate() {
             // Only the first format's file name is shown and given to runs.
@@ -186,6 +189,7 @@ impl McapLogger {
             clocks: HashMap::new(),
             scratch: Vec::new(),
             error_tx,
+            lost: lost.clone(),
         };
         let truth_queued = Arc::new(AtomicUsize::new(0));
         let truth_out = truth_queued.clone();
@@ -259,6 +263,7 @@ impl McapLogger {
             thread: Some(thread),
             current,
             dropped: Arc::new(AtomicU64::new(0)),
+            lost,
             truth_queued,
             error,
         })
@@ -300,6 +305,11 @@ impl McapLogger {
     /// Shared count of items dropped because the queue was full.
     pub(crate) fn dropped_handle(&self) -> Arc<AtomicU64> {
         self.dropped.clone()
+    }
+
+    /// Shared count of items not written because writes failed.
+    pub(crate) fn lost_handle(&self) -> Arc<AtomicU64> {
+        self.lost.clone()
     }
 
     /// Items dropped because the queue was full.
@@ -372,6 +382,8 @@ pub(crate) struct Sinks {
     pub(crate) clocks: HashMap<String, ClockOffset>,
     pub(crate) scratch: Vec<Encoded>,
     pub(crate) error_tx: tokio::sync::watch::Sender<Option<String>>,
+    /// Items some file could not take, since the start.
+    pub(crate) lost: Arc<AtomicU64>,
 }
 
 impl Sinks {
@@ -406,16 +418,22 @@ impl Sinks {
                 Err(e) => tracing::warn!("cannot encode for a live feed: {e:#}"),
             }
         }
+        let mut lost = false;
         for i in 0..self.files.len() {
             if self.files[i].writer.is_some() {
                 if let Err(e) = self.files[i].write(item, stamp_ns) {
                     self.files[i].fail(&e);
                     self.report();
+                    lost = true;
                 }
             } else {
                 // Lost while the disk refuses; a plan is kept for the next file.
                 self.files[i].remember(item);
+                lost = true;
             }
+        }
+        if lost {
+            self.lost.fetch_add(1, Ordering::Relaxed);
         }
     }
 
