@@ -718,6 +718,162 @@ async fn sigkill_loses_about_a_second_of_log() {
     assert_eq!(kept, odom.len() as u64, "every message read before is kept");
 }
 
+/// An MCAP's messages by topic (log times), read to its end: an error anywhere fails.
+fn messages_by_topic(bytes: &[u8]) -> HashMap<String, Vec<u64>> {
+    let mut out: HashMap<String, Vec<u64>> = HashMap::new();
+    for m in mcap::MessageStream::new(bytes).expect("an MCAP file") {
+        let m = m.expect("every record reads, to the end magic");
+        out.entry(m.channel.topic.clone())
+            .or_default()
+            .push(m.log_time);
+    }
+    out
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("after 1970")
+        .as_nanos() as u64
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_log_downloaded_while_it_is_written_is_a_finished_mcap_up_to_the_last_flush() {
+    let server = serve(&["--log-format", "foxglove,ros2"], &[]).await;
+    let c = reqwest::Client::new();
+    wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-1"),
+        Duration::from_secs(15),
+        |v| v["link_state"] == "up",
+    )
+    .await;
+    let r = c
+        .put(server.url("/api/v1/robots/sim-1/plan"))
+        .json(&rectangle())
+        .send()
+        .await
+        .expect("plan");
+    assert_eq!(r.status(), 202);
+    wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-1/plan"),
+        Duration::from_secs(10),
+        |v| v["state"] == "ready",
+    )
+    .await;
+    let r = c
+        .post(server.url("/api/v1/robots/sim-1/start"))
+        .send()
+        .await
+        .expect("start");
+    assert_eq!(r.status(), 200);
+    // The file the web UI's "MCAP" link of the run in progress points to.
+    let runs = wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-1/runs"),
+        Duration::from_secs(10),
+        |v| v[0]["active"] == true,
+    )
+    .await;
+    let name = runs[0]["log_file"].as_str().expect("log file").to_string();
+    let ros2_name = name.replace(".mcap", "-ros2.mcap");
+    // Samples of the run received, then two flushes at least.
+    wait_for(
+        &c,
+        &server.url("/api/v1/robots/sim-1/runs"),
+        Duration::from_secs(20),
+        |v| v[0]["samples"].as_u64() >= Some(100),
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+
+    let asked_ns = now_ns();
+    let r = c
+        .get(server.url(&format!("/api/v1/logs/{name}")))
+        .send()
+        .await
+        .expect("download");
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/octet-stream");
+    let said = r
+        .headers()
+        .get("x-hilare-log-snapshot")
+        .map(|v| v.to_str().expect("text").to_string());
+    let bytes = r.bytes().await.expect("body");
+    // An indexed reader (Foxglove's, `mcap info`) needs the summary and footer.
+    let summary = mcap::Summary::read(&bytes)
+        .expect("a finished MCAP")
+        .expect("with its summary");
+    let topics = messages_by_topic(&bytes);
+    let total: usize = topics.values().map(Vec::len).sum();
+    assert_eq!(
+        said,
+        Some(format!("messages={total}")),
+        "said to be a snapshot"
+    );
+    let stats = summary.stats.as_ref().expect("statistics");
+    assert_eq!(stats.message_count, total as u64);
+    let counts: HashMap<&String, usize> = topics.iter().map(|(t, m)| (t, m.len())).collect();
+    let telemetry = topics
+        .get("/sim-1/telemetry")
+        .unwrap_or_else(|| panic!("no telemetry in the snapshot: {counts:?}"));
+    let last_ns = *telemetry.iter().max().expect("the run's telemetry");
+    let behind_s = (asked_ns - last_ns) as f64 / 1e9;
+    eprintln!(
+        "snapshot of {name}: {total} messages, {} telemetry, the last {behind_s:.2} s before the request",
+        telemetry.len()
+    );
+    // Flushed every second; what a loaded machine adds to that.
+    assert!(
+        behind_s < 2.0,
+        "the snapshot ends {behind_s:.2} s before the request"
+    );
+    assert!(topics.contains_key("/sim-1/plan"), "{:?}", topics.keys());
+    // The file being written is untouched: still growing, still without its end.
+    let on_disk = std::fs::read(server.log_dir.join(&name)).expect("the file");
+    assert!(!on_disk.ends_with(b"\x89MCAP0\r\n"));
+
+    // The ROS 2 file of the same run keeps its profile.
+    let r = c
+        .get(server.url(&format!("/api/v1/logs/{ros2_name}")))
+        .send()
+        .await
+        .expect("download");
+    assert_eq!(r.status(), 200);
+    assert!(r.headers().contains_key("x-hilare-log-snapshot"));
+    let bytes = r.bytes().await.expect("body");
+    mcap::Summary::read(&bytes)
+        .expect("a finished MCAP")
+        .expect("with its summary");
+    let header = mcap::read::LinearReader::new(&bytes)
+        .expect("magic")
+        .next()
+        .expect("a record")
+        .expect("readable");
+    match header {
+        mcap::records::Record::Header(h) => assert_eq!(h.profile, "ros2"),
+        other => panic!("not a header first: {other:?}"),
+    }
+    let ros2 = messages_by_topic(&bytes);
+    assert!(!ros2["/sim_1/odom"].is_empty(), "{:?}", ros2.keys());
+
+    // A finished file is served as it is, byte for byte, and not called a snapshot.
+    let copy = "hilare-finished-copy.mcap";
+    std::fs::write(server.log_dir.join(copy), &bytes).expect("copy");
+    let r = c
+        .get(server.url(&format!("/api/v1/logs/{copy}")))
+        .send()
+        .await
+        .expect("download");
+    assert_eq!(r.status(), 200);
+    assert!(!r.headers().contains_key("x-hilare-log-snapshot"));
+    assert_eq!(r.bytes().await.expect("body"), bytes);
+
+    let (status, _, _keep) = server.stop().await;
+    assert!(status.success(), "{status:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn foxglove_live_view_advertises_every_robot_topic() {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;

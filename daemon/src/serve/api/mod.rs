@@ -679,10 +679,13 @@ pub(crate) async fn local_log_files(dir: &std::path::Path) -> Result<Vec<LogFile
     Ok(out)
 }
 
-/// Downloads an MCAP file (another daemon's, through it, with `?host=HOST`).
+/// Downloads an MCAP file (another daemon's, through it, with `?host=HOST`); the file being
+/// written comes as a finished snapshot of what is on disk.
 #[utoipa::path(get, path = "/api/v1/logs/{name}", params(("name" = String, Path, description = "File name"),
         ("host" = Option<String>, Query, description = "The daemon that holds it, from the log list (default: this one); not a daemon name (1 to 64 letters, digits, '-', '_', '.'): 400")),
-    responses((status = 200, description = "the MCAP file", content_type = "application/octet-stream"), (status = 400, body = Problem), (status = 404, body = Problem)))]
+    responses((status = 200, description = "the MCAP file; for a file still being written, a finished snapshot of what is on disk (up to the last flush, about `log_flush_s` ago), with `X-Hilare-Log-Snapshot: messages=N`", content_type = "application/octet-stream"),
+        (status = 400, body = Problem), (status = 404, body = Problem),
+        (status = 503, description = "Too many snapshots or other heavy requests at once; try again after `Retry-After` seconds", body = Problem)))]
 async fn get_log(
     State(s): State<Arc<AppState>>,
     Path(name): Path<String>,
@@ -693,24 +696,101 @@ async fn get_log(
             format!("{name:?} is not a log file name"),
         ));
     }
-    let file = tokio::fs::File::open(s.log_dir.join(&name))
-        .await
-        .map_err(|_| {
-            ApiError::new(
-                StatusCode::NOT_FOUND,
-                format!("no log file {name}; see GET /api/v1/logs"),
-            )
-        })?;
-    let body = Body::from_stream(tokio_util::io::ReaderStream::new(file));
+    let log = open_log(&s.log_dir, &name).await?;
     let disposition = format!("attachment; filename=\"{name}\"");
-    Ok((
+    let mut resp = (
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
             (header::CONTENT_DISPOSITION, disposition),
+            (header::CONTENT_LENGTH, log.bytes.to_string()),
         ],
-        body,
+        Body::from_stream(tokio_util::io::ReaderStream::new(
+            tokio::io::AsyncReadExt::take(tokio::fs::File::from_std(log.file), log.bytes),
+        )),
     )
-        .into_response())
+        .into_response();
+    if let Some(messages) = log.snapshot_messages {
+        let h = resp.headers_mut();
+        h.insert(
+            LOG_SNAPSHOT_HEADER,
+            HeaderValue::from_str(&format!("messages={messages}"))
+                .unwrap_or(HeaderValue::from_static("messages")),
+        );
+        // The next download of it differs.
+        h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
+    Ok(resp)
+}
+
+/// Marks a download that is a snapshot of a file still being written, with its message count.
+pub(crate) const LOG_SNAPSHOT_HEADER: &str = "x-hilare-log-snapshot";
+
+/// A log file ready to be sent, at its start.
+pub(crate) struct LogDownload {
+    /// The file itself, or its snapshot (unlinked, gone once closed).
+    pub file: std::fs::File,
+    /// Bytes to send: a finished file never grows, a snapshot is what was written.
+    pub bytes: u64,
+    /// For a snapshot of a file still being written, the messages it holds.
+    pub snapshot_messages: Option<u64>,
+}
+
+/// Opens log file `name` of `dir` for download: a finished file as it is, byte for byte;
+/// one without its end (the one being written, in each format) as a finished snapshot of
+/// what is on disk, made on the bounded pool of heavy work, since it reads the whole file.
+pub(crate) async fn open_log(dir: &std::path::Path, name: &str) -> Result<LogDownload, ApiError> {
+    use crate::serve::log::recover;
+    let path = dir.join(name);
+    let not_found = || {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no log file {name}; see GET /api/v1/logs"),
+        )
+    };
+    let opened = {
+        let path = path.clone();
+        tokio::task::spawn_blocking(move || -> std::io::Result<_> {
+            let file = std::fs::File::open(&path)?;
+            let bytes = file.metadata()?.len();
+            Ok((file, bytes, recover::is_finished(&path)?))
+        })
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    };
+    let (file, bytes, finished) = match opened {
+        Ok(o) => o,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(not_found()),
+        Err(e) => {
+            return Err(ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("cannot read the log file {name}: {e}"),
+            ))
+        }
+    };
+    if finished {
+        return Ok(LogDownload {
+            file,
+            bytes,
+            snapshot_messages: None,
+        });
+    }
+    drop(file);
+    let snap = crate::serve::heavy::HEAVY
+        .run("a snapshot of a log file being written", move || {
+            recover::snapshot(&path, &std::env::temp_dir())
+        })
+        .await?
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("cannot make a snapshot of the log file {name}, which is still being written: {e:#}"),
+            )
+        })?;
+    Ok(LogDownload {
+        file: snap.file,
+        bytes: snap.bytes,
+        snapshot_messages: Some(snap.messages),
+    })
 }
 
 /// Refuses `GET /api/v1/logs/{name}?host=HOST` unless `HOST` is a daemon name and `name`
