@@ -268,9 +268,33 @@ async fn a_robot_of_another_daemon_is_listed_driven_streamed_and_gone_when_it_di
         .await
         .expect("log");
     assert_eq!(r.status(), 200);
+    // B is still writing it: B makes a finished snapshot of it, which any reader opens.
+    let said = r
+        .headers()
+        .get("x-hilare-log-snapshot")
+        .map(|v| v.to_str().expect("text").to_string());
     let bytes = r.bytes().await.expect("body");
     assert!(bytes.starts_with(b"\x89MCAP0\r\n"), "an MCAP file");
-    assert!(bytes.len() as u64 >= theirs["size_bytes"].as_u64().expect("size"));
+    let summary = mcap::Summary::read(&bytes)
+        .expect("a finished MCAP")
+        .expect("with its summary");
+    let messages = summary.stats.as_ref().expect("statistics").message_count;
+    assert_eq!(said, Some(format!("messages={messages}")));
+    let odom = summary
+        .channels
+        .values()
+        .find(|ch| ch.topic == "/bravo-1/odom")
+        .expect("B's robot's odometry")
+        .id;
+    assert!(
+        summary
+            .stats
+            .as_ref()
+            .expect("statistics")
+            .channel_message_counts[&odom]
+            > 25 * 50,
+        "the run's odometry"
+    );
     let r = c
         .get(format!("{base_a}/api/v1/logs/nope.mcap?host=bravo"))
         .send()

@@ -220,27 +220,39 @@ async fn fetch_log(bus: Arc<Bus>, host: String, name: String, auth: Option<Strin
         )
         .into_response();
     }
-    let src = Source {
+    let mut src = Source {
         key: keys::log_file(&host, &name),
         from,
         auth,
+        snapshot: None,
     };
     // The first chunk decides the status: a missing file or daemon is an error, not a cut stream.
     let first = match log_chunk(&bus, &src, 0).await {
         Ok(c) => c,
         Err(e) => return e.into_response(),
     };
-    let (bytes, size) = first;
+    let (bytes, of) = first;
+    src.snapshot = of.snapshot;
+    let size = of.bytes;
     let stream = chunks(bus, src, bytes, size);
     let disposition = format!("attachment; filename=\"{name}\"");
-    (
+    let mut resp = (
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_string()),
             (header::CONTENT_DISPOSITION, disposition),
         ],
         Body::from_stream(stream),
     )
-        .into_response()
+        .into_response();
+    if let Some(messages) = of.messages {
+        // As the owner's own API marks it.
+        let h = resp.headers_mut();
+        if let Ok(v) = HeaderValue::from_str(&format!("messages={messages}")) {
+            h.insert(crate::serve::api::LOG_SNAPSHOT_HEADER, v);
+        }
+        h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
+    resp
 }
 
 /// Where a log file's chunks come from: its key, the daemon's Zenoh ids, the caller's authority.
@@ -248,6 +260,40 @@ struct Source {
     key: String,
     from: BTreeSet<String>,
     auth: Option<String>,
+    /// The owner's snapshot the chunks are read from, for a file still being written.
+    snapshot: Option<u64>,
+}
+
+/// What a log chunk's reply says of the file it is from.
+#[derive(Debug, PartialEq)]
+struct ChunkOf {
+    /// The file's size (the snapshot's, for a file still being written).
+    bytes: u64,
+    /// The owner's snapshot, for a file still being written.
+    snapshot: Option<u64>,
+    /// The messages in that snapshot.
+    messages: Option<u64>,
+}
+
+impl ChunkOf {
+    /// Reads a reply's attachment: `SIZE`, or `SIZE;snapshot=ID;messages=N`.
+    fn parse(attachment: Option<&str>) -> Self {
+        let mut parts = attachment.unwrap_or("").split(';');
+        let bytes = parts.next().and_then(|b| b.parse().ok()).unwrap_or(0);
+        let (mut snapshot, mut messages) = (None, None);
+        for p in parts {
+            match p.split_once('=') {
+                Some(("snapshot", v)) => snapshot = v.parse().ok(),
+                Some(("messages", v)) => messages = v.parse().ok(),
+                _ => {}
+            }
+        }
+        Self {
+            bytes,
+            snapshot,
+            messages,
+        }
+    }
 }
 
 type ChunkState = (Option<Vec<u8>>, u64, Arc<Bus>, Source, u64);
@@ -280,8 +326,11 @@ fn chunks(
     })
 }
 
-async fn log_chunk(bus: &Bus, src: &Source, offset: u64) -> Result<(Vec<u8>, u64), ApiError> {
-    let selector = format!("{}?offset={offset};len={LOG_CHUNK}", src.key);
+async fn log_chunk(bus: &Bus, src: &Source, offset: u64) -> Result<(Vec<u8>, ChunkOf), ApiError> {
+    let mut selector = format!("{}?offset={offset};len={LOG_CHUNK}", src.key);
+    if let Some(id) = src.snapshot {
+        selector.push_str(&format!(";snapshot={id}"));
+    }
     let reply = ask(
         bus,
         Query {
@@ -294,10 +343,7 @@ async fn log_chunk(bus: &Bus, src: &Source, offset: u64) -> Result<(Vec<u8>, u64
     )
     .await?;
     match reply {
-        Ok((bytes, attachment)) => {
-            let size = attachment.and_then(|a| a.parse().ok()).unwrap_or(0);
-            Ok((bytes, size))
-        }
+        Ok((bytes, attachment)) => Ok((bytes, ChunkOf::parse(attachment.as_deref()))),
         Err(problem) => Err(problem),
     }
 }
@@ -827,4 +873,31 @@ async fn replay(bus: &Bus, id: &str, after: u64) -> Result<Vec<RemoteEvent>, Api
             })
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_chunk_reply_says_its_size_and_for_a_live_file_its_snapshot() {
+        // What an owner of an earlier version says: the size alone.
+        assert_eq!(
+            ChunkOf::parse(Some("1234")),
+            ChunkOf {
+                bytes: 1234,
+                snapshot: None,
+                messages: None
+            }
+        );
+        assert_eq!(
+            ChunkOf::parse(Some("1234;snapshot=5;messages=99")),
+            ChunkOf {
+                bytes: 1234,
+                snapshot: Some(5),
+                messages: Some(99)
+            }
+        );
+        assert_eq!(ChunkOf::parse(None).bytes, 0);
+    }
 }

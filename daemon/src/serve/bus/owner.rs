@@ -383,23 +383,56 @@ async fn answer_logs(host: &str, state: &Arc<AppState>, query: Query) {
         .get("offset")
         .and_then(|v| v.parse().ok())
         .unwrap_or(0);
-    let path = state.log_dir.join(name);
-    let chunk = tokio::task::spawn_blocking(move || read_chunk(&path, offset)).await;
-    match chunk {
-        Ok(Ok((bytes, size))) => {
-            let _ = query
-                .reply(ke.clone(), bytes)
-                .encoding(Encoding::APPLICATION_OCTET_STREAM)
-                .attachment(size.to_string())
+    // The later chunks of a snapshot come from that snapshot, never a new one: the file
+    // being written changes between two queries.
+    let kept = match query.parameters().get("snapshot") {
+        Some(id) => match id.parse().ok().and_then(|id| SNAPSHOTS.get(id, name)) {
+            Some(k) => k,
+            None => {
+                reply_problem(
+                    &query,
+                    StatusCode::NOT_FOUND,
+                    &format!(
+                        "snapshot {id} of {name} on {host} is gone (each is kept {} s after its last chunk was asked for); download the file again",
+                        SNAPSHOT_IDLE.as_secs()
+                    ),
+                )
                 .await;
-        }
-        Ok(Err(e)) if e.kind() == std::io::ErrorKind::NotFound => {
-            reply_problem(
-                &query,
-                StatusCode::NOT_FOUND,
-                &format!("no log file {name} on {host}"),
-            )
-            .await
+                return;
+            }
+        },
+        None => match api::open_log(&state.log_dir, name).await {
+            Ok(log) => match log.snapshot_messages {
+                None => Kept {
+                    id: None,
+                    file: Arc::new(log.file),
+                    bytes: log.bytes,
+                    messages: 0,
+                },
+                Some(messages) => match SNAPSHOTS.keep(name, log.file, log.bytes, messages) {
+                    Ok(k) => k,
+                    Err(e) => return reply_problem(&query, e.status(), e.detail()).await,
+                },
+            },
+            Err(e) => return reply_problem(&query, e.status(), e.detail()).await,
+        },
+    };
+    let file = kept.file.clone();
+    let bytes = kept.bytes;
+    let chunk = tokio::task::spawn_blocking(move || read_chunk(&file, bytes, offset)).await;
+    match chunk {
+        Ok(Ok(data)) => {
+            if let Some(id) = kept.id {
+                if offset + data.len() as u64 >= bytes {
+                    // Its last chunk is sent: the room it takes goes back at once.
+                    SNAPSHOTS.drop_one(id);
+                }
+            }
+            let _ = query
+                .reply(ke.clone(), data)
+                .encoding(Encoding::APPLICATION_OCTET_STREAM)
+                .attachment(kept.attachment())
+                .await;
         }
         Ok(Err(e)) => {
             reply_problem(&query, StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()).await
@@ -408,13 +441,159 @@ async fn answer_logs(host: &str, state: &Arc<AppState>, query: Query) {
     }
 }
 
-/// Up to [`LOG_CHUNK`] bytes of a file from `offset`, and the file's size then.
-fn read_chunk(path: &std::path::Path, offset: u64) -> std::io::Result<(Vec<u8>, u64)> {
-    use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path)?;
-    let size = f.metadata()?.len();
-    f.seek(SeekFrom::Start(offset.min(size)))?;
-    let mut buf = Vec::new();
-    f.take(LOG_CHUNK).read_to_end(&mut buf)?;
-    Ok((buf, size))
+/// How long a snapshot of a log being written is kept after its last chunk was asked for.
+pub const SNAPSHOT_IDLE: Duration = Duration::from_secs(60);
+
+/// Most snapshots kept at once: each takes the room of its file in the temporary directory.
+const SNAPSHOTS_KEPT: usize = 8;
+
+/// The snapshots of logs being written that a gateway is fetching, chunk by chunk.
+static SNAPSHOTS: std::sync::LazyLock<Snapshots> = std::sync::LazyLock::new(Snapshots::default);
+
+#[derive(Default)]
+struct Snapshots {
+    kept: std::sync::Mutex<std::collections::HashMap<u64, (String, Kept, std::time::Instant)>>,
+    next: std::sync::atomic::AtomicU64,
+}
+
+/// A file a log query reads from: the log itself, or a snapshot of it.
+#[derive(Clone)]
+struct Kept {
+    /// The snapshot's id; `None` for a finished file, read as it is.
+    id: Option<u64>,
+    file: Arc<std::fs::File>,
+    bytes: u64,
+    messages: u64,
+}
+
+impl Kept {
+    /// The reply's attachment: the size, and for a snapshot its id and message count.
+    fn attachment(&self) -> String {
+        match self.id {
+            None => self.bytes.to_string(),
+            Some(id) => format!("{};snapshot={id};messages={}", self.bytes, self.messages),
+        }
+    }
+}
+
+impl Snapshots {
+    /// Keeps a new snapshot of `name`, or says the daemon holds too many.
+    fn keep(
+        &self,
+        name: &str,
+        file: std::fs::File,
+        bytes: u64,
+        messages: u64,
+    ) -> Result<Kept, api::ApiError> {
+        let id = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let kept = Kept {
+            id: Some(id),
+            file: Arc::new(file),
+            bytes,
+            messages,
+        };
+        let mut map = self.kept.lock().unwrap_or_else(|p| p.into_inner());
+        map.retain(|_, (_, _, used)| used.elapsed() < SNAPSHOT_IDLE);
+        if map.len() >= SNAPSHOTS_KEPT {
+            return Err(api::ApiError::busy(
+                format!("{SNAPSHOTS_KEPT} snapshots of logs being written are being fetched from this daemon; try again in 5 s"),
+                5,
+            ));
+        }
+        map.insert(
+            id,
+            (name.to_string(), kept.clone(), std::time::Instant::now()),
+        );
+        Ok(kept)
+    }
+
+    /// Snapshot `id`, if it is of `name` and still kept.
+    fn get(&self, id: u64, name: &str) -> Option<Kept> {
+        let mut map = self.kept.lock().unwrap_or_else(|p| p.into_inner());
+        map.retain(|_, (_, _, used)| used.elapsed() < SNAPSHOT_IDLE);
+        let (of, kept, used) = map.get_mut(&id)?;
+        if of != name {
+            return None;
+        }
+        *used = std::time::Instant::now();
+        Some(kept.clone())
+    }
+
+    fn drop_one(&self, id: u64) {
+        self.kept
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&id);
+    }
+}
+
+/// Up to [`LOG_CHUNK`] bytes of `file` (of `bytes` bytes) from `offset`.
+fn read_chunk(file: &std::fs::File, bytes: u64, offset: u64) -> std::io::Result<Vec<u8>> {
+    use std::os::unix::fs::FileExt;
+    let len = bytes.saturating_sub(offset).min(LOG_CHUNK) as usize;
+    let mut buf = vec![0u8; len];
+    let mut done = 0;
+    while done < len {
+        // Positioned reads: one snapshot is read by several queries at once.
+        match file.read_at(&mut buf[done..], offset + done as u64)? {
+            0 => break,
+            n => done += n,
+        }
+    }
+    buf.truncate(done);
+    Ok(buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    fn scratch_file(bytes: &[u8]) -> std::fs::File {
+        let mut f = tempfile::tempfile().expect("tempfile");
+        f.write_all(bytes).expect("write");
+        f
+    }
+
+    #[test]
+    fn a_snapshot_is_read_whole_in_chunks_by_its_id_and_let_go_after_its_last() {
+        let data: Vec<u8> = (0..(2 * LOG_CHUNK + 123))
+            .map(|i| (i % 251) as u8)
+            .collect();
+        let store = Snapshots::default();
+        let kept = store
+            .keep("a.mcap", scratch_file(&data), data.len() as u64, 7)
+            .expect("kept");
+        let id = kept.id.expect("a snapshot has an id");
+        assert_eq!(
+            kept.attachment(),
+            format!("{};snapshot={id};messages=7", data.len())
+        );
+        assert!(store.get(id, "b.mcap").is_none(), "another file's id");
+        let mut got = Vec::new();
+        while (got.len() as u64) < kept.bytes {
+            let k = store.get(id, "a.mcap").expect("still kept");
+            let chunk = read_chunk(&k.file, k.bytes, got.len() as u64).expect("reads");
+            assert!(!chunk.is_empty() && chunk.len() as u64 <= LOG_CHUNK);
+            got.extend_from_slice(&chunk);
+        }
+        assert_eq!(got, data);
+        store.drop_one(id);
+        assert!(store.get(id, "a.mcap").is_none());
+    }
+
+    #[test]
+    fn beyond_its_share_of_snapshots_a_daemon_says_it_is_busy() {
+        let store = Snapshots::default();
+        for _ in 0..SNAPSHOTS_KEPT {
+            store
+                .keep("a.mcap", scratch_file(b"x"), 1, 0)
+                .expect("room");
+        }
+        let e = store
+            .keep("a.mcap", scratch_file(b"x"), 1, 0)
+            .err()
+            .expect("full");
+        assert_eq!(e.status(), StatusCode::SERVICE_UNAVAILABLE);
+    }
 }
