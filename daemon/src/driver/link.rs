@@ -13,12 +13,14 @@ use tokio_serial::{SerialPortBuilderExt, SerialStream};
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     /// The device could not be opened.
-    #[error("cannot open {device}: {source} (is the robot paired and bound, and may this user open the device? see docs/robots.md)")]
+    #[error("cannot open {device}: {source} ({hint})")]
     Open {
         /// Device path.
         device: String,
         /// What the OS said.
         source: tokio_serial::Error,
+        /// What to check, from what the path is ([`open_hint`]).
+        hint: String,
     },
     /// Reading or writing failed.
     #[error("serial I/O failed: {0}")]
@@ -98,8 +100,62 @@ pub fn open_port(device: &str, baud: u32) -> Result<SerialStream, LinkError> {
         .open_native_async()
         .map_err(|source| LinkError::Open {
             device: device.to_string(),
+            hint: open_hint(device, &source),
             source,
         })
+}
+
+/// What to check when `device` could not be opened with `error`, from what the path is:
+/// a path that is no serial port at all (`/dev/null`, a file, a folder) is said to be
+/// one, rather than sent to the Bluetooth pairing it has nothing to do with.
+pub(crate) fn open_hint(device: &str, error: &tokio_serial::Error) -> String {
+    const PAIRING: &str =
+        "is the robot paired and bound, and may this user open the device? see docs/robots.md";
+    let not_a_port = |what: &str| {
+        format!("{device} is {what}, not a serial port: give the robot's serial device, e.g. /dev/rfcomm0, or an emulator's pty; see docs/robots.md")
+    };
+    #[cfg_attr(not(unix), allow(unused_variables))]
+    let meta = match std::fs::metadata(device) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return "no such device: is the robot paired and bound (rfcomm), or the emulator running? see docs/robots.md".into()
+        }
+        Err(_) => return PAIRING.into(),
+    };
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = meta.file_type();
+        if t.is_dir() {
+            return not_a_port("a directory");
+        }
+        if t.is_file() {
+            return not_a_port("a regular file");
+        }
+        if t.is_fifo() {
+            return not_a_port("a named pipe (FIFO)");
+        }
+        if t.is_socket() {
+            return not_a_port("a socket");
+        }
+        if t.is_block_device() {
+            return not_a_port("a block device (a disk)");
+        }
+        // serialport says "Not a typewriter" (ENOTTY) for a device that takes no terminal settings.
+        if t.is_char_device() && error.description == nix::errno::Errno::ENOTTY.desc() {
+            return not_a_port("a character device that is not a terminal");
+        }
+    }
+    match error.kind() {
+        tokio_serial::ErrorKind::Io(std::io::ErrorKind::PermissionDenied) => {
+            "this user may not open it: add the user to the device's group (dialout); see docs/robots.md".into()
+        }
+        // serialport's kind for EBUSY: the port is held exclusively by someone else.
+        tokio_serial::ErrorKind::NoDevice => {
+            "another program (a terminal, another hilare) has the port open; see docs/robots.md".into()
+        }
+        _ => PAIRING.into(),
+    }
 }
 
 /// What a failed read from or write to a robot's device means.
@@ -163,5 +219,47 @@ impl UploadReport {
             elapsed_s,
             wire_time_s: bytes_sent as f64 * 10.0 / baud.max(1) as f64,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// What opening `device` says, on the daemon's own open path.
+    async fn open_error(device: &str) -> String {
+        match super::open_port(device, 115_200) {
+            Ok(_) => panic!("{device} opened as a serial port"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_path_that_is_no_serial_port_is_said_to_be_none_without_a_pairing_hint() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = dir.path().join("plan.json");
+        std::fs::write(&file, "{}").expect("write");
+        let fifo = dir.path().join("fifo");
+        nix::unistd::mkfifo(&fifo, nix::sys::stat::Mode::S_IRWXU).expect("mkfifo");
+        let cases = [
+            (
+                "/dev/null".to_string(),
+                "a character device that is not a terminal",
+            ),
+            (file.display().to_string(), "a regular file"),
+            (dir.path().display().to_string(), "a directory"),
+            (fifo.display().to_string(), "a named pipe"),
+        ];
+        for (device, what) in cases {
+            let e = open_error(&device).await;
+            assert!(
+                e.starts_with(&format!("cannot open {device}: "))
+                    && e.contains(&format!("{device} is {what}"))
+                    && e.contains("not a serial port"),
+                "{e}"
+            );
+            assert!(!e.contains("paired"), "{e}");
+        }
+        let missing = dir.path().join("rfcomm9").display().to_string();
+        let e = open_error(&missing).await;
+        assert!(e.contains("no such device") && e.contains("paired"), "{e}");
     }
 }

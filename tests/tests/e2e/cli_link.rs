@@ -120,3 +120,47 @@ fn upload_to_a_missing_device_says_what_to_check() {
         "{err}"
     );
 }
+
+/// `/dev/null`, a file or a folder given as a robot's device: said to be no serial port,
+/// by `upload` and by `serve`, with no Bluetooth pairing hint (it had nothing to do with it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_device_that_is_no_serial_port_is_said_to_be_none() {
+    let plan = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/trajectories/rectangle.json");
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (device, what) in [
+        ("/dev/null", "a character device that is not a terminal"),
+        (plan.to_str().expect("utf-8"), "a regular file"),
+        (dir.path().to_str().expect("utf-8"), "a directory"),
+    ] {
+        let out = hilare()
+            .args(["upload", "--device", device, "--waypoints"])
+            .arg(&plan)
+            .output()
+            .expect("runs");
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(&format!("{device} is {what}, not a serial port")),
+            "{err}"
+        );
+        assert!(!err.contains("paired"), "{err}");
+    }
+    let (serve, base) = hilare_tests::serve(&["--robot".into(), "null=/dev/null".into()]).await;
+    let c = reqwest::Client::new();
+    let v = hilare_tests::robot_until(
+        &c,
+        &base,
+        "null",
+        "a link error",
+        std::time::Duration::from_secs(10),
+        |v| v["link_error"].is_string(),
+    )
+    .await;
+    let e = v["link_error"].as_str().unwrap_or_default();
+    assert!(
+        e.contains("/dev/null is a character device that is not a terminal, not a serial port")
+            && !e.contains("paired"),
+        "{e}"
+    );
+    hilare_tests::stop(serve, Signal::SIGTERM).await;
+}
