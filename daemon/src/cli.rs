@@ -248,18 +248,45 @@ pub(crate) struct UploadCmd {
     /// Plan file (same JSON as `simulate`); its "params", if any, are sent first.
     #[arg(long, value_name = "FILE")]
     pub waypoints: PathBuf,
-    /// Start the plan once it is committed.
+    /// Start the plan once it is committed, and follow the run to its end: a line of
+    /// progress each second of it, then how it ended and its metrics (as a run record's);
+    /// the exit code is 0 only if it completed. Ctrl-C stops the robot, then exits.
     #[arg(long)]
     pub start: bool,
-    /// Print one JSON object instead of a progress bar and summary.
+    /// What the robot does when it stops hearing from this command, told in the hello:
+    /// `stop` 1.5 s after the last frame it heard (ending the run `link_lost`), or
+    /// `continue` its plan to the end without a host.
+    #[arg(long, value_enum, default_value_t = OnLinkLoss::Stop)]
+    pub on_link_loss: OnLinkLoss,
+    /// With --start: leave once the plan has started instead of following it. Needs
+    /// --on-link-loss continue, since with `stop` the robot stops 1.5 s after this command
+    /// leaves; then nothing stops the robot before its plan's end but a Stop from another
+    /// hilare (`serve`, or Ctrl-C of a following `upload --start`) or its switch.
+    #[arg(long, requires = "start")]
+    pub detach: bool,
+    /// Print one JSON object instead of a progress bar and summary (with --start, the
+    /// run's record under "run").
     #[arg(long)]
     pub json: bool,
     /// Most frames in flight (1 = stop-and-wait, as MAVLink's mission protocol) [default: as many as the robot allows].
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
     pub window: Option<u8>,
-    /// Give up after this long.
+    /// Give up the upload after this long (the run that follows it has no limit).
     #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
     pub timeout_s: f64,
+    /// Tests only, hidden: the link's clock runs this many times faster than the wall
+    /// clock, for a `hilare emulate --time-scale` at the same scale.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_time_scale, hide = true)]
+    pub time_scale: f64,
+}
+
+/// What a robot does when its host goes silent (`hilare upload --on-link-loss`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum OnLinkLoss {
+    /// Stop the motors and fault the run.
+    Stop,
+    /// Drive the plan to its end.
+    Continue,
 }
 
 /// `hilare serve`.

@@ -50,7 +50,6 @@ fn upload_json_reports_the_documented_figures_and_emulate_stops_on_sigint() {
             &device,
             "--waypoints",
             plan.to_str().expect("utf-8"),
-            "--start",
             "--json",
         ])
         .output()
@@ -145,7 +144,13 @@ async fn a_device_that_is_no_serial_port_is_said_to_be_none() {
         );
         assert!(!err.contains("paired"), "{err}");
     }
-    let (serve, base) = hilare_tests::serve(&["--robot".into(), "null=/dev/null".into()]).await;
+    let (serve, base) = hilare_tests::serve(&[
+        "--robot".into(),
+        "null=/dev/null".into(),
+        "--log-dir".into(),
+        dir.path().join("logs").display().to_string(),
+    ])
+    .await;
     let c = reqwest::Client::new();
     let v = hilare_tests::robot_until(
         &c,
@@ -163,4 +168,197 @@ async fn a_device_that_is_no_serial_port_is_said_to_be_none() {
         "{e}"
     );
     hilare_tests::stop(serve, Signal::SIGTERM).await;
+}
+
+/// The true pose `hilare emulate` printed last: `… true pose X,Y,THETA…`.
+fn true_pose(final_line: &str) -> (f64, f64) {
+    let pose = final_line
+        .split("true pose ")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no pose in {final_line:?}"));
+    let xy: Vec<f64> = pose
+        .split(',')
+        .take(2)
+        .map(|v| v.trim().parse().expect("a number"))
+        .collect();
+    (xy[0], xy[1])
+}
+
+/// `upload --start` (the README's example) stays with the robot until its run ends, keeping
+/// the link alive, and says how it ended with the run record's figures; before, it left
+/// after the upload and the robot, missing its host, stopped itself after 61 mm.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_start_follows_the_run_to_its_end_and_reports_its_metrics() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let link = dir.path().join("epuck");
+    let plan = dir.path().join("line.json");
+    std::fs::write(&plan, r#"{"waypoints":[{"x_mm":250,"y_mm":0}]}"#).expect("write");
+    let (emu, lines) = hilare_tests::emulate_piped(&link, &[]).await;
+    let out = tokio::process::Command::new(hilare_tests::hilare_bin())
+        .arg("upload")
+        .args(hilare_tests::time_scale_args())
+        .arg("--device")
+        .arg(&link)
+        .arg("--waypoints")
+        .arg(&plan)
+        .args(["--start", "--json"])
+        .output();
+    let out = tokio::time::timeout(std::time::Duration::from_secs(60), out)
+        .await
+        .expect("the run ends")
+        .expect("runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["outcome"], "committed", "{v}");
+    let run = &v["run"];
+    assert_eq!(run["end_state"], "completed", "{v}");
+    assert_eq!(run["reached_final_waypoint"], true, "{v}");
+    // 250 mm at the paper's 40 mm/s, and the final approach: robot seconds.
+    let duration = run["duration_s"].as_f64().expect("duration");
+    assert!((6.0..15.0).contains(&duration), "{v}");
+    assert!(run["samples"].as_u64().expect("samples") > 100, "{v}");
+    let avg = run["avg_cross_track_error_mm"].as_f64().expect("avg");
+    let max = run["max_cross_track_error_mm"].as_f64().expect("max");
+    assert!((0.0..=max).contains(&avg) && max < 5.0, "{v}");
+    let verr = run["avg_linear_velocity_error_mm_s"]
+        .as_f64()
+        .expect("v error");
+    assert!(verr.is_finite() && verr >= 0.0, "{v}");
+    assert_eq!(run["v_r_mm_s"], 40.0, "{v}");
+    let x = run["final_x_mm"].as_f64().expect("x");
+    assert!((x - 250.0).abs() < 10.0, "{v}");
+    // The robot itself is there, not 61 mm along.
+    let (tx, ty) = true_pose(&hilare_tests::emulator_final_line(emu, lines).await);
+    assert!((tx - 250.0).abs() < 10.0 && ty.abs() < 5.0, "{tx},{ty}");
+}
+
+/// Ctrl-C while `upload --start` follows a run stops the robot first, at once, and says
+/// how the run ended; the robot is where the tool last saw it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_while_following_stops_the_robot_then_exits_with_the_run_stopped() {
+    use tokio::io::AsyncBufReadExt;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let link = dir.path().join("epuck");
+    let plan = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/trajectories/rectangle.json");
+    let (emu, lines) = hilare_tests::emulate_piped(&link, &["--start", "200,200,0"]).await;
+    let mut upload = tokio::process::Command::new(hilare_tests::hilare_bin())
+        .arg("upload")
+        .args(hilare_tests::time_scale_args())
+        .arg("--device")
+        .arg(&link)
+        .arg("--waypoints")
+        .arg(&plan)
+        .arg("--start")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("upload starts");
+    let mut progress = tokio::io::BufReader::new(upload.stderr.take().expect("piped")).lines();
+    // Two seconds of the run, as the progress lines count them.
+    let mut seen = Vec::new();
+    let driving = tokio::time::timeout(std::time::Duration::from_secs(30), async {
+        while let Ok(Some(l)) = progress.next_line().await {
+            seen.push(l.clone());
+            if l.trim_start().starts_with("2.0 s  waypoint 2/4") {
+                return true;
+            }
+        }
+        false
+    })
+    .await;
+    assert!(matches!(driving, Ok(true)), "no progress line: {seen:?}");
+    let pid = Pid::from_raw(upload.id().expect("running") as i32);
+    kill(pid, Signal::SIGINT).expect("signal");
+    let status = tokio::time::timeout(std::time::Duration::from_secs(5), upload.wait())
+        .await
+        .expect("exits at once")
+        .expect("status");
+    assert_eq!(status.code(), Some(1), "a stopped run is no success");
+    let mut rest = String::new();
+    while let Ok(Some(l)) = progress.next_line().await {
+        rest.push_str(&l);
+        rest.push('\n');
+    }
+    assert!(
+        rest.contains("SIGINT: Stop sent and confirmed by the robot"),
+        "{rest}"
+    );
+    let mut stdout = String::new();
+    tokio::io::AsyncReadExt::read_to_string(&mut upload.stdout.take().expect("piped"), &mut stdout)
+        .await
+        .expect("stdout");
+    let summary = stdout
+        .lines()
+        .find(|l| l.starts_with("run stopped after"))
+        .unwrap_or_else(|| panic!("no summary in {stdout}"));
+    assert!(
+        summary.contains("did not reach the final waypoint")
+            && summary.contains("cross-track error avg"),
+        "{summary}"
+    );
+    let at: Vec<f64> = summary
+        .split(", at ")
+        .nth(1)
+        .and_then(|r| r.split(" mm").next())
+        .expect("where it stopped")
+        .split(',')
+        .map(|v| v.parse().expect("a number"))
+        .collect();
+    // A second of robot time later the robot has not moved on: it was stopped, not
+    // left to its link-loss timer (1.5 s, 60 mm at 40 mm/s).
+    hilare_tests::robot_time_passes(1_000).await;
+    let (tx, ty) = true_pose(&hilare_tests::emulator_final_line(emu, lines).await);
+    assert!(
+        (tx - at[0]).hypot(ty - at[1]) < 5.0,
+        "stopped at {at:?}, robot at {tx},{ty}"
+    );
+    assert!(tx > 260.0, "it drove before the stop: {tx}");
+}
+
+/// A followed run whose robot vanishes ends `link_lost`, with a non-zero exit, once the
+/// robot has surely stopped itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_start_ends_link_lost_when_the_robot_vanishes() {
+    use tokio::io::AsyncBufReadExt;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let link = dir.path().join("epuck");
+    let plan = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/trajectories/rectangle.json");
+    let (mut emu, _lines) = hilare_tests::emulate_piped(&link, &["--start", "200,200,0"]).await;
+    let mut upload = tokio::process::Command::new(hilare_tests::hilare_bin())
+        .arg("upload")
+        .args(hilare_tests::time_scale_args())
+        .arg("--device")
+        .arg(&link)
+        .arg("--waypoints")
+        .arg(&plan)
+        .arg("--start")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("upload starts");
+    let mut progress = tokio::io::BufReader::new(upload.stderr.take().expect("piped")).lines();
+    let driving = tokio::time::timeout(std::time::Duration::from_secs(30), async {
+        while let Ok(Some(l)) = progress.next_line().await {
+            if l.trim_start().starts_with("1.0 s  waypoint") {
+                return true;
+            }
+        }
+        false
+    })
+    .await;
+    assert!(matches!(driving, Ok(true)), "no progress line");
+    emu.kill().await.expect("the robot vanishes");
+    let out = tokio::time::timeout(
+        std::time::Duration::from_secs(20),
+        upload.wait_with_output(),
+    )
+    .await
+    .expect("gives up")
+    .expect("output");
+    assert_eq!(out.status.code(), Some(1));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("run link_lost after"), "{stdout}");
 }
