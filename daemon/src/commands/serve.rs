@@ -2,10 +2,11 @@
 
 use crate::cli::ServeCmd;
 use crate::serve::config::{ServeConfig, ServeFlags};
+use crate::serve::StopSignal;
 
 pub(super) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
     super::init_tracing();
-    let cfg = ServeConfig::resolve(&ServeFlags {
+    let flags = ServeFlags {
         config: cmd.config,
         listen: cmd.listen,
         log_dir: cmd.log_dir,
@@ -33,6 +34,20 @@ pub(super) fn run(cmd: ServeCmd) -> anyhow::Result<()> {
             commands: cmd.ros2_commands,
             env: crate::serve::ros2_settings::Ros2Flags::process_env(),
         },
-    })?;
-    super::runtime()?.block_on(crate::serve::run(cfg))
+    };
+    let runtime = super::runtime()?;
+    let served = runtime.block_on(async move {
+        // SIGINT and SIGTERM are the daemon's from here on, through every stage of start-up.
+        let stop = StopSignal::catch()?;
+        // Reading a file can block for ever (a FIFO no one writes): off the runtime.
+        let cfg = stop
+            .during_blocking("reading the configuration", move || {
+                ServeConfig::resolve(&flags)
+            })
+            .await?;
+        crate::serve::run(cfg, stop).await
+    });
+    // A read left blocked by a stop must not hold the exit.
+    runtime.shutdown_timeout(std::time::Duration::from_millis(200));
+    served
 }

@@ -13,6 +13,7 @@ mod link_e2e;
 mod qemu_e2e;
 mod serve_e2e;
 mod serve_edges;
+mod serve_startup;
 mod simulate_cli;
 mod stock_e2e;
 mod track_e2e;
