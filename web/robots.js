@@ -144,7 +144,8 @@ export class Fleet {
   /** The trail of the robot's latest run, read back from its log, so a reload shows it again. */
   async restoreTrail(r) {
     try {
-      const runs = await call("GET", robotPath(r.id, "/runs"));
+      // The newest run only: a page of one.
+      const runs = await call("GET", robotPath(r.id, "/runs?limit=1"));
       const last = runs[runs.length - 1];
       if (!last) return;
       const before = r.trail.length;

@@ -30,6 +30,9 @@ function figure(run, x, d) {
   return run.samples > 0 ? fmt(x, d) : "–";
 }
 
+/** Runs the table shows: the newest, as one page of the API (which keeps 1000 a robot). */
+export const RUNS_SHOWN = 50;
+
 export class Runs {
   constructor(hooks) {
     this.hooks = hooks; // error(message), reference() → the API's constants or null
@@ -40,7 +43,8 @@ export class Runs {
   /** Reloads the table of robot `r`; shows its last finished run (or `ended`, just ended). */
   async load(r, ended) {
     if (!r) return;
-    const runs = await call("GET", robotPath(r.id, "/runs"));
+    // One page, the newest runs: the API's pages are oldest first within, the active run last.
+    const runs = await call("GET", robotPath(r.id, `/runs?limit=${RUNS_SHOWN}`));
     if (this.hooks.selectedId() !== r.id) return;
     const body = $("runs");
     body.replaceChildren(...runs.slice().reverse().map((run) => this.row(r, run)));

@@ -20,7 +20,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 /// How a run ended.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Serialize, serde::Deserialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
 pub enum RunEnd {
     /// It reached its final waypoint.

@@ -224,6 +224,7 @@ pub(crate) fn start_fleet(
         logger.sender(),
         logger.current_file_handle(),
         plan_cache::PlanCache::open(cfg.log_dir.join("plans")),
+        &cfg.log_dir.join("runs"),
     )
 }
 

@@ -124,7 +124,7 @@ impl CorrectorConfig {
 }
 
 /// What correction did to one run's odometry, as its record shows it.
-#[derive(Clone, Debug, Default, Serialize, ToSchema, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, serde::Deserialize, ToSchema, PartialEq)]
 pub struct CorrectionApplied {
     /// Corrections the robot acknowledged.
     pub count: u32,

@@ -33,7 +33,7 @@ pub(crate) struct OdomSample {
 }
 
 /// The run's metrics against ground truth, as each run record carries them.
-#[derive(Clone, Copy, Debug, Serialize, ToSchema, PartialEq)]
+#[derive(Clone, Copy, Debug, Serialize, serde::Deserialize, ToSchema, PartialEq)]
 pub struct GroundTruthMetrics {
     /// Average distance of the true pose from the line of the segment being tracked.
     pub avg_cross_track_error_mm: Option<f64>,

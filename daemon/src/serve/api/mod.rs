@@ -19,7 +19,9 @@ use tokio_stream::wrappers::{BroadcastStream, WatchStream};
 use tokio_stream::{Stream, StreamExt};
 use utoipa::{OpenApi, ToSchema};
 
-use super::fleet::{Fleet, FleetRobot, PlanView, RobotView, RunView, StreamEvent};
+use super::fleet::{
+    Fleet, FleetRobot, Missing, PlanView, RobotView, RunView, StreamEvent, RUNS_KEPT,
+};
 pub(crate) use super::problem::{ApiError, Problem, BODY_LIMIT};
 
 mod truth_ws;
@@ -456,20 +458,88 @@ async fn telemetry(
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
-/// Every executed plan with the paper's metrics.
-#[utoipa::path(get, path = "/api/v1/robots/{id}/runs", params(("id" = String, Path, description = "Robot id")),
-    responses((status = 200, body = [RunView]), (status = 404, body = Problem)))]
+/// Runs in a page of `GET …/runs` unless `limit` says.
+pub(crate) const RUNS_PAGE_DEFAULT: usize = 100;
+
+/// The most runs in a page: every run a robot keeps.
+pub(crate) const RUNS_PAGE_MAX: usize = RUNS_KEPT;
+
+/// `GET …/runs`' query.
+#[derive(Deserialize)]
+struct RunsQuery {
+    limit: Option<String>,
+    before: Option<String>,
+}
+
+/// A query parameter as a whole number in `range`, or a 400 that says what it must be.
+fn number_param(
+    name: &str,
+    v: Option<&str>,
+    range: std::ops::RangeInclusive<u64>,
+) -> Result<Option<u64>, ApiError> {
+    let Some(v) = v else { return Ok(None) };
+    v.parse::<u64>()
+        .ok()
+        .filter(|n| range.contains(n))
+        .map(Some)
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                format!(
+                    "{name}={v:?} is not a whole number from {} to {}",
+                    range.start(),
+                    range.end()
+                ),
+            )
+        })
+}
+
+/// Executed plans with the paper's metrics: the newest first, a page at a time,
+/// each page oldest first and the run under way last.
+///
+/// A page holds the newest `limit` runs (default 100, at most 1000) older than run
+/// `before` (without it: the newest of all). While older runs are kept, the answer
+/// carries `Link: <…/runs?before=N&limit=L>; rel="next"`, the page of the runs before
+/// it. A daemon keeps the last 1000 ended runs of each robot, across restarts; older
+/// ones are in the MCAP logs (`hilare report`).
+#[utoipa::path(get, path = "/api/v1/robots/{id}/runs", params(("id" = String, Path, description = "Robot id"),
+        ("limit" = Option<u32>, Query, description = "Most runs in the page, 1 to 1000 (default 100)"),
+        ("before" = Option<u32>, Query, description = "Only runs with a smaller run id (the `Link` header's next page gives it)")),
+    responses((status = 200, body = [RunView], headers(("Link" = String, description = "`<URL>; rel=\"next\"`: the page of older runs, when some are kept"))),
+        (status = 400, body = Problem), (status = 404, body = Problem)))]
 async fn list_runs(
     State(s): State<Arc<AppState>>,
     Path(id): Path<String>,
-) -> Result<Json<Vec<RunView>>, ApiError> {
-    Ok(Json(robot(&s, &id)?.runs()))
+    query: Result<axum::extract::Query<RunsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let axum::extract::Query(q) = query.map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("bad query: {e}; expected ?limit=N&before=RUN_ID"),
+        )
+    })?;
+    let limit = number_param("limit", q.limit.as_deref(), 1..=RUNS_PAGE_MAX as u64)?
+        .map_or(RUNS_PAGE_DEFAULT, |n| n as usize);
+    let before =
+        number_param("before", q.before.as_deref(), 0..=u64::from(u32::MAX))?.map(|n| n as u32);
+    let page = robot(&s, &id)?.runs(before, limit);
+    let next = page.runs.first().filter(|_| page.more).map(|first| {
+        format!(
+            "</api/v1/robots/{id}/runs?before={}&limit={limit}>; rel=\"next\"",
+            first.run_id
+        )
+    });
+    let mut resp = Json(page.runs).into_response();
+    if let Some(v) = next.and_then(|v| HeaderValue::from_str(&v).ok()) {
+        resp.headers_mut().insert(header::LINK, v);
+    }
+    Ok(resp)
 }
 
-/// One run.
+/// One run: one of the last 1000 ended, or the one under way.
 #[utoipa::path(get, path = "/api/v1/robots/{id}/runs/{run_id}",
     params(("id" = String, Path, description = "Robot id"), ("run_id" = u32, Path, description = "Run id")),
-    responses((status = 200, body = RunView), (status = 404, body = Problem)))]
+    responses((status = 200, body = RunView), (status = 404, description = "No such run, or one older than the runs kept (then the problem says so: it is in the MCAP logs)", body = Problem)))]
 async fn get_run(
     State(s): State<Arc<AppState>>,
     Path((id, run_id)): Path<(String, String)>,
@@ -481,11 +551,15 @@ async fn get_run(
             format!("run id {run_id:?} is not a number"),
         )
     })?;
-    r.runs()
-        .into_iter()
-        .find(|run| run.run_id == n)
-        .map(Json)
-        .ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("robot {id} has no run {n}")))
+    r.run(n).map(Json).map_err(|missing| {
+        let why = match missing {
+            Missing::Forgotten { oldest } => format!(
+                "run {n} of robot {id} is no longer kept: this daemon keeps the last {RUNS_KEPT} runs of a robot (the oldest now is run {oldest}); it is in the MCAP logs, for hilare report LOG_DIR"
+            ),
+            Missing::Unknown => format!("robot {id} has no run {n}"),
+        };
+        ApiError::new(StatusCode::NOT_FOUND, why)
+    })
 }
 
 /// A planning request for `POST /api/v1/plan`.

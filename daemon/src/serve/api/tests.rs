@@ -72,7 +72,11 @@ impl Rig {
 
     /// A daemon with `config` as its config file and `token` as `HILARE_TOKEN`.
     async fn start(config: &str, token: Option<&str>) -> Self {
-        let dir = tempfile::tempdir().expect("tempdir");
+        Self::start_in(tempfile::tempdir().expect("tempdir"), config, token).await
+    }
+
+    /// The same in `dir`, whose `logs/` a daemon before it may have left.
+    async fn start_in(dir: tempfile::TempDir, config: &str, token: Option<&str>) -> Self {
         let file = dir.path().join("hilare.toml");
         std::fs::write(&file, config).expect("config file");
         let cfg = ServeConfig::resolve(&ServeFlags {
@@ -426,6 +430,103 @@ async fn unknown_runs_logs_and_endpoints_get_problems() {
     rig.get("/api/v1/logs/..%2Fsecret.mcap").await.problem(400);
     rig.get("/api/v1/logs/none.mcap").await.problem(404);
     rig.get("/api/v1/nothing").await.problem(404);
+}
+
+/// A directory whose `logs/runs/sim-1.jsonl` holds the records of runs 1 to `n`,
+/// as a daemon before this one left them.
+fn ran_before(n: u32) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let runs = dir.path().join("logs").join("runs");
+    std::fs::create_dir_all(&runs).expect("runs dir");
+    let mut text = String::new();
+    for run_id in 1..=n {
+        let run = json!({"ended": {
+            "run_id": run_id, "plan_id": 7, "active": false,
+            "avg_cross_track_error_mm": 1.0, "avg_linear_velocity_error_mm_s": 2.0,
+            "max_cross_track_error_mm": 3.0, "duration_s": 4.0,
+            "reached_final_waypoint": true, "end_state": "completed",
+            "log_file": "hilare-20260101T000000-000.mcap", "samples": 200,
+            "start_log_ns": 1_000_000_000 * u64::from(run_id),
+            "ground_truth": null, "ground_truth_settled": true, "correction": null
+        }});
+        text.push_str(&run.to_string());
+        text.push('\n');
+    }
+    std::fs::write(runs.join("sim-1.jsonl"), text).expect("run records");
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn runs_come_a_page_at_a_time_with_a_link_to_the_older_ones() {
+    let rig = Rig::start_in(ran_before(250), "", None).await;
+    let ids = |a: &Answer| -> Vec<u64> {
+        assert_eq!(a.status, 200, "{a:?}");
+        a.json()
+            .as_array()
+            .expect("an array of runs")
+            .iter()
+            .map(|r| r["run_id"].as_u64().expect("run_id"))
+            .collect()
+    };
+    let first = rig.get("/api/v1/robots/sim-1/runs").await;
+    assert_eq!(
+        ids(&first),
+        (151..=250).collect::<Vec<_>>(),
+        "the newest 100, oldest first"
+    );
+    let next = first.header("link").expect("a Link to the older runs");
+    assert_eq!(
+        next,
+        "</api/v1/robots/sim-1/runs?before=151&limit=100>; rel=\"next\""
+    );
+    let second = rig
+        .get("/api/v1/robots/sim-1/runs?before=151&limit=100")
+        .await;
+    assert_eq!(ids(&second), (51..=150).collect::<Vec<_>>());
+    let third = rig
+        .get("/api/v1/robots/sim-1/runs?before=51&limit=100")
+        .await;
+    assert_eq!(ids(&third), (1..=50).collect::<Vec<_>>());
+    assert_eq!(third.header("link"), None, "no runs older than run 1");
+    let one = rig.get("/api/v1/robots/sim-1/runs?limit=1").await;
+    assert_eq!(ids(&one), [250]);
+    assert!(one
+        .header("link")
+        .is_some_and(|l| l.contains("before=250&limit=1")));
+    for bad in [
+        "limit=0",
+        "limit=1001",
+        "limit=x",
+        "before=-1",
+        "before=4294967296",
+    ] {
+        let detail = rig
+            .get(&format!("/api/v1/robots/sim-1/runs?{bad}"))
+            .await
+            .problem(400);
+        assert!(detail.contains("whole number"), "{bad}: {detail}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_run_older_than_the_runs_kept_gets_a_404_that_says_it_is_in_the_logs() {
+    let rig = Rig::start_in(ran_before(1_200), "", None).await;
+    let kept = rig.get("/api/v1/robots/sim-1/runs?limit=1000").await.json();
+    let kept = kept.as_array().expect("runs");
+    assert_eq!(kept.len(), 1000);
+    assert_eq!(kept[0]["run_id"], 201);
+    assert_eq!(
+        rig.get("/api/v1/robots/sim-1/runs/201").await.json()["run_id"],
+        201
+    );
+    let detail = rig.get("/api/v1/robots/sim-1/runs/200").await.problem(404);
+    assert!(
+        detail.contains("no longer kept") && detail.contains("MCAP logs"),
+        "{detail}"
+    );
+    assert!(detail.contains("run 201"), "says the oldest kept: {detail}");
+    let detail = rig.get("/api/v1/robots/sim-1/runs/1201").await.problem(404);
+    assert!(detail.contains("has no run 1201"), "{detail}");
 }
 
 /// The token of the daemons below: 16 characters at least, as `hilare serve` wants.

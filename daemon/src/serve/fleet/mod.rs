@@ -21,6 +21,7 @@ use crate::driver::session::SessionCommand;
 
 mod history;
 mod robot;
+mod run_store;
 mod runs;
 mod state;
 #[cfg(test)]
@@ -29,9 +30,13 @@ mod upload;
 mod view;
 
 pub(crate) use robot::{FleetRobot, RobotError};
+pub(crate) use runs::{Missing, RUNS_KEPT};
 #[cfg(any(feature = "bench", feature = "ros2"))]
 pub(crate) use view::LinkStateView;
 pub(crate) use view::{PlanView, RobotView, RunView, StreamEvent, UploadStateView, UploadView};
+
+/// How long, past the robots' stop, shutdown waits for their run records to be written.
+const RUNS_FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// All robots, by id.
 pub struct Fleet {
@@ -47,6 +52,7 @@ impl Fleet {
         log: LogSender,
         log_file: Arc<Mutex<String>>,
         plans: PlanCache,
+        runs_dir: &Path,
     ) -> anyhow::Result<Self> {
         let mut robots = BTreeMap::new();
         for c in configs {
@@ -56,6 +62,7 @@ impl Fleet {
                 log.clone(),
                 log_file.clone(),
                 plans.clone(),
+                runs_dir,
             )?;
             robots.insert(c.id.clone(), r);
         }
@@ -94,5 +101,17 @@ impl Fleet {
             });
         }
         while all.join_next().await.is_some() {}
+        // Then their run records, runs the stop just ended too, before the daemon goes.
+        let mut all = tokio::task::JoinSet::new();
+        for r in self.robots.values() {
+            let r = r.clone();
+            all.spawn(async move { r.flush_runs().await });
+        }
+        let flushed = tokio::time::timeout_at(deadline + RUNS_FLUSH_TIMEOUT, async {
+            while all.join_next().await.is_some() {}
+        });
+        if flushed.await.is_err() {
+            tracing::warn!("the run records were not all written in time");
+        }
     }
 }

@@ -11,6 +11,8 @@ use hilare_protocol::{ControllerParams, HostMsg};
 use tokio::sync::{broadcast, oneshot};
 
 use super::history::{History, Published};
+use super::run_store::RunStore;
+use super::runs::{Missing, RunsPage, ToStore};
 use super::state::{Effect, Input, RobotState, LINK_LOSS_GRACE};
 use super::view::{LinkStateView, PlanView, RobotView, RunView, StreamEvent};
 use crate::driver::clock::LinkClock;
@@ -36,6 +38,8 @@ pub struct FleetRobot {
     pub(super) plans: PlanCache,
     /// The session's clock: the robot's timeouts, as the daemon waits them out, run on it.
     link_clock: LinkClock,
+    /// To the task that writes the robot's run store, off the event task.
+    run_records: tokio::sync::mpsc::Sender<StoreJob>,
     _emulator: Option<Emulator>,
 }
 
@@ -79,7 +83,19 @@ impl FleetRobot {
         log: LogSender,
         log_file: Arc<Mutex<String>>,
         plans: PlanCache,
+        runs_dir: &Path,
     ) -> anyhow::Result<Arc<Self>> {
+        let (store, kept) = RunStore::open(runs_dir, &config.id).map_err(|e| {
+            anyhow::anyhow!(
+                "cannot open the run records of {} in {}: {e}",
+                config.id,
+                runs_dir.display()
+            )
+        })?;
+        if kept.skipped > 0 {
+            tracing::warn!(robot = %config.id, "{} damaged run records in {} were left out (a crash while one was written)", kept.skipped, store.path().display());
+        }
+        let run_records = spawn_run_writer(config.id.clone(), store);
         let mut truth_feed = None;
         let (device, baud, emulator) = match &config.kind {
             RobotKind::Serial { device, baud } => (device.clone(), *baud, None),
@@ -124,7 +140,11 @@ impl FleetRobot {
         let robot = Arc::new(Self {
             link_clock: session.clock(),
             commands: session.commands.clone(),
-            state: Mutex::new(RobotState::new(config.clone(), session.clock().timeline())),
+            state: Mutex::new(
+                RobotState::new(config.clone(), session.clock().timeline())
+                    .with_runs(kept.runs, kept.last_run_id),
+            ),
+            run_records,
             config,
             history: Mutex::new(History::new()),
             log,
@@ -251,6 +271,7 @@ impl FleetRobot {
                     let waypoints = self.plans.load(&held);
                     self.apply(Input::HeldPlanLoaded { held, waypoints });
                 }
+                Effect::StoreRuns(items) => self.store_runs(items),
                 Effect::RestoreParams(kept) => {
                     let me = self.clone();
                     tokio::spawn(async move {
@@ -361,10 +382,63 @@ impl FleetRobot {
         self.lock().plan_waypoints()
     }
 
-    /// Runs, oldest first, the active one last; a run's ground truth is final
-    /// once its settling time has passed, whether or not a sample came since.
-    pub fn runs(&self) -> Vec<RunView> {
-        self.lock().runs_at(now_ns())
+    /// The newest `limit` runs kept older than run `before` (all kept without it),
+    /// oldest first, the active one last; a run's ground truth is final once its
+    /// settling time has passed, whether or not a sample came since.
+    pub(crate) fn runs(&self, before: Option<u32>, limit: usize) -> RunsPage {
+        let (page, store) = {
+            let mut s = self.lock();
+            (s.runs_at(now_ns(), before, limit), s.take_to_store())
+        };
+        self.store_runs(store);
+        page
+    }
+
+    /// Run `run_id`, or why it is not there (see [`Self::runs`]).
+    pub(crate) fn run(&self, run_id: u32) -> Result<RunView, Missing> {
+        let (run, store) = {
+            let mut s = self.lock();
+            (s.run_at(now_ns(), run_id), s.take_to_store())
+        };
+        self.store_runs(store);
+        run
+    }
+
+    /// Hands records to the run store's writer; a store that cannot keep up loses them
+    /// (said once), never the event task's time.
+    fn store_runs(&self, items: Vec<ToStore>) {
+        if items.is_empty() {
+            return;
+        }
+        if let Err(e) = self.run_records.try_send(StoreJob::Write(items)) {
+            tracing::warn!(robot = %self.config.id, "run records not stored (the disk is not keeping up): {e}");
+        }
+    }
+
+    /// Writes every run record not yet stored, ended runs still settling as they
+    /// stand, and waits until they are on the disk: the daemon stops.
+    pub(super) async fn flush_runs(&self) {
+        let ended = self.lock().end_run_at_shutdown();
+        if let Some(run) = ended {
+            let why = format!(
+                "run {} ended (stopped): the daemon stopped the robot as it stopped, after {:.1} s",
+                run.run_id, run.duration_s
+            );
+            self.event_line(Level::Info, why);
+            self.publish(StreamEvent::Run(run));
+        }
+        let items = self.lock().take_all_to_store(now_ns());
+        let (done, wait) = oneshot::channel();
+        let sent = async {
+            if !items.is_empty() {
+                self.run_records.send(StoreJob::Write(items)).await.ok()?;
+            }
+            self.run_records.send(StoreJob::Flush(done)).await.ok()?;
+            wait.await.ok()
+        };
+        if sent.await.is_none() {
+            tracing::warn!(robot = %self.config.id, "the run records' writer has gone: the last records may not be stored");
+        }
     }
 
     /// Sends one request to the robot and waits for its result.
@@ -388,6 +462,44 @@ impl FleetRobot {
             ))),
         }
     }
+}
+
+/// What the run store's writer is asked.
+pub(super) enum StoreJob {
+    /// Write these.
+    Write(Vec<ToStore>),
+    /// Say when everything asked before is written.
+    Flush(oneshot::Sender<()>),
+}
+
+/// The task that writes a robot's run records, one batch at a time and in order, on
+/// a blocking thread (every line is flushed to the disk).
+fn spawn_run_writer(robot: String, store: RunStore) -> tokio::sync::mpsc::Sender<StoreJob> {
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<StoreJob>(256);
+    let store = Arc::new(Mutex::new(store));
+    tokio::spawn(async move {
+        while let Some(job) = rx.recv().await {
+            let items = match job {
+                StoreJob::Write(items) => items,
+                StoreJob::Flush(done) => {
+                    let _ = done.send(());
+                    continue;
+                }
+            };
+            let store = store.clone();
+            let wrote = tokio::task::spawn_blocking(move || {
+                store
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .append(&items)
+            })
+            .await;
+            if let Ok(Some(why)) = wrote {
+                tracing::warn!(robot = %robot, "{why}");
+            }
+        }
+    });
+    tx
 }
 
 /// How long a hello may go unanswered before the daemon says so, on the link's clock.

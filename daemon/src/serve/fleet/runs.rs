@@ -1,7 +1,11 @@
 //! Run bookkeeping: the runs a robot made, numbered, with the log file each
 //! is in. What a run is and how it is measured is [`crate::run`]'s, shared
 //! with `hilare report`.
+//!
+//! Only the last [`RUNS_KEPT`] ended runs are kept (in memory, and on disk by
+//! [`super::run_store`]); older ones are in the MCAP logs, for `hilare report`.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 
 use hilare_protocol::{Telemetry, Waypoint};
@@ -27,12 +31,51 @@ impl AsRef<[Waypoint]> for RunLabel {
     }
 }
 
-/// One robot's runs: those ended, oldest first, and the one under way.
+/// Ended runs a robot keeps, the newest: a daemon up for a day at a run every
+/// 7 s would otherwise hold over 12,000 records per robot (about 30 MB), and
+/// list them all in every `GET …/runs`.
+pub(crate) const RUNS_KEPT: usize = 1000;
+
+/// What is to be written to a robot's run store, in order.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) enum ToStore {
+    /// A run started: its number is taken, even if the daemon dies before it ends.
+    Started(u32),
+    /// A run ended, with its ground truth settled: its record for good.
+    Ended(Box<RunView>),
+}
+
+/// Why a run is not there.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Missing {
+    /// Older than the oldest run kept (`oldest`): it is only in the logs.
+    Forgotten {
+        /// The oldest run kept.
+        oldest: u32,
+    },
+    /// Not yet made, or never recorded.
+    Unknown,
+}
+
+/// One page of runs, oldest first, and whether older kept runs are left.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct RunsPage {
+    /// The runs.
+    pub runs: Vec<RunView>,
+    /// Whether kept runs older than the page's first are left.
+    pub more: bool,
+}
+
+/// One robot's runs: the last [`RUNS_KEPT`] ended, oldest first, and the one under way.
 #[derive(Debug)]
 pub(super) struct Runs {
     tracker: RunTracker<RunLabel>,
-    ended: Vec<RunView>,
+    ended: VecDeque<RunView>,
     next_run: u32,
+    /// Ended runs whose ground truth may still change, to store once it has settled.
+    unsettled: Vec<u32>,
+    /// What is to be written to the run store, oldest first.
+    to_store: Vec<ToStore>,
     /// True poses and the runs measured against them: plain data fed the
     /// receive times, so this stays as pure as the rest.
     truth: TruthRecorder,
@@ -43,13 +86,47 @@ pub(super) struct Runs {
 impl Runs {
     /// None yet; the first is run 1.
     pub(super) fn new(truth: TruthRecorder) -> Self {
+        Self::resume(truth, Vec::new(), 0)
+    }
+
+    /// These runs with those a daemon before this one kept (oldest first) instead,
+    /// numbering on after `last_run_id`, the highest it ever gave.
+    pub(super) fn resumed(self, kept: Vec<RunView>, last_run_id: u32) -> Self {
+        Self::resume(self.truth, kept, last_run_id)
+    }
+
+    fn resume(truth: TruthRecorder, kept: Vec<RunView>, last_run_id: u32) -> Self {
+        let mut ended: VecDeque<RunView> = kept.into();
+        while ended.len() > RUNS_KEPT {
+            ended.pop_front();
+        }
+        let highest = ended.iter().map(|r| r.run_id).max().unwrap_or(0);
         Self {
             tracker: RunTracker::new(),
-            ended: Vec::new(),
-            next_run: 1,
+            ended,
+            next_run: highest.max(last_run_id).saturating_add(1),
+            unsettled: Vec::new(),
+            to_store: Vec::new(),
             truth,
             last_log_ns: 0,
         }
+    }
+
+    /// Hands every ended run not yet stored to the store as it stands (the daemon
+    /// stops: its ground truth cannot change any more here).
+    pub(super) fn store_unsettled(&mut self) {
+        for id in std::mem::take(&mut self.unsettled) {
+            if let Some(v) = self.ended.iter().rev().find(|v| v.run_id == id) {
+                let mut v = v.clone();
+                self.measured(&mut v);
+                self.to_store.push(ToStore::Ended(Box::new(v)));
+            }
+        }
+    }
+
+    /// What is to be written to the run store since the last call, oldest first.
+    pub(super) fn take_to_store(&mut self) -> Vec<ToStore> {
+        std::mem::take(&mut self.to_store)
     }
 
     /// Whether a true pose received at `now_ns` is within the rate limit (counted if not).
@@ -104,6 +181,18 @@ impl Runs {
                 v.correction = Some(c);
             }
         }
+        // A record is stored once: when nothing more can change it.
+        let truth = &self.truth;
+        let (settled, open): (Vec<u32>, Vec<u32>) =
+            self.unsettled.iter().partition(|&&id| !truth.is_open(id));
+        self.unsettled = open;
+        for id in settled {
+            if let Some(v) = self.ended.iter().rev().find(|v| v.run_id == id) {
+                let mut v = v.clone();
+                v.ground_truth_settled = true;
+                self.to_store.push(ToStore::Ended(Box::new(v)));
+            }
+        }
     }
 
     /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
@@ -130,7 +219,8 @@ impl Runs {
         let step = self.tracker.sample(t, label.as_ref(), v_r_mm_s);
         self.last_log_ns = log_ns;
         if step.started {
-            self.next_run += 1;
+            self.to_store.push(ToStore::Started(self.next_run));
+            self.next_run = self.next_run.saturating_add(1);
             if let Some(run) = self.tracker.active() {
                 let last = run.plan().waypoints.last().copied().unwrap_or(run.start());
                 self.truth
@@ -168,22 +258,66 @@ impl Runs {
         self.tracker.active().map(|r| r.plan().plan_id)
     }
 
-    /// All runs, oldest first, the one under way last.
+    /// All runs kept, oldest first, the one under way last.
+    #[cfg(test)]
     pub(super) fn all(&self) -> Vec<RunView> {
-        let mut v = self.ended.clone();
-        v.extend(self.tracker.active().map(view));
-        // True poses still arrive for a while after a run ends (a tracker's
-        // latency): until it settles, a run is measured as far as they go.
-        for run in &mut v {
-            let open = self.truth.is_open(run.run_id);
-            if open {
-                run.ground_truth = self.truth.metrics(run.run_id);
-                run.correction = self.truth.correction_of(run.run_id);
-            }
-            // Derived, not kept: a run's truth is final once it has ended and left `open`.
-            run.ground_truth_settled = !run.active && !open;
+        self.page(None, usize::MAX).runs
+    }
+
+    /// The newest `limit` runs kept older than run `before` (all kept without
+    /// it), oldest first, the one under way last: only these are copied.
+    pub(super) fn page(&self, before: Option<u32>, limit: usize) -> RunsPage {
+        let active = self.tracker.active().map(view);
+        let newest_first = active
+            .into_iter()
+            .chain(self.ended.iter().rev().cloned())
+            .filter(|r| before.is_none_or(|b| r.run_id < b));
+        let mut runs: Vec<RunView> = newest_first.take(limit).collect();
+        runs.reverse();
+        let oldest_kept = self.ended.front().map(|r| r.run_id);
+        let more = match (runs.first(), oldest_kept) {
+            (Some(first), Some(oldest)) => oldest < first.run_id,
+            // An empty page: runs older than `before` are left if the oldest kept is.
+            (None, Some(oldest)) => limit == 0 && before.is_none_or(|b| oldest < b),
+            (_, None) => false,
+        };
+        for run in &mut runs {
+            self.measured(run);
         }
-        v
+        RunsPage { runs, more }
+    }
+
+    /// Run `run_id`, or why it is not there.
+    pub(super) fn get(&self, run_id: u32) -> Result<RunView, Missing> {
+        let active = self.tracker.active().map(view);
+        let found = active
+            .into_iter()
+            .chain(self.ended.iter().rev().cloned())
+            .find(|r| r.run_id == run_id);
+        match found {
+            Some(mut run) => {
+                self.measured(&mut run);
+                Ok(run)
+            }
+            None => match self.ended.front() {
+                Some(oldest) if run_id < oldest.run_id => Err(Missing::Forgotten {
+                    oldest: oldest.run_id,
+                }),
+                _ => Err(Missing::Unknown),
+            },
+        }
+    }
+
+    /// True poses still arrive for a while after a run ends (a tracker's
+    /// latency): until it settles, a run is measured as far as they go.
+    fn measured(&self, run: &mut RunView) {
+        let open = self.truth.is_open(run.run_id);
+        if open {
+            run.ground_truth = self.truth.metrics(run.run_id);
+            run.correction = self.truth.correction_of(run.run_id);
+        }
+        // Derived, not kept: a run's truth is final once it has ended and left `open`.
+        run.ground_truth_settled = !run.active && !open;
     }
 
     fn keep(&mut self, run: Run<RunLabel>) -> RunView {
@@ -191,7 +325,19 @@ impl Runs {
         self.truth.end_run(v.run_id, self.last_log_ns);
         v.ground_truth = self.truth.metrics(v.run_id);
         v.correction = self.truth.correction_of(v.run_id);
-        self.ended.push(v.clone());
+        self.ended.push_back(v.clone());
+        if self.ended.len() > RUNS_KEPT {
+            if let Some(old) = self.ended.pop_front() {
+                // Forgotten before its truth settled (a thousand runs within a second):
+                // stored as it stands, rather than not at all.
+                if let Some(i) = self.unsettled.iter().position(|&id| id == old.run_id) {
+                    self.unsettled.remove(i);
+                    self.to_store.push(ToStore::Ended(Box::new(old)));
+                }
+            }
+        }
+        self.unsettled.push(v.run_id);
+        self.keep_settled();
         v
     }
 }

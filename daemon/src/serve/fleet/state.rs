@@ -14,14 +14,14 @@ use hilare_protocol::{
 };
 
 use super::robot::RobotError;
-use super::runs::Runs;
+use super::runs::{Missing, Runs, RunsPage, ToStore};
 use super::view::{
     LinkStateView, PlanStateView, PlanView, RobotView, RunView, StreamEvent, UploadStateView,
     UploadView,
 };
 use crate::driver::clock::LinkTimeline;
 use crate::driver::emulate::RobotProtocol;
-use crate::driver::session::LinkLossPolicy;
+use crate::driver::session::{LinkLossPolicy, ShutdownPolicy};
 use crate::run::RunEnd;
 use crate::serve::config::{RobotConfig, RobotKind};
 use crate::serve::log::item::Level;
@@ -199,6 +199,8 @@ pub(super) enum Effect {
     LoadHeldPlan(PlanInfo),
     /// Give the robot back these parameters (an upload that brought others failed).
     RestoreParams(ControllerParams),
+    /// Write these to the robot's run store, in order.
+    StoreRuns(Vec<ToStore>),
 }
 
 /// How long after a link loss a run on hilare's firmware counts as ended by
@@ -273,8 +275,47 @@ impl RobotState {
         }
     }
 
+    /// The same robot with the runs a daemon before this one kept, oldest first,
+    /// numbering its runs on after `last_run_id`.
+    pub(super) fn with_runs(mut self, kept: Vec<RunView>, last_run_id: u32) -> Self {
+        self.runs = self.runs.resumed(kept, last_run_id);
+        self
+    }
+
     /// Takes one input; returns what to do about it, in order.
     pub(super) fn apply(&mut self, input: Input) -> Vec<Effect> {
+        let mut fx = self.apply_input(input);
+        let store = self.runs.take_to_store();
+        if !store.is_empty() {
+            fx.push(Effect::StoreRuns(store));
+        }
+        fx
+    }
+
+    /// What is to be written to the run store since the last input (a read of the runs
+    /// may settle some).
+    pub(super) fn take_to_store(&mut self) -> Vec<ToStore> {
+        self.runs.take_to_store()
+    }
+
+    /// The daemon stopped the robot as it stops (`on_shutdown = "stop"`): the run under
+    /// way, if any, ends `stopped` here, whatever telemetry of the stop is still on its way.
+    pub(super) fn end_run_at_shutdown(&mut self) -> Option<RunView> {
+        if self.config.on_shutdown != ShutdownPolicy::Stop {
+            return None;
+        }
+        self.runs.end(RunEnd::Stopped)
+    }
+
+    /// Everything still to be written to the run store, ended runs whose ground truth
+    /// is still settling as they stand: the daemon stops.
+    pub(super) fn take_all_to_store(&mut self, now_ns: u64) -> Vec<ToStore> {
+        self.runs.settle(now_ns);
+        self.runs.store_unsettled();
+        self.runs.take_to_store()
+    }
+
+    fn apply_input(&mut self, input: Input) -> Vec<Effect> {
         let mut fx = Vec::new();
         match input {
             Input::DeviceDown { error, retry_in } => {
@@ -674,12 +715,19 @@ impl RobotState {
         self.runs.all()
     }
 
-    /// Runs as at `now_ns`: those whose ground truth has settled by then are
-    /// measured for good first, so a run on a robot that sends nothing more
-    /// (its link lost, no tracker) still comes to `ground_truth_settled`.
-    pub(super) fn runs_at(&mut self, now_ns: u64) -> Vec<RunView> {
+    /// Runs as at `now_ns`, a page of them (see [`Runs::page`]): those whose ground
+    /// truth has settled by then are measured for good first, so a run on a robot
+    /// that sends nothing more (its link lost, no tracker) still comes to
+    /// `ground_truth_settled`.
+    pub(super) fn runs_at(&mut self, now_ns: u64, before: Option<u32>, limit: usize) -> RunsPage {
         self.runs.settle(now_ns);
-        self.runs.all()
+        self.runs.page(before, limit)
+    }
+
+    /// Run `run_id` as at `now_ns` (see [`Self::runs_at`]), or why it is not there.
+    pub(super) fn run_at(&mut self, now_ns: u64, run_id: u32) -> Result<RunView, Missing> {
+        self.runs.settle(now_ns);
+        self.runs.get(run_id)
     }
 
     /// A plan event, with the last upload beside the plan.
@@ -1163,6 +1211,118 @@ mod tests {
         );
     }
 
+    /// A sample at `time_ms` on the robot's clock, received as many ms into the epoch.
+    fn sample_at_ms(time_ms: u32, state: RunState) -> Input {
+        match sample(time_ms, state) {
+            Input::Telemetry {
+                telemetry,
+                log_file,
+                ..
+            } => Input::Telemetry {
+                telemetry,
+                log_ns: u64::from(time_ms) * 1_000_000,
+                log_file,
+            },
+            other => other,
+        }
+    }
+
+    fn stored(fx: &[Effect]) -> Vec<ToStore> {
+        fx.iter()
+            .filter_map(|e| match e {
+                Effect::StoreRuns(items) => Some(items.clone()),
+                _ => None,
+            })
+            .flatten()
+            .collect()
+    }
+
+    #[test]
+    fn five_thousand_runs_keep_the_last_thousand_records_and_store_each_once() {
+        const MS: u64 = 1_000_000;
+        let mut s = with_plan(hilare(), 2);
+        let mut to_store = Vec::new();
+        for i in 0..5_000u32 {
+            let t = 1_000 + i * 100;
+            to_store.extend(stored(&s.apply(sample_at_ms(t, RunState::Running))));
+            to_store.extend(stored(&s.apply(sample_at_ms(t + 40, RunState::Completed))));
+        }
+        // The last run's record settles a second after it ended.
+        to_store.extend(stored(&s.apply(sample_at_ms(503_000, RunState::Completed))));
+        let page = s.runs_at(503_000 * MS, None, usize::MAX);
+        assert_eq!(page.runs.len(), super::super::runs::RUNS_KEPT);
+        assert_eq!(page.runs.first().map(|r| r.run_id), Some(4_001));
+        assert_eq!(page.runs.last().map(|r| r.run_id), Some(5_000));
+        assert!(!page.more);
+        let started: Vec<u32> = to_store
+            .iter()
+            .filter_map(|t| match t {
+                ToStore::Started(id) => Some(*id),
+                ToStore::Ended(_) => None,
+            })
+            .collect();
+        let ended: Vec<u32> = to_store
+            .iter()
+            .filter_map(|t| match t {
+                ToStore::Ended(r) => Some(r.run_id),
+                ToStore::Started(_) => None,
+            })
+            .collect();
+        assert_eq!(started, (1..=5_000).collect::<Vec<_>>());
+        assert_eq!(
+            ended,
+            (1..=5_000).collect::<Vec<_>>(),
+            "each record once, in order"
+        );
+        assert_eq!(
+            s.run_at(503_000 * MS, 3_000),
+            Err(Missing::Forgotten { oldest: 4_001 })
+        );
+        assert_eq!(s.run_at(503_000 * MS, 6_000), Err(Missing::Unknown));
+        assert_eq!(s.run_at(503_000 * MS, 4_001).map(|r| r.run_id), Ok(4_001));
+    }
+
+    #[test]
+    fn runs_come_a_page_at_a_time_newest_first_and_numbering_goes_on_after_the_kept_ones() {
+        const MS: u64 = 1_000_000;
+        let mut s = with_plan(hilare(), 2);
+        for i in 0..10u32 {
+            let t = 1_000 + i * 100;
+            s.apply(sample_at_ms(t, RunState::Running));
+            s.apply(sample_at_ms(t + 40, RunState::Completed));
+        }
+        s.apply(sample_at_ms(5_000, RunState::Running));
+        let ids = |p: &RunsPage| p.runs.iter().map(|r| r.run_id).collect::<Vec<_>>();
+        let page = s.runs_at(5_000 * MS, None, 4);
+        assert_eq!(
+            ids(&page),
+            [8, 9, 10, 11],
+            "the newest, oldest first, the active last"
+        );
+        assert!(page.runs[3].active && page.more);
+        let page = s.runs_at(5_000 * MS, Some(8), 4);
+        assert_eq!(ids(&page), [4, 5, 6, 7]);
+        assert!(page.more);
+        let page = s.runs_at(5_000 * MS, Some(4), 4);
+        assert_eq!(ids(&page), [1, 2, 3]);
+        assert!(!page.more);
+        // A daemon after this one, given the records kept and the highest number given.
+        let kept = s.runs_at(9_000 * MS, None, usize::MAX).runs;
+        let kept: Vec<RunView> = kept.into_iter().filter(|r| !r.active).collect();
+        let mut next = with_plan(hilare(), 2).with_runs(kept.clone(), 11);
+        assert_eq!(next.runs_at(0, None, usize::MAX).runs, kept);
+        let fx = next.apply(sample_at_ms(1_000, RunState::Running));
+        assert_eq!(
+            stored(&fx),
+            [ToStore::Started(12)],
+            "11 was taken, though it never ended"
+        );
+        assert_eq!(
+            next.runs().last().map(|r| (r.run_id, r.active)),
+            Some((12, true))
+        );
+    }
+
     #[test]
     fn without_a_plan_the_daemon_knows_a_running_robot_makes_no_run() {
         let mut s = hilare();
@@ -1408,10 +1568,11 @@ mod tests {
         // No sample nor pose comes again (the link lost, the tracker silent):
         // asked a second on, the record is final all the same.
         assert!(!s
-            .runs_at(1900 * MS)
+            .runs_at(1900 * MS, None, usize::MAX)
+            .runs
             .last()
             .is_some_and(|r| r.ground_truth_settled));
-        let runs = s.runs_at(2100 * MS);
+        let runs = s.runs_at(2100 * MS, None, usize::MAX).runs;
         assert_eq!(runs.len(), 1);
         assert!(runs[0].ground_truth_settled);
         assert_eq!(runs[0].ground_truth, Some(g));

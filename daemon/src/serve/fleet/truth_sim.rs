@@ -182,7 +182,8 @@ fn settled_run(config: RobotConfig) -> (RunView, TruthInputStats) {
         });
         if now_ms % 100 == 0 {
             if let Some(run) = state
-                .runs_at(now_ns)
+                .runs_at(now_ns, None, usize::MAX)
+                .runs
                 .into_iter()
                 .find(|r| !r.active && r.ground_truth_settled)
             {
@@ -191,7 +192,10 @@ fn settled_run(config: RobotConfig) -> (RunView, TruthInputStats) {
             }
         }
     }
-    panic!("no settled run in {LIMIT_MS} ms: {:?}", state.runs_at(T0));
+    panic!(
+        "no settled run in {LIMIT_MS} ms: {:?}",
+        state.runs_at(T0, None, usize::MAX).runs
+    );
 }
 
 fn truth(run: &RunView) -> crate::truth::GroundTruthMetrics {

@@ -127,7 +127,7 @@ pub struct UploadView {
 }
 
 /// One executed plan and the paper's metrics for it (Table 3).
-#[derive(Clone, Debug, Serialize, ToSchema, PartialEq)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize, ToSchema, PartialEq)]
 pub struct RunView {
     /// Run id, counting from 1 per robot.
     pub run_id: u32,

@@ -140,7 +140,7 @@ fn array(node: &RosNode, robots: &[(String, Arc<FleetRobot>)]) -> anyhow::Result
     let status = robots
         .iter()
         .map(|(ros_name, r)| {
-            let runs = r.runs();
+            let runs = r.runs(None, 1).runs;
             let refused = node.refusals.last(&r.config.id);
             status(ros_name, &r.view(), runs.last(), refused, node.dropped())
         })
