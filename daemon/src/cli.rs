@@ -146,8 +146,10 @@ pub(crate) struct EmulateCmd {
 /// `hilare report`.
 #[derive(Debug, clap::Args)]
 pub(crate) struct ReportCmd {
-    /// The MCAP file.
-    pub file: PathBuf,
+    /// MCAP files and directories (each directory's .mcap files), read as one log in
+    /// time order; a `-ros2.mcap` file whose Foxglove twin is given too is skipped.
+    #[arg(required = true, value_name = "FILE_OR_DIR")]
+    pub files: Vec<PathBuf>,
     /// Only this robot [default: every robot in the file].
     #[arg(long)]
     pub robot: Option<String>,

@@ -6,18 +6,25 @@ use crate::cli::ReportCmd;
 use crate::tools::report;
 
 pub(super) fn run(cmd: ReportCmd) -> anyhow::Result<()> {
-    let bytes =
-        std::fs::read(&cmd.file).with_context(|| format!("cannot read {}", cmd.file.display()))?;
+    let log = report::LogFiles::open(&cmd.files)?;
+    let named = || {
+        cmd.files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     let robots = match &cmd.robot {
         Some(r) => vec![r.clone()],
-        None => report::robots(&bytes)
-            .with_context(|| format!("{} is not an MCAP file", cmd.file.display()))?,
+        None => log
+            .robots()
+            .with_context(|| format!("cannot read {}", named()))?,
     };
     std::fs::create_dir_all(&cmd.out)
         .with_context(|| format!("cannot create {}", cmd.out.display()))?;
     let mut all = Vec::new();
     for robot in &robots {
-        for r in report::runs(&bytes, robot, cmd.v_r_mm_s)? {
+        for r in log.runs(robot, cmd.v_r_mm_s)? {
             let base = format!("{}-run{}", r.robot, r.run);
             std::fs::write(
                 cmd.out.join(format!("{base}-path.svg")),
@@ -33,7 +40,7 @@ pub(super) fn run(cmd: ReportCmd) -> anyhow::Result<()> {
     anyhow::ensure!(
         !all.is_empty(),
         "no runs in {} (a run starts when a robot's state becomes running)",
-        cmd.file.display()
+        named()
     );
     if cmd.json {
         println!("{}", serde_json::to_string_pretty(&all)?);

@@ -9,6 +9,11 @@
 //! anywhere in the file), or in logs from before that, the last `/ROBOT/plan`
 //! message before the run starts. What a run is and its metrics are
 //! [`crate::run`]'s, the definition the daemon's live run records use.
+//!
+//! Several files (a log directory) are read as one log, in time order: a run
+//! that goes on across a rotation is one run. Runs carry the daemon's numbers,
+//! from its `run N ended …` events in `/ROBOT/events`; a run without one (cut
+//! off by the end of the log or a crash) is numbered on from its neighbours.
 
 use std::collections::BTreeSet;
 
@@ -28,7 +33,8 @@ const PAPER_V_R_MM_S: f64 = 40.0;
 pub struct ReportRun {
     /// Robot id.
     pub robot: String,
-    /// Index of the run for this robot in this file, from 1.
+    /// The daemon's run id (`run_id` in the API): from its `run N ended` event, else
+    /// counted on from the runs around it (from 1 in logs with no such event).
     pub run: u32,
     /// Daemon receive time of the first running sample, ns since the epoch.
     pub start_log_ns: u64,
@@ -100,14 +106,187 @@ fn is_topic(channel: &mcap::Channel<'_>, robot: &str, leaf: &str) -> bool {
 
 /// Robots with telemetry in a log.
 pub fn robots(bytes: &[u8]) -> anyhow::Result<Vec<String>> {
+    robots_of(mcap::MessageStream::new(bytes)?)
+}
+
+fn robots_of<'a, M: std::borrow::Borrow<mcap::Message<'a>>>(
+    messages: impl Iterator<Item = mcap::McapResult<M>>,
+) -> anyhow::Result<Vec<String>> {
     let mut set = BTreeSet::new();
-    for m in mcap::MessageStream::new(bytes)? {
+    for m in messages {
         let Ok(m) = m else { break };
-        if let Some((robot, "telemetry")) = robot_topic(&m.channel) {
+        if let Some((robot, "telemetry")) = robot_topic(&m.borrow().channel) {
             set.insert(robot.to_string());
         }
     }
     Ok(set.into_iter().collect())
+}
+
+/// MCAP files read as one log: in the order given, each up to its first damaged record.
+#[derive(Clone, Debug)]
+pub struct LogFiles {
+    paths: Vec<std::path::PathBuf>,
+}
+
+impl LogFiles {
+    /// The files `paths` name, each a file or a directory (its `.mcap` files), in time
+    /// order (of their first message, then by name). A ROS 2 file (`…-ros2.mcap`) whose
+    /// Foxglove twin is among them is left out: the two hold the same runs.
+    pub fn open(paths: &[std::path::PathBuf]) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let mut files = Vec::new();
+        for p in paths {
+            let meta =
+                std::fs::metadata(p).with_context(|| format!("cannot read {}", p.display()))?;
+            if meta.is_dir() {
+                let mut found = 0;
+                for entry in std::fs::read_dir(p)
+                    .with_context(|| format!("cannot read the directory {}", p.display()))?
+                {
+                    let path = entry?.path();
+                    if path.extension().is_some_and(|e| e == "mcap") && path.is_file() {
+                        files.push(path);
+                        found += 1;
+                    }
+                }
+                anyhow::ensure!(found > 0, "no .mcap files in {}", p.display());
+            } else {
+                files.push(p.clone());
+            }
+        }
+        let names: BTreeSet<std::path::PathBuf> = files.iter().cloned().collect();
+        files.retain(|f| {
+            let twin = f
+                .to_str()
+                .and_then(|s| s.strip_suffix("-ros2.mcap"))
+                .map(|base| std::path::PathBuf::from(format!("{base}.mcap")));
+            !twin.is_some_and(|t| names.contains(&t))
+        });
+        files.dedup();
+        let mut keyed = Vec::new();
+        for f in files {
+            let mut head = [0u8; 8];
+            let ok = std::fs::File::open(&f)
+                .and_then(|mut r| std::io::Read::read_exact(&mut r, &mut head))
+                .with_context(|| format!("cannot read {}", f.display()))
+                .map(|_| head.starts_with(mcap::MAGIC));
+            anyhow::ensure!(ok?, "{} is not an MCAP file", f.display());
+            let first = Self::messages_of(&f)?
+                .next()
+                .and_then(Result::ok)
+                .map_or(u64::MAX, |m| m.log_time);
+            keyed.push((first, f));
+        }
+        keyed.sort();
+        Ok(Self {
+            paths: keyed.into_iter().map(|(_, f)| f).collect(),
+        })
+    }
+
+    /// These files, read in this order, unchecked (a missing one is an error when read).
+    pub fn in_order(paths: Vec<std::path::PathBuf>) -> Self {
+        Self { paths }
+    }
+
+    /// The files, in the order they are read.
+    pub fn paths(&self) -> &[std::path::PathBuf] {
+        &self.paths
+    }
+
+    fn messages_of(
+        path: &std::path::Path,
+    ) -> anyhow::Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>> {
+        let f = std::fs::File::open(path)
+            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        Ok(mcap::io::MessageReader::new(std::io::BufReader::new(f)))
+    }
+
+    /// Every message, file after file; a file's damaged tail ends that file only.
+    fn messages(
+        &self,
+    ) -> anyhow::Result<impl Iterator<Item = mcap::McapResult<mcap::Message<'static>>>> {
+        let readers = self
+            .paths
+            .iter()
+            .map(|p| Self::messages_of(p))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(readers
+            .into_iter()
+            .flat_map(|r| r.map_while(Result::ok))
+            .map(Ok))
+    }
+
+    /// Robots with telemetry in any of the files.
+    pub fn robots(&self) -> anyhow::Result<Vec<String>> {
+        robots_of(self.messages()?)
+    }
+
+    /// Every run of `robot` in the files, as [`runs`] finds them in one.
+    pub fn runs(&self, robot: &str, v_r_mm_s: Option<f64>) -> anyhow::Result<Vec<ReportRun>> {
+        runs_from(|| self.messages(), robot, v_r_mm_s, None)
+    }
+}
+
+/// What a daemon's `run N ended …` event says: N, and how the run ended where it says.
+type EndSaid = (u32, Option<&'static str>);
+
+/// A daemon's `run N ended …` event: N, and how it ended where it says.
+fn ended_run(message: &str) -> Option<EndSaid> {
+    let rest = message.strip_prefix("run ")?;
+    let (n, rest) = rest.split_once(' ')?;
+    let how = rest.strip_prefix("ended")?;
+    let end = [
+        "completed",
+        "stopped",
+        "faulted",
+        "robot_restarted",
+        "link_lost",
+    ]
+    .into_iter()
+    .find(|e| how.starts_with(&format!(" ({e})")))
+    .or_else(|| how.starts_with(" by the link loss").then_some("link_lost"))
+    .or_else(|| {
+        how.starts_with(": the robot restarted")
+            .then_some("robot_restarted")
+    });
+    Some((n.parse().ok()?, end))
+}
+
+/// The daemon's end of a run, where it said it, as its run record has it: the log may
+/// be cut off before the end shows (the daemon ended the run as it stopped), or the
+/// next daemon's file take the run on (a robot that restarted meanwhile).
+fn end_from_event(r: &mut ReportRun, end: Option<&str>) {
+    if let Some(end) = end {
+        r.end_state = end.to_string();
+    }
+}
+
+/// Gives each run (in order) the daemon's number: that of the first `run N ended` event
+/// (`ends`: log time, N and how) between its start and the next run's, else one on from
+/// the run before (or, before the first numbered one, one less than the run after).
+fn number(out: &mut [ReportRun], ends: &[(u64, EndSaid)]) {
+    let starts: Vec<u64> = out.iter().map(|r| r.start_log_ns).collect();
+    let mut ids: Vec<Option<u32>> = Vec::new();
+    for (i, &from) in starts.iter().enumerate() {
+        let until = starts.get(i + 1).copied().unwrap_or(u64::MAX);
+        let said = ends.iter().find(|&&(t, _)| t >= from && t < until);
+        if let Some(&(_, (_, end))) = said {
+            end_from_event(&mut out[i], end);
+        }
+        ids.push(said.map(|&(_, (n, _))| n));
+    }
+    // Before the first numbered run: counted back from it (never below 1).
+    if let Some(first) = ids.iter().position(Option::is_some) {
+        for i in (0..first).rev() {
+            ids[i] = ids[i + 1].map(|n| n.saturating_sub(1).max(1));
+        }
+    }
+    let mut last = 0u32;
+    for (r, id) in out.iter_mut().zip(ids) {
+        let n = id.unwrap_or(last.saturating_add(1));
+        r.run = n;
+        last = n;
+    }
 }
 
 /// The report of a run, ended or (still active) cut short by the end of the log.
@@ -162,11 +341,23 @@ pub fn run_in_file(
     robot: &str,
     start_log_ns: u64,
 ) -> anyhow::Result<Option<ReportRun>> {
-    let open = || -> anyhow::Result<_> {
-        let f = std::fs::File::open(path)
-            .map_err(|e| anyhow::anyhow!("cannot read the run's log {}: {e}", path.display()))?;
-        Ok(mcap::io::MessageReader::new(std::io::BufReader::new(f)))
-    };
+    run_in_files(
+        &LogFiles {
+            paths: vec![path.to_path_buf()],
+        },
+        robot,
+        start_log_ns,
+    )
+}
+
+/// [`run_in_file`] over files read one after the other (a run's file and those the log
+/// rotated to after it): a run that went on across a rotation is read whole.
+pub fn run_in_files(
+    files: &LogFiles,
+    robot: &str,
+    start_log_ns: u64,
+) -> anyhow::Result<Option<ReportRun>> {
+    let open = || files.messages();
     let window = Window {
         from_ns: start_log_ns.saturating_sub(1_000_000_000),
         to_ns: start_log_ns.saturating_add(1_000_000_000),
@@ -198,6 +389,10 @@ where
     let is_plan =
         |c: &mcap::Channel<'_>| is_topic(c, robot, "plan_mm") || is_topic(c, robot, "plan");
     let mut truth = Vec::new();
+    // The daemon's numbers for its runs, where it said them.
+    let mut rosout: Vec<(u64, String, EndSaid)> = Vec::new();
+    // What the robot's events are named: its id, and its ROS 2 name in that format.
+    let mut names: BTreeSet<String> = BTreeSet::from([robot.to_string()]);
     // Every plan by id first: a run's first sample may come before its plan's message.
     let mut by_id: std::collections::HashMap<u32, Vec<Waypoint>> = Default::default();
     for m in messages()? {
@@ -206,6 +401,24 @@ where
         if is_topic(&m.channel, robot, "ground_truth") {
             truth.extend(true_pose(m));
             continue;
+        }
+        if is_topic(&m.channel, robot, "events") || m.channel.topic == "/rosout" {
+            if let Some(Record::Event { name, message }) = decode_message(m) {
+                if let Some(end) = ended_run(&message) {
+                    // The ROS 2 format's events are all in /rosout, named by the robot's ROS 2 name.
+                    rosout.push((m.log_time, name, end));
+                }
+            }
+            continue;
+        }
+        if let Some((id, _)) = robot_topic(&m.channel) {
+            if id == robot {
+                if let Some((name, _)) = m.channel.topic.trim_start_matches('/').split_once('/') {
+                    if !names.contains(name) {
+                        names.insert(name.to_string());
+                    }
+                }
+            }
         }
         if !is_plan(&m.channel) {
             continue;
@@ -219,6 +432,11 @@ where
         }
     }
     truth.sort_by_key(|p: &crate::truth::TimedPose| p.t_ns);
+    let ends: Vec<(u64, EndSaid)> = rosout
+        .into_iter()
+        .filter(|(_, name, _)| names.contains(name))
+        .map(|(t, _, n)| (t, n))
+        .collect();
     let mut plan: Vec<Waypoint> = Vec::new();
     let mut tracker: RunTracker<Vec<Waypoint>> = RunTracker::new();
     let mut open: Option<Open> = None;
@@ -302,6 +520,18 @@ where
     }
     if let (Some(o), Some(run)) = (open.take(), tracker.active()) {
         out.push(finish(robot, o, run, &truth));
+    }
+    if window.is_none() {
+        number(&mut out, &ends);
+    } else {
+        // Only the window's runs are here: a run keeps its count unless the daemon said its number.
+        for r in &mut out {
+            let after = ends.iter().find(|&&(t, _)| t >= r.start_log_ns);
+            if let Some(&(_, (n, end))) = after {
+                r.run = n;
+                end_from_event(r, end);
+            }
+        }
     }
     Ok(out)
 }
@@ -639,6 +869,109 @@ mod tests {
             run_in_file(&file, "r", 15_000_000_000).expect("reads"),
             None
         );
+    }
+
+    /// Samples `ks` of robot `r` at 20 ms each, running, the last one `last`.
+    fn samples(log: &McapLogger, ks: std::ops::RangeInclusive<u32>, last: RunState) {
+        let end = *ks.end();
+        for k in ks {
+            log.log(LogItem::Telemetry {
+                robot: "r".into(),
+                log_ns: 1_000_000_000_000 + k as u64 * 20_000_000,
+                telemetry: Telemetry {
+                    time_ms: k * 20,
+                    pose: Pose::new(k as f32 * 0.6, 0.0, 0.0),
+                    v_mm_s: 30.0,
+                    waypoint_index: 1,
+                    state: if k == end { last } else { RunState::Running },
+                    ..Telemetry::default()
+                },
+                v_r_mm_s: 30.0,
+                plan_id: Some(1),
+            });
+        }
+    }
+
+    fn ended(log: &McapLogger, k: u32, run_id: u32) {
+        log.log(LogItem::Event {
+            robot: "r".into(),
+            log_ns: 1_000_000_000_000 + k as u64 * 20_000_000 + 1_000,
+            level: crate::serve::log::item::Level::Info,
+            message: format!("run {run_id} ended (completed): average cross-track error 0.00 mm"),
+        });
+    }
+
+    #[test]
+    fn several_files_are_one_log_in_time_order_with_the_daemons_run_numbers() {
+        let (a, b) = (
+            tempfile::tempdir().expect("a"),
+            tempfile::tempdir().expect("b"),
+        );
+        // File a: run 7 whole, then run 8 starts; the log rotates; file b: run 8 ends.
+        let log = both_formats(a.path());
+        log.log(LogItem::Plan {
+            robot: "r".into(),
+            log_ns: 1,
+            plan_id: 1,
+            waypoints: Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(300.0, 0.0)]),
+        });
+        samples(&log, 0..=50, RunState::Completed);
+        ended(&log, 50, 7);
+        samples(&log, 60..=80, RunState::Running);
+        let a_fox = a.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let log = both_formats(b.path());
+        log.log(LogItem::Plan {
+            robot: "r".into(),
+            log_ns: 1_000_000_000_000 + 80 * 20_000_000 + 5,
+            plan_id: 1,
+            waypoints: Arc::new(vec![Waypoint::new(0.0, 0.0), Waypoint::new(300.0, 0.0)]),
+        });
+        samples(&log, 81..=100, RunState::Completed);
+        ended(&log, 100, 8);
+        let b_fox = b.path().join(log.current_file());
+        log.finish().expect("finishes");
+        let ros = |p: &std::path::Path| {
+            std::path::PathBuf::from(p.to_string_lossy().replace(".mcap", "-ros2.mcap"))
+        };
+        let check = |files: Vec<std::path::PathBuf>| {
+            let log = LogFiles::open(&files).expect("opens");
+            let found = log.runs("r", None).expect("report");
+            assert_eq!(
+                found
+                    .iter()
+                    .map(|r| (r.run, r.end_state.as_str()))
+                    .collect::<Vec<_>>(),
+                [(7, "completed"), (8, "completed")],
+                "{files:?}"
+            );
+            // Run 8 from its start in a to its end in b: 0.8 s, its 40 running
+            // samples (21 in a, 19 in b) on its path.
+            assert!((found[1].duration_s - 0.8).abs() < 1e-6, "{:?}", found[1]);
+            assert_eq!(found[1].driven_mm().len(), 40);
+            assert_eq!(log.robots().expect("robots"), ["r"]);
+            found
+        };
+        // Given out of order, read in time order.
+        let fox = check(vec![b_fox.clone(), a_fox.clone()]);
+        let ros2 = check(vec![ros(&a_fox), ros(&b_fox)]);
+        assert_eq!(fox, ros2, "either format");
+        // Directories: each file once (a ROS 2 twin is the same log).
+        let dirs = check(vec![a.path().to_path_buf(), b.path().to_path_buf()]);
+        assert_eq!(dirs, fox);
+        // One file alone has what it holds: run 8's part in b keeps its number.
+        let b_only = LogFiles::open(&[b_fox])
+            .expect("opens")
+            .runs("r", None)
+            .expect("report");
+        assert_eq!(b_only.iter().map(|r| r.run).collect::<Vec<_>>(), [8]);
+        let empty = tempfile::tempdir().expect("empty");
+        let e = LogFiles::open(&[empty.path().to_path_buf()]).expect_err("no files");
+        assert!(e.to_string().contains("no .mcap files"), "{e}");
+        let not = empty.path().join("x.mcap");
+        std::fs::write(&not, "not a log").expect("write");
+        let e = LogFiles::open(&[not]).expect_err("not MCAP");
+        assert!(e.to_string().contains("is not an MCAP file"), "{e}");
     }
 
     #[test]

@@ -11,6 +11,7 @@ mod fleet_doors;
 mod fleet_e2e;
 mod link_e2e;
 mod qemu_e2e;
+mod runs_e2e;
 mod serve_e2e;
 mod serve_edges;
 mod simulate_cli;

@@ -647,12 +647,14 @@ async fn read_run<T: Send + 'static>(
     out: impl FnOnce(crate::tools::report::ReportRun) -> T + Send + 'static,
 ) -> Result<T, ApiError> {
     let Json(run) = get_run(State(s.clone()), Path((id.clone(), run_id))).await?;
-    let path = s.log_dir.join(&run.log_file);
+    let log_dir = s.log_dir.clone();
     crate::serve::heavy::HEAVY
         .run(
             "reading a run from its log",
             move || -> Result<T, String> {
-                let found = crate::tools::report::run_in_file(&path, &id, run.start_log_ns)
+                let files =
+                    crate::tools::report::LogFiles::in_order(run_files(&log_dir, &run.log_file));
+                let found = crate::tools::report::run_in_files(&files, &id, run.start_log_ns)
                     .map_err(|e| format!("{e:#}"))?
                     .ok_or_else(|| "the run is not in its log file (yet)".to_string())?;
                 Ok(out(found))
@@ -660,6 +662,32 @@ async fn read_run<T: Send + 'static>(
         )
         .await?
         .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, e))
+}
+
+/// Files after a run's own that it may go on into, at most: the log rotates once a
+/// minute at the most often, so a run of 8 minutes or less is always read whole
+/// (with the default hourly rotation, any run shorter than 8 hours).
+const RUN_FILES_AFTER: usize = 8;
+
+/// A run's log file, then the files of its format the log rotated to after it, in
+/// name (time) order: a run read back goes on across a rotation.
+fn run_files(log_dir: &std::path::Path, log_file: &str) -> Vec<PathBuf> {
+    let ros2 = |n: &str| n.ends_with("-ros2.mcap");
+    let mut after: Vec<String> = std::fs::read_dir(log_dir)
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter_map(|e| e.file_name().into_string().ok())
+                .filter(|n| {
+                    n.ends_with(".mcap") && n.as_str() > log_file && ros2(n) == ros2(log_file)
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    after.sort();
+    std::iter::once(log_file.to_string())
+        .chain(after.into_iter().take(RUN_FILES_AFTER))
+        .map(|n| log_dir.join(n))
+        .collect()
 }
 
 /// Where a run went, read back from its MCAP log.
