@@ -408,6 +408,7 @@ async fn start(
             logger.sender(),
             logger.current_file_handle(),
             plans.clone(),
+            &cfg.log_dir.join("runs"),
         )?;
         tracing::info!(robot = %r.config.id, kind = ?r.config.kind, "serving robot");
         // Advertised now, so a client connected before the first message misses nothing.
@@ -472,6 +473,7 @@ pub(crate) fn start_fleet(
         logger.sender(),
         logger.current_file_handle(),
         plan_cache::PlanCache::open(cfg.log_dir.join("plans")),
+        &cfg.log_dir.join("runs"),
     )
 }
 

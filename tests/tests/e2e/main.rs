@@ -12,6 +12,7 @@ mod fleet_doors;
 mod fleet_e2e;
 mod link_e2e;
 mod qemu_e2e;
+mod runs_e2e;
 mod serve_e2e;
 mod serve_edges;
 mod serve_startup;
