@@ -217,6 +217,7 @@ mod tests {
             end_state: Some(crate::run::RunEnd::Completed),
             log_file: "hilare-1-000.mcap".into(),
             samples: 10,
+            samples_missed: 0,
             start_log_ns: 1_000 + u64::from(run_id),
             ground_truth: None,
             ground_truth_settled: true,

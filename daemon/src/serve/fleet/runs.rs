@@ -81,6 +81,8 @@ pub(super) struct Runs {
     truth: TruthRecorder,
     /// Receive time of the last sample, where a run ended from outside ended.
     last_log_ns: u64,
+    /// Samples the robot sent during the run under way that never came.
+    missed: u64,
 }
 
 impl Runs {
@@ -106,6 +108,7 @@ impl Runs {
             ended,
             next_run: highest.max(last_run_id).saturating_add(1),
             unsettled: Vec::new(),
+            missed: 0,
             to_store: Vec::new(),
             truth,
             last_log_ns: 0,
@@ -198,6 +201,7 @@ impl Runs {
     /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
     /// a run starting here runs `plan` (id and waypoints) at `v_r_mm_s`.
     /// Returns the run it ended, if any.
+    #[cfg(test)]
     pub(super) fn sample(
         &mut self,
         t: &Telemetry,
@@ -205,6 +209,19 @@ impl Runs {
         v_r_mm_s: f32,
         log_ns: u64,
         log_file: &str,
+    ) -> Option<RunView> {
+        self.sample_after_missing(t, plan, v_r_mm_s, log_ns, log_file, 0)
+    }
+
+    /// [`Self::sample`], with `missing` samples the robot sent before this one that never came.
+    pub(super) fn sample_after_missing(
+        &mut self,
+        t: &Telemetry,
+        plan: Option<(u32, &Arc<Vec<Waypoint>>)>,
+        v_r_mm_s: f32,
+        log_ns: u64,
+        log_file: &str,
+        missing: u64,
     ) -> Option<RunView> {
         let label = match (self.tracker.active(), plan) {
             (None, Some((plan_id, waypoints))) => Some(RunLabel {
@@ -218,6 +235,12 @@ impl Runs {
         };
         let step = self.tracker.sample(t, label.as_ref(), v_r_mm_s);
         self.last_log_ns = log_ns;
+        if step.started {
+            // What went missing before its first sample is no part of it.
+            self.missed = 0;
+        } else if step.ended.is_some() || self.tracker.active().is_some() {
+            self.missed += missing;
+        }
         if step.started {
             self.to_store.push(ToStore::Started(self.next_run));
             self.next_run = self.next_run.saturating_add(1);
@@ -267,7 +290,7 @@ impl Runs {
     /// The newest `limit` runs kept older than run `before` (all kept without
     /// it), oldest first, the one under way last: only these are copied.
     pub(super) fn page(&self, before: Option<u32>, limit: usize) -> RunsPage {
-        let active = self.tracker.active().map(view);
+        let active = self.active_view();
         let newest_first = active
             .into_iter()
             .chain(self.ended.iter().rev().cloned())
@@ -289,7 +312,7 @@ impl Runs {
 
     /// Run `run_id`, or why it is not there.
     pub(super) fn get(&self, run_id: u32) -> Result<RunView, Missing> {
-        let active = self.tracker.active().map(view);
+        let active = self.active_view();
         let found = active
             .into_iter()
             .chain(self.ended.iter().rev().cloned())
@@ -320,8 +343,17 @@ impl Runs {
         run.ground_truth_settled = !run.active && !open;
     }
 
+    /// The run under way, with what it missed so far.
+    fn active_view(&self) -> Option<RunView> {
+        self.tracker.active().map(|r| RunView {
+            samples_missed: self.missed,
+            ..view(r)
+        })
+    }
+
     fn keep(&mut self, run: Run<RunLabel>) -> RunView {
         let mut v = view(&run);
+        v.samples_missed = std::mem::take(&mut self.missed);
         self.truth.end_run(v.run_id, self.last_log_ns);
         v.ground_truth = self.truth.metrics(v.run_id);
         v.correction = self.truth.correction_of(v.run_id);
@@ -356,6 +388,7 @@ fn view(run: &Run<RunLabel>) -> RunView {
         end_state: run.end(),
         log_file: label.log_file.clone(),
         samples: run.samples(),
+        samples_missed: 0,
         start_log_ns: label.start_log_ns,
         ground_truth: None,
         ground_truth_settled: false,

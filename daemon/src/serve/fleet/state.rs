@@ -880,9 +880,11 @@ impl RobotState {
     fn on_telemetry(&mut self, t: Telemetry, log_ns: u64, log_file: &str, fx: &mut Vec<Effect>) {
         self.telemetry_seen += 1;
         // A stock robot's samples are the daemon's own (its driver makes them): none go missing.
-        if self.config.protocol == RobotProtocol::Hilare {
-            self.gaps.sample(t.time_ms);
-        }
+        let missing = if self.config.protocol == RobotProtocol::Hilare {
+            self.gaps.sample(t.time_ms)
+        } else {
+            0
+        };
         let plan_id = self
             .runs
             .active_plan_id()
@@ -921,9 +923,14 @@ impl RobotState {
             }
         }
         let plan = self.plan.as_ref().map(|p| (p.view.plan_id, &p.waypoints));
-        let finished = self
-            .runs
-            .sample(&t, plan, self.params.v_r_mm_s, log_ns, log_file);
+        let finished = self.runs.sample_after_missing(
+            &t,
+            plan,
+            self.params.v_r_mm_s,
+            log_ns,
+            log_file,
+            missing,
+        );
         fx.push(Effect::Publish(StreamEvent::Telemetry((&t).into())));
         if let Some(p) = plan_changed {
             fx.push(self.plan_event(p));
@@ -1267,6 +1274,23 @@ mod tests {
             s.runs().last().map(|r| (r.run_id, r.active)),
             Some((2, true))
         );
+    }
+
+    #[test]
+    fn a_runs_record_counts_the_samples_that_went_missing_in_it() {
+        let mut s = with_plan(hilare(), 2);
+        // Before the run: a gap that is not the run's.
+        s.apply(sample(500, RunState::Ready));
+        s.apply(sample(600, RunState::Ready));
+        s.apply(sample(1_000, RunState::Running));
+        s.apply(sample(1_020, RunState::Running));
+        // 1040 and 1060 never came.
+        s.apply(sample(1_080, RunState::Running));
+        assert_eq!(s.runs().last().map(|r| r.samples_missed), Some(2));
+        let fx = s.apply(sample(1_160, RunState::Completed));
+        let ended = runs_published(&fx);
+        assert_eq!(ended[0].samples_missed, 5, "{ended:?}");
+        assert_eq!(s.view(None).samples_missed, 4 + 19 + 2 + 3);
     }
 
     /// A sample at `time_ms` on the robot's clock, received as many ms into the epoch.

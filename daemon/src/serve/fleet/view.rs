@@ -152,6 +152,10 @@ pub struct RunView {
     pub log_file: String,
     /// Telemetry samples averaged over.
     pub samples: u32,
+    /// Samples the robot sent during the run that never arrived (gaps in its clock): its
+    /// figures are over the others. Always 0 for a stock robot.
+    #[serde(default)]
+    pub samples_missed: u64,
     /// Daemon receive time of the run's first sample, ns since the Unix epoch (its log time in the MCAP file).
     pub start_log_ns: u64,
     /// The same run measured against the robot's ground truth (`null` when no true pose covered it).
