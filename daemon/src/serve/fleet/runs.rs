@@ -198,23 +198,10 @@ impl Runs {
         }
     }
 
-    /// Feeds one sample, received at `log_ns` while the log went to `log_file`;
-    /// a run starting here runs `plan` (id and waypoints) at `v_r_mm_s`.
-    /// Returns the run it ended, if any.
-    #[cfg(test)]
+    /// Feeds one sample, received at `log_ns` while the log went to `log_file`, after
+    /// `missing` the robot sent that never came; a run starting here runs `plan` (id and
+    /// waypoints) at `v_r_mm_s`. Returns the run it ended, if any.
     pub(super) fn sample(
-        &mut self,
-        t: &Telemetry,
-        plan: Option<(u32, &Arc<Vec<Waypoint>>)>,
-        v_r_mm_s: f32,
-        log_ns: u64,
-        log_file: &str,
-    ) -> Option<RunView> {
-        self.sample_after_missing(t, plan, v_r_mm_s, log_ns, log_file, 0)
-    }
-
-    /// [`Self::sample`], with `missing` samples the robot sent before this one that never came.
-    pub(super) fn sample_after_missing(
         &mut self,
         t: &Telemetry,
         plan: Option<(u32, &Arc<Vec<Waypoint>>)>,

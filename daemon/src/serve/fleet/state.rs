@@ -923,14 +923,9 @@ impl RobotState {
             }
         }
         let plan = self.plan.as_ref().map(|p| (p.view.plan_id, &p.waypoints));
-        let finished = self.runs.sample_after_missing(
-            &t,
-            plan,
-            self.params.v_r_mm_s,
-            log_ns,
-            log_file,
-            missing,
-        );
+        let finished = self
+            .runs
+            .sample(&t, plan, self.params.v_r_mm_s, log_ns, log_file, missing);
         fx.push(Effect::Publish(StreamEvent::Telemetry((&t).into())));
         if let Some(p) = plan_changed {
             fx.push(self.plan_event(p));
