@@ -353,3 +353,305 @@ fn a_silent_device_behind_asercom_is_said_to_give_nothing() {
         vec![Heard::Nothing]
     );
 }
+
+/// Which bytes a [`Picky`] link loses, on top of the emulator's own impairments.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Lose {
+    /// Nothing more.
+    Nothing,
+    /// The `n`-th byte the host sends (from 0).
+    UpByte(usize),
+    /// The `n`-th byte the robot answers (from 0).
+    DownByte(usize),
+    /// The `n`-th set-speed command byte (0xBC) the host sends (from 0).
+    SetSpeed(usize),
+}
+
+/// The emulated stock robot behind a link that loses exactly the bytes [`Lose`] names.
+struct Picky {
+    robot: hilare_firmware_link::sim::asercom::StockRobot,
+    lose: Lose,
+    up: usize,
+    down: usize,
+    set_speeds: usize,
+    /// A trailing 0xBC waiting for the byte after it.
+    held: Option<u8>,
+    now_ms: u64,
+    /// The byte after each 0xBC the host sent.
+    after_set_speed: Vec<u8>,
+    /// When a byte was lost on purpose, and the byte after it (uplink).
+    lost: Option<(u64, Option<u8>)>,
+}
+
+impl Picky {
+    fn new(sim: &SimConfig, imp: Impairments, lose: Lose) -> Self {
+        Self {
+            robot: hilare_firmware_link::sim::asercom::StockRobot::with_impairments(sim, imp),
+            lose,
+            up: 0,
+            down: 0,
+            set_speeds: 0,
+            held: None,
+            now_ms: 0,
+            after_set_speed: Vec::new(),
+            lost: None,
+        }
+    }
+
+    fn pass_up(&mut self, bytes: &[u8]) {
+        let mut out = Vec::with_capacity(bytes.len() + 1);
+        let mut all: Vec<u8> = self.held.take().into_iter().collect();
+        all.extend_from_slice(bytes);
+        let mut i = 0;
+        while i < all.len() {
+            let b = all[i];
+            let next = all.get(i + 1).copied();
+            if b == SET_SPEED && next.is_none() && !bytes.is_empty() && i + 1 == all.len() {
+                // Wait for the byte after it (it is on the wire, under a millisecond away).
+                self.held = Some(b);
+                break;
+            }
+            let lose = self.lost.is_none()
+                && match self.lose {
+                    Lose::UpByte(n) => self.up == n,
+                    Lose::SetSpeed(n) => b == SET_SPEED && self.set_speeds == n,
+                    _ => false,
+                };
+            if b == SET_SPEED {
+                self.set_speeds += 1;
+                if let Some(n) = next {
+                    self.after_set_speed.push(n);
+                }
+            }
+            self.up += 1;
+            if lose {
+                self.lost = Some((self.now_ms, next));
+            } else {
+                out.push(b);
+            }
+            i += 1;
+        }
+        self.robot.host_send(&out);
+    }
+}
+
+impl hilare_firmware_link::sim::rig::Robot for Picky {
+    fn hear(&mut self, bytes: &[u8]) {
+        self.pass_up(bytes);
+    }
+    fn step_ms(&mut self) {
+        self.now_ms += 1;
+        self.robot.step_ms();
+    }
+    fn answer(&mut self, out: &mut Vec<u8>) {
+        for b in self.robot.host_take() {
+            let lose = self.lost.is_none() && self.lose == Lose::DownByte(self.down);
+            self.down += 1;
+            if lose {
+                self.lost = Some((self.now_ms, None));
+            } else {
+                out.push(b);
+            }
+        }
+    }
+}
+
+type PickyRig = hilare_firmware_link::sim::rig::Rig<Driver, Picky>;
+
+/// How a run through a [`Picky`] link ended.
+#[derive(Debug)]
+struct Outcome {
+    /// Odometry's step counts less the robot's.
+    steps_off: (i32, i32),
+    err_mm: f64,
+    completed: bool,
+    stats: super::driver::DriverStats,
+    lost: Option<(u64, Option<u8>)>,
+}
+
+fn picky_rig(imp: Impairments, lose: Lose) -> PickyRig {
+    use hilare_firmware_link::sim::radio::{Radio, RadioConfig};
+    let sim = SimConfig {
+        start: Pose::new(200.0, 200.0, 0.0),
+        ..SimConfig::default()
+    };
+    let wire = RadioConfig {
+        baud: 115_200,
+        latency_ms: 10,
+        ..RadioConfig::default()
+    };
+    let mut driver = Driver::new(sim.geometry, LinkLossPolicy::Continue, PIPELINE_DEPTH);
+    crate::driver::HostDriver::open(&mut driver, 0);
+    let mut r = hilare_firmware_link::sim::rig::Rig::with_parts(
+        driver,
+        Picky::new(&sim, imp, lose),
+        Radio::new(wire, 1),
+        Radio::new(wire, 2),
+        hilare_protocol::Millis::ZERO,
+    );
+    assert!(r.run_until(3_000, |r| r.host.is_up()), "the link comes up");
+    let (rtx, _rrx) = tokio::sync::oneshot::channel();
+    let now = r.host_ms();
+    crate::driver::HostDriver::command(
+        &mut r.host,
+        now,
+        crate::driver::command::SessionCommand::Request {
+            msg: HostMsg::SetPose(sim.start),
+            reply: rtx,
+        },
+    );
+    r
+}
+
+fn picky_run(imp: Impairments, lose: Lose) -> Outcome {
+    let mut r = picky_rig(imp, lose);
+    let (ptx, _prx) = tokio::sync::watch::channel((0, 0));
+    let (rtx, _rrx) = tokio::sync::oneshot::channel();
+    let now = r.host_ms();
+    crate::driver::HostDriver::command(
+        &mut r.host,
+        now,
+        crate::driver::command::SessionCommand::Upload {
+            waypoints: rectangle(),
+            plan_id: 1,
+            start: true,
+            params: None,
+            progress: ptx,
+            reply: rtx,
+        },
+    );
+    let done = |r: &PickyRig| {
+        r.events.iter().any(|(_, e)| {
+            matches!(
+                e,
+                SessionEvent::Link(LinkEvent::Event(Event::PlanCompleted { .. }))
+            )
+        })
+    };
+    let completed = r.run_until(150_000, done);
+    // At rest: the last readings in, and any resynchronisation a late loss caused done.
+    r.run_until(3_000, |_| false);
+    let mut still_ms = 0;
+    r.run_until(10_000, |r| {
+        still_ms = if r.robot.robot.speeds() == (0, 0) {
+            still_ms + 1
+        } else {
+            0
+        };
+        still_ms > 500
+    });
+    let (a, b) = (r.host.pose(), r.robot.robot.true_pose());
+    let (l, rr) = r.robot.robot.counts();
+    let odo = r.host.robot.core.odometry().steps();
+    Outcome {
+        steps_off: (odo.0 - l, odo.1 - rr),
+        err_mm: ((a.x_mm - b.x_mm) as f64).hypot((a.y_mm - b.y_mm) as f64),
+        completed,
+        stats: r.host.stats(),
+        lost: r.robot.lost,
+    }
+}
+
+/// The clean run's bytes, for the sweeps: set-speed bytes sent, bytes each way.
+fn clean_counts() -> (usize, usize, usize) {
+    let mut r = picky_rig(Impairments::default(), Lose::Nothing);
+    let (ptx, _prx) = tokio::sync::watch::channel((0, 0));
+    let (rtx, _rrx) = tokio::sync::oneshot::channel();
+    let now = r.host_ms();
+    crate::driver::HostDriver::command(
+        &mut r.host,
+        now,
+        crate::driver::command::SessionCommand::Upload {
+            waypoints: rectangle(),
+            plan_id: 1,
+            start: true,
+            params: None,
+            progress: ptx,
+            reply: rtx,
+        },
+    );
+    let done = |r: &PickyRig| {
+        r.events.iter().any(|(_, e)| {
+            matches!(
+                e,
+                SessionEvent::Link(LinkEvent::Event(Event::PlanCompleted { .. }))
+            )
+        })
+    };
+    assert!(r.run_until(150_000, done));
+    // No set-speed byte is followed by one that, read as the start of a
+    // text line or binary command, sets the counters (text `P`, binary -'P').
+    let setters = [b'P', b'p', 0xB0];
+    assert!(
+        !r.robot.after_set_speed.iter().any(|b| setters.contains(b)),
+        "the rectangle's speeds hold no byte that sets the counters"
+    );
+    (r.robot.set_speeds, r.robot.up, r.robot.down)
+}
+
+#[test]
+fn one_lost_byte_anywhere_costs_the_odometry_nothing() {
+    // Every 40th set-speed byte, every 250th byte sent, every 150th answered:
+    // 100 and 60 and 100 runs of the rectangle, about 10 s here.
+    let (set_speeds, up, down) = clean_counts();
+    let cases = (0..set_speeds)
+        .step_by(40)
+        .map(Lose::SetSpeed)
+        .chain((0..up).step_by(250).map(Lose::UpByte))
+        .chain((0..down).step_by(150).map(Lose::DownByte));
+    let mut worst = (0.0, Lose::Nothing);
+    for lose in cases {
+        let o = picky_run(Impairments::default(), lose);
+        assert!(o.lost.is_some() && o.completed, "{lose:?}: {o:?}");
+        assert_eq!(
+            o.steps_off,
+            (0, 0),
+            "every step counted once, {lose:?}: {o:?}"
+        );
+        assert_eq!(o.stats.new_baselines, 0, "{lose:?}: {o:?}");
+        if o.err_mm > worst.0 {
+            worst = (o.err_mm, lose);
+        }
+    }
+    // Measured: 0.16 mm at worst (what the clean run ends with, 0.1 mm, plus
+    // a step or two integrated over a longer cycle).
+    assert!(worst.0 < 0.5, "{worst:?}");
+}
+
+#[test]
+fn byte_loss_and_stall_patterns_lose_no_step() {
+    // 0.2 % of the bytes lost each way, and no stalls, or short frequent
+    // ones, or ones past the answer timeout (250 ms), the resync's (600 ms)
+    // or both: wherever they fall against the 20 ms polls, 8 seeds each.
+    let stalls = [
+        (0, 0),
+        (7, 30),
+        (13, 120),
+        (50, 250),
+        (50, 400),
+        (29, 700),
+        (50, 1000),
+    ];
+    let mut worst = (0.0, 0, 0);
+    for (every, ms) in stalls {
+        for seed in 1..=8 {
+            let imp = Impairments {
+                byte_loss: 0.002,
+                stall_every: every,
+                stall_ms: ms,
+                seed,
+                ..Impairments::default()
+            };
+            let o = picky_run(imp, Lose::Nothing);
+            let what = format!("stall {every}/{ms} ms, seed {seed}: {o:?}");
+            assert!(o.completed, "{what}");
+            assert_eq!(o.stats.new_baselines, 0, "{what}");
+            assert_eq!(o.steps_off, (0, 0), "every step counted once, {what}");
+            if o.err_mm > worst.0 {
+                worst = (o.err_mm, every, ms);
+            }
+        }
+    }
+    // Measured: 2.0 mm at worst (a long resync integrated as one arc in a turn).
+    assert!(worst.0 < 3.0, "{worst:?}");
+}
