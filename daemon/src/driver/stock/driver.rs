@@ -4,8 +4,8 @@ use std::collections::VecDeque;
 
 use hilare_firmware_link::Geometry;
 use hilare_protocol::asercom::{
-    control_packet, parse_steps, parse_text_steps, resync_sequence, CONTROL_ANSWER_LEN,
-    HW_VERSION_LINE, SET_SPEED, STOP_ANSWER,
+    control_packet, parse_steps, parse_text_steps, resync_sequence, CONTROL_ANSWER_LEN, GET_SPEED,
+    HW_VERSION_LINE, MAX_STEPS_PER_S, SET_SPEED, STOP_ANSWER,
 };
 use hilare_protocol::link::host::{DownReason, LinkEvent, RobotInfo};
 use hilare_protocol::HostMsg;
@@ -35,6 +35,52 @@ enum Phase {
     Running,
     /// Told to let go of the robot: the stop went out, waiting for its `s\r\n`.
     ShuttingDown,
+}
+
+/// One control exchange awaiting its answer.
+#[derive(Clone, Copy, Debug)]
+struct InFlight {
+    sent_ms: u64,
+    speeds: (i16, i16),
+}
+
+/// Bytes of a control exchange's answer: the speeds the firmware holds
+/// (`-'E'`), then the step counters (`-'Q'`).
+const ANSWER_LEN: usize = 2 * CONTROL_ANSWER_LEN;
+
+/// A control exchange: set the speeds, read the counters, read the speeds back.
+///
+/// Why the read-back: a lost speed byte makes the firmware take the next
+/// command byte for a speed's high byte (a wheel at full speed) and send a
+/// short answer or none. Without it an answer could not tell which request
+/// it answers: one that never came left the driver counting an exchange in
+/// flight that was not, waiting out the answer timeout without sending while
+/// the robot ran at speeds it was never given.
+pub(super) fn exchange_packet(l: i16, r: i16) -> ([u8; 8], (i16, i16)) {
+    let max = MAX_STEPS_PER_S;
+    let (l, r) = (harmless(l.clamp(-max, max)), harmless(r.clamp(-max, max)));
+    let p = control_packet(l, r);
+    (
+        [p[0], p[1], p[2], p[3], p[4], p[5], GET_SPEED, p[6]],
+        (l, r),
+    )
+}
+
+/// Low bytes of a speed that, read as the first byte of a packet whose 0xBC
+/// was lost, would set the step counters: text `P` (either case, run when
+/// the next CR ends the line), binary `-'P'`, and binary `0x09` ("set all
+/// actuators", which sets the counters when its first argument byte has
+/// bit 2 set, as a negative speed's high byte has).
+pub(super) const COUNTER_SETTERS: [u8; 4] = [b'P', b'p', 0xB0, 0xF7];
+
+/// `steps_s`, or one step/s nearer zero if its low byte is one of
+/// [`COUNTER_SETTERS`] (0.13 mm/s; odometry counts the steps made anyway).
+fn harmless(steps_s: i16) -> i16 {
+    if COUNTER_SETTERS.contains(&(steps_s as u8)) {
+        steps_s - steps_s.signum()
+    } else {
+        steps_s
+    }
 }
 
 /// How long after the device opened, with no answer, the driver says what it heard, link ms
@@ -75,8 +121,9 @@ pub(crate) struct Driver {
     depth: usize,
     inbox: Vec<u8>,
     outbox: Vec<u8>,
-    /// Send times of the exchanges whose answers are due, oldest first.
-    in_flight: VecDeque<u64>,
+    /// The exchanges whose answers are due, oldest first: when each went
+    /// out and the speeds it set, which its answer gives back.
+    in_flight: VecDeque<InFlight>,
     next_send_ms: u64,
     /// The 32-bit counters at the last good reading.
     counts: Option<(i64, i64)>,
@@ -175,7 +222,7 @@ impl Driver {
                 let miss = self
                     .in_flight
                     .front()
-                    .map_or(u64::MAX, |s| s + ANSWER_TIMEOUT_MS);
+                    .map_or(u64::MAX, |f| f.sent_ms + ANSWER_TIMEOUT_MS);
                 let send = if self.in_flight.len() < self.depth {
                     self.next_send_ms
                 } else {
@@ -203,7 +250,7 @@ impl Driver {
                 if self
                     .in_flight
                     .front()
-                    .is_some_and(|s| now_ms >= s + ANSWER_TIMEOUT_MS)
+                    .is_some_and(|f| now_ms >= f.sent_ms + ANSWER_TIMEOUT_MS)
                 {
                     self.stats.missed += 1;
                     self.start_resync(now_ms, false);
@@ -387,16 +434,26 @@ impl Driver {
     }
 
     fn control_answers(&mut self, now_ms: u64) {
-        while !self.in_flight.is_empty() && self.inbox.len() >= CONTROL_ANSWER_LEN {
-            let a: [u8; CONTROL_ANSWER_LEN] =
-                [self.inbox[0], self.inbox[1], self.inbox[2], self.inbox[3]];
-            self.inbox.drain(..CONTROL_ANSWER_LEN);
-            let sent_ms = self.in_flight.pop_front().unwrap_or(now_ms);
+        while !self.in_flight.is_empty() && self.inbox.len() >= ANSWER_LEN {
+            let a: Vec<u8> = self.inbox.drain(..ANSWER_LEN).collect();
             let Some(last) = self.counts else {
                 self.start_resync(now_ms, false);
                 return;
             };
-            let (l, r) = parse_steps(&a);
+            let steps = parse_steps(&[a[0], a[1], a[2], a[3]]);
+            let echo = parse_steps(&[a[4], a[5], a[6], a[7]]);
+            // The answer is the oldest exchange's that set these speeds; any
+            // older one went unanswered (a lost command byte) and is dropped.
+            let Some(k) = self.in_flight.iter().position(|f| f.speeds == echo) else {
+                // Speeds we did not send, or bytes out of step: not odometry.
+                self.stats.implausible += 1;
+                self.start_resync(now_ms, false);
+                return;
+            };
+            self.stats.missed += k as u64;
+            self.in_flight.drain(..k);
+            let sent_ms = self.in_flight.pop_front().map_or(now_ms, |f| f.sent_ms);
+            let (l, r) = steps;
             let dl = l.wrapping_sub(last.0 as i16) as i64;
             let dr = r.wrapping_sub(last.1 as i16) as i64;
             let bound = max_steps(now_ms.saturating_sub(self.good_sent_ms));
@@ -438,8 +495,12 @@ impl Driver {
             return;
         }
         let (l, r) = self.robot.speeds();
-        self.outbox.extend_from_slice(&control_packet(l, r));
-        self.in_flight.push_back(now_ms);
+        let (packet, speeds) = exchange_packet(l, r);
+        self.outbox.extend_from_slice(&packet);
+        self.in_flight.push_back(InFlight {
+            sent_ms: now_ms,
+            speeds,
+        });
         self.next_send_ms = (self.next_send_ms + CYCLE_MS).max(now_ms + CYCLE_MS / 2);
     }
 }

@@ -591,8 +591,8 @@ fn clean_counts() -> (usize, usize, usize) {
 
 #[test]
 fn one_lost_byte_anywhere_costs_the_odometry_nothing() {
-    // Every 40th set-speed byte, every 250th byte sent, every 150th answered:
-    // 100 and 60 and 100 runs of the rectangle, about 10 s here.
+    // Every 40th set-speed byte, every 250th byte sent, every 150th answered,
+    // each in a run of the rectangle of its own.
     let (set_speeds, up, down) = clean_counts();
     let cases = (0..set_speeds)
         .step_by(40)
@@ -654,4 +654,106 @@ fn byte_loss_and_stall_patterns_lose_no_step() {
     }
     // Measured: 2.0 mm at worst (a long resync integrated as one arc in a turn).
     assert!(worst.0 < 3.0, "{worst:?}");
+}
+
+/// The longest the robot's wheels ran, during a run of the rectangle behind
+/// `imp`, at speeds the driver did not want in the 400 ms before, ms, and when it began.
+fn longest_uncommanded_ms(imp: Impairments) -> (u32, u32) {
+    let mut r = picky_rig(imp, Lose::Nothing);
+    let (ptx, _prx) = tokio::sync::watch::channel((0, 0));
+    let (rtx, _rrx) = tokio::sync::oneshot::channel();
+    let now = r.host_ms();
+    crate::driver::HostDriver::command(
+        &mut r.host,
+        now,
+        crate::driver::command::SessionCommand::Upload {
+            waypoints: rectangle(),
+            plan_id: 1,
+            start: true,
+            params: None,
+            progress: ptx,
+            reply: rtx,
+        },
+    );
+    let (mut since, mut longest) = (None, (0, 0));
+    let mut done_at = None;
+    // What the driver wanted over the last 400 ms: the robot runs it a
+    // round trip and a cycle late, or, deaf after a lost 0xBC, until the
+    // resync 250 ms on stops it.
+    let mut wanted = std::collections::VecDeque::new();
+    while done_at.is_none_or(|t| r.now_ms() < t + 3_000) && r.now_ms() < 150_000 {
+        r.step_ms();
+        wanted.push_back(r.host.robot.speeds());
+        if wanted.len() > 400 {
+            wanted.pop_front();
+        }
+        let got = r.robot.robot.speeds();
+        let given = |w: &(i16, i16)| (w.0 - got.0).abs() <= 1 && (w.1 - got.1).abs() <= 1;
+        if got != (0, 0) && !wanted.iter().any(given) {
+            let t0 = *since.get_or_insert(r.now_ms());
+            if r.now_ms() - t0 > longest.0 {
+                longest = (r.now_ms() - t0, t0);
+            }
+        } else {
+            since = None;
+        }
+        if done_at.is_none()
+            && r.events.iter().any(|(_, e)| {
+                matches!(
+                    e,
+                    SessionEvent::Link(LinkEvent::Event(Event::PlanCompleted { .. }))
+                )
+            })
+        {
+            done_at = Some(r.now_ms());
+        }
+    }
+    longest
+}
+
+#[test]
+fn a_lost_byte_never_leaves_the_robot_driving_speeds_it_was_not_given() {
+    // A byte lost from a packet's speeds makes the firmware take the next
+    // command byte as a speed's high byte: a wheel at full speed. The next
+    // packet puts that right within a cycle, unless the driver sends none.
+    for seed in 1..=12 {
+        let imp = Impairments {
+            byte_loss: 0.002,
+            seed,
+            ..Impairments::default()
+        };
+        let (ms, at) = longest_uncommanded_ms(imp);
+        assert!(ms <= 60, "seed {seed}: {ms} ms from {at} ms");
+    }
+}
+
+#[test]
+fn no_speed_sent_can_set_the_counters_if_its_set_speed_byte_is_lost() {
+    use super::driver::{exchange_packet, COUNTER_SETTERS};
+    for l in -1100..=1100i16 {
+        let (p, (sl, sr)) = exchange_packet(l, -l);
+        assert!(
+            (sl - l).abs() <= 1 && (sr + l).abs() <= 1,
+            "{l}: {sl}, {sr}"
+        );
+        assert_eq!(p[1..5], [sl.to_le_bytes(), sr.to_le_bytes()].concat()[..]);
+        for b in [p[1], p[3]] {
+            assert!(!COUNTER_SETTERS.contains(&b), "{l}: {p:02x?}");
+        }
+    }
+    // What it guards against: the emulated firmware reading 336 steps/s
+    // (0x0150) without its 0xBC starts a `P` line, which sets the counters.
+    let sim = SimConfig::default();
+    let mut robot = hilare_firmware_link::sim::asercom::StockRobot::with_impairments(
+        &sim,
+        Impairments::default(),
+    );
+    robot.host_send(b"D,100,100\r");
+    for _ in 0..100 {
+        robot.step_ms();
+    }
+    assert!(robot.counts().0 > 0, "{:?}", robot.counts());
+    robot.host_send(&control_packet(336, 336)[1..]);
+    robot.host_send(&hilare_protocol::asercom::resync_sequence());
+    assert_eq!(robot.counts(), (0, 0));
 }
