@@ -465,6 +465,8 @@ struct Outcome {
     steps_off: (i32, i32),
     err_mm: f64,
     completed: bool,
+    /// What the driver said (new baselines).
+    notices: Vec<String>,
     stats: super::driver::DriverStats,
     lost: Option<(u64, Option<u8>)>,
 }
@@ -547,6 +549,14 @@ fn picky_run(imp: Impairments, lose: Lose) -> Outcome {
         steps_off: (odo.0 - l, odo.1 - rr),
         err_mm: ((a.x_mm - b.x_mm) as f64).hypot((a.y_mm - b.y_mm) as f64),
         completed,
+        notices: r
+            .events
+            .iter()
+            .filter_map(|(_, e)| match e {
+                SessionEvent::Notice(m) => Some(m.clone()),
+                _ => None,
+            })
+            .collect(),
         stats: r.host.stats(),
         lost: r.robot.lost,
     }
@@ -613,8 +623,8 @@ fn one_lost_byte_anywhere_costs_the_odometry_nothing() {
             worst = (o.err_mm, lose);
         }
     }
-    // Measured: 0.16 mm at worst (what the clean run ends with, 0.1 mm, plus
-    // a step or two integrated over a longer cycle).
+    // Measured: 0.11 mm at worst over 163 runs (what the clean run ends
+    // with, 0.1 mm; 0.16 mm before each exchange read the speeds back).
     assert!(worst.0 < 0.5, "{worst:?}");
 }
 
@@ -645,14 +655,15 @@ fn byte_loss_and_stall_patterns_lose_no_step() {
             let o = picky_run(imp, Lose::Nothing);
             let what = format!("stall {every}/{ms} ms, seed {seed}: {o:?}");
             assert!(o.completed, "{what}");
-            assert_eq!(o.stats.new_baselines, 0, "{what}");
+            assert!(o.stats.new_baselines == 0 && o.notices.is_empty(), "{what}");
             assert_eq!(o.steps_off, (0, 0), "every step counted once, {what}");
             if o.err_mm > worst.0 {
                 worst = (o.err_mm, every, ms);
             }
         }
     }
-    // Measured: 2.0 mm at worst (a long resync integrated as one arc in a turn).
+    // Measured: 1.4 mm at worst (a long resync integrated as one arc in a
+    // turn; 2.0 mm before each exchange read the speeds back).
     assert!(worst.0 < 3.0, "{worst:?}");
 }
 
@@ -723,6 +734,7 @@ fn a_lost_byte_never_leaves_the_robot_driving_speeds_it_was_not_given() {
             ..Impairments::default()
         };
         let (ms, at) = longest_uncommanded_ms(imp);
+        // Measured: 45 ms at worst; 228 ms before each exchange read the speeds back.
         assert!(ms <= 60, "seed {seed}: {ms} ms from {at} ms");
     }
 }
