@@ -529,8 +529,10 @@ async fn list_runs(
     })?;
     let limit = number_param("limit", q.limit.as_deref(), 1..=RUNS_PAGE_MAX as u64)?
         .map_or(RUNS_PAGE_DEFAULT, |n| n as usize);
+    // The document's u32 is an OpenAPI int32 (at most 2^31 - 1): a larger one is refused,
+    // as the document says, rather than answered (no run gets such an id in practice).
     let before =
-        number_param("before", q.before.as_deref(), 0..=u64::from(u32::MAX))?.map(|n| n as u32);
+        number_param("before", q.before.as_deref(), 0..=i32::MAX as u64)?.map(|n| n as u32);
     let page = robot(&s, &id)?.runs(before, limit);
     let next = page.runs.first().filter(|_| page.more).map(|first| {
         format!(

@@ -499,6 +499,8 @@ async fn runs_come_a_page_at_a_time_with_a_link_to_the_older_ones() {
         "limit=x",
         "before=-1",
         "before=4294967296",
+        // Beyond the document's int32, as schemathesis sends.
+        "before=2147483648",
     ] {
         let detail = rig
             .get(&format!("/api/v1/robots/sim-1/runs?{bad}"))
