@@ -118,18 +118,16 @@ async fn a_full_disk_leaves_one_file_finished_with_what_fit_and_names_no_empty_f
         .await
         .expect("plan");
     assert_eq!(r.status(), 202);
+    hilare_tests::robot_until(
+        &c,
+        &base,
+        "sim-1",
+        "the plan ready",
+        Duration::from_secs(20),
+        |v| v["plan"]["state"] == "ready",
+    )
+    .await;
     let t0 = Instant::now();
-    loop {
-        let p = get_json(&c, format!("{base}/api/v1/robots/sim-1/plan")).await;
-        if p["state"] == "ready" {
-            break;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "plan not ready: {p}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
     let r = c
         .post(format!("{base}/api/v1/robots/sim-1/start"))
         .send()

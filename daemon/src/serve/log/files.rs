@@ -269,8 +269,6 @@ impl Files {
                 self.unfinished = None;
             }
             Err(e) => {
-                // recover writes a copy beside it: none may stay to fill the disk again.
-                let _ = std::fs::remove_file(path.with_extension("mcap.recovering"));
                 tracing::debug!(file = %path.display(), "the log whose writes failed cannot be finished yet: {e:#}");
             }
         }

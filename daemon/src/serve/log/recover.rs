@@ -93,8 +93,10 @@ pub(crate) fn recover(path: &Path) -> anyhow::Result<Recovered> {
             return Err(e);
         }
     };
-    std::fs::rename(&tmp, path)
-        .map_err(|e| anyhow::anyhow!("cannot replace {}: {e}", path.display()))?;
+    if let Err(e) = std::fs::rename(&tmp, path) {
+        let _ = std::fs::remove_file(&tmp);
+        anyhow::bail!("cannot replace {}: {e}", path.display());
+    }
     Ok(Recovered {
         messages,
         already_finished: false,
